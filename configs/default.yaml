@@ -22,7 +22,7 @@ character:
   height_m: null         # body height that scales the anthropometric segments; null keeps the YAML's
 
 track:                   # the control loop shared by the DSMC and the analytic baseline (dsmc.md section 2)
-  controller: jacobian   # outer-loop direction: jacobian (damped least squares + null-space limit avoidance)
+  controller: dsmc       # outer-loop direction: dsmc (the learned map) or jacobian (analytic baseline: DLS + null space)
   dt: 0.001              # physics and PID step, s (1 kHz)
   kin_every: 10          # physics steps per kinematic tick (100 Hz)
   bandwidth_hz: 4.0      # PID triple pole at -2*pi*bandwidth
@@ -41,6 +41,10 @@ track:                   # the control loop shared by the DSMC and the analytic 
   stagnation_s: 0.5
   stagnation_frac: 0.001
   dsmc_gain: online      # online: measured task-space gain of the last tick's motion | map: the map's stored gains
+  dsmc_search_eps: 0.5   # DSMC map queries: approximate kd-tree search within (1 + eps) of the true K-th neighbour; 0 exact
+  via_radius_rel: 0.02   # tracking: next target when within this fraction of the arm length of the current one
+  late_s: 0.1            # tracking: ...or when the current target's time is this many seconds past
+  min_time_to_go_s: 0.05 # tracking: speed = distance / max(time left, this), capped at v_max
   max_joint_velocity: 100.0  # rad/s: faster counts as diverged
 
 learn:                   # the sensory-motor map, learned by exploring the arm (dsmc.md section 4); cached under data/models
@@ -57,5 +61,25 @@ learn:                   # the sensory-motor map, learned by exploring the arm (
   taper: 2.0             # kernel taper c: the K-th neighbour weighs exp(-c)
   state_scale: 1.0       # 1/rad, weight of the joint angles in the neighbour metric
   sensory_scale: 1.0     # weight of the unit direction in the neighbour metric
+  min_acceptance: 0.01   # active: below this share of 1000 candidates stored, the threshold shrinks by 0.85 (to 2 deg)
   max_candidates_factor: 40  # active: stop, with a warning, after samples x this many candidates
   batch: 2048            # candidates per forward-kinematics batch (speed only; the map does not depend on it)
+
+retarget:                # stage 2: hand paths in the character's shoulder frame, scaled to its arm
+  end: auto              # auto (hand where the capture has one, else wrist) | hand | wrist
+  torso_frame: true      # remove whole-body motion (walking, turning) with a torso frame from both shoulders
+  reach_fraction: 0.97   # targets beyond this fraction of the arm length from the shoulder are pulled back (counted)
+  max_gap_s: 0.1         # gaps up to this long are interpolated; longer ones split the path into segments
+  min_segment_s: 0.25    # shorter segments are dropped (with a warning)
+
+subsample:               # stage 3: adaptive sub-sampling into via-point targets (DPPLA-style)
+  tolerance_rel: 0.01    # max synchronous error of the piecewise-linear reconstruction, fraction of arm length
+  lowpass_hz: 8.0        # zero-phase Butterworth low-pass before sub-sampling (0 disables)
+  lowpass_order: 4       # order of that filter (run forwards and backwards)
+  max_segment_s: 1.0     # longest time between two targets; bounds the search (cost linear in length)
+
+run:                     # dsmc run: the whole pipeline per capture
+  methods: [dsmc, jacobian]  # controllers tracked on the same targets
+  record_hz: 200.0       # joint states, torques and end points recorded at this rate
+  body_hz: 30.0          # body transforms recorded at this rate (Foxglove, videos)
+  max_duration_s: null   # track at most this much of each capture (null: all of it)

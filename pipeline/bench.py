@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import resource
@@ -277,68 +278,168 @@ def _query_us(model, ch, side: str, n: int = 300) -> float:
     return float(np.median(times) * 1e6)
 
 
-def bench_step(cfg: Config, *, character: str | None = None, steps: int = 5000) -> dict[str, Any]:
-    """Physics steps per second of the bare character and under PID + the Jacobian baseline, one run."""
+def bench_step(
+    cfg: Config, *, character: str | None = None, steps: int = 5000, models: str | None = None
+) -> dict[str, Any]:
+    """Physics steps/s of the bare character, and the cost of control on top, in one run.
+
+    Four loops step their own copy of the same character: ``bare`` (zero torque), ``pid`` (the PID
+    holding the arms, ticks included but no target), ``jacobian`` and ``dsmc`` (the right hand tracking
+    a target that moves on a 0.1 m circle at 0.5 Hz, a new via-point every 0.1 s). They run in
+    interleaved blocks of process CPU time, so that other processes and slow drifts weigh on every
+    loop alike. Each ``<loop>_overhead`` is the median over blocks of (its time / bare time) - 1; each
+    ``<controller>_kinematic_share`` is the median of (its time - pid time) / bare time: what the
+    kinematic loop (the map query or Jacobian and the step law, at ``kin_hz``) adds to bare stepping.
+    The DSMC uses the map of the ``learn`` section (learned once and cached).
+    """
     import dataclasses
 
     import numpy as np
 
+    from pipeline.learn import load_or_learn
     from pipeline.sim.character import Character
     from pipeline.sim.control import Controller, make_provider
 
     name = character or cfg.character.name
-    track = dataclasses.replace(cfg.track, controller="jacobian")
-    ch = Character.load(name, dt=track.dt, height_m=cfg.character.height_m)
-    q0 = ch.positions().copy()
-    zero = np.zeros(ch.n_dofs)
-
-    ctl = Controller(ch, track, make_provider(track))
-    side = ch.sides[-1]
-    target = ch.end_point(side) + np.array([0.1, 0.0, 0.1])
+    base = Character.load(name, dt=cfg.track.dt, height_m=cfg.character.height_m)
+    model, _ = load_or_learn(base, cfg.learn, models_dir=models)
+    side = base.sides[-1]
+    centre = base.end_point(side) + np.array([0.1, 0.0, 0.1])
     block = max(100, steps // 10)
+    kin_every = cfg.track.kin_every
+    zero = np.zeros(base.n_dofs)
 
-    skel, world = ch.skeleton, ch.world
+    bare_ch = base.clone()
+    skel, world = bare_ch.skeleton, bare_ch.world
+    q0 = bare_ch.positions().copy()
 
     def bare() -> float:
-        # The same two DART calls the controller makes per step, with zero torque.
+        # The same two DART calls the controller makes per step, with zero torque; restarted from the
+        # neutral posture each block so that the limp body never falls into a costlier contact state.
+        bare_ch.set_positions(q0)
+        bare_ch.set_velocities(zero)
         t0 = time.process_time()
         for _ in range(block):
             skel.setForces(zero)
             world.step()
         return time.process_time() - t0
 
-    def controlled() -> float:
-        t0 = time.process_time()
-        for _ in range(block):
-            ctl.step()
-        return time.process_time() - t0
+    def controlled(kind: str | None):
+        track = dataclasses.replace(cfg.track, controller=kind or "jacobian")
+        ch = base.clone()
+        ctl = Controller(ch, track, make_provider(track, model, model_side=cfg.learn.side))
+        ctl.reset(ch.positions().copy())
+        k = 0
 
-    # CPU time of this process, in interleaved blocks, so that other processes on the machine and
-    # slow drifts weigh on both sides alike; the ratio's median over the blocks is reported.
-    ch.set_positions(q0)
-    ch.set_velocities(zero)
-    ctl.reset(q0)
-    ctl.set_target(side, target)
-    t_bare, t_ctl = [], []
+        def run() -> float:
+            nonlocal k
+            t0 = time.process_time()
+            for _ in range(block):
+                if kind is not None and k % (10 * kin_every) == 0:
+                    a = math.pi * k * cfg.track.dt  # 0.5 Hz
+                    ctl.set_target(side, centre + 0.1 * np.array([0.0, math.cos(a), math.sin(a)]))
+                ctl.step()
+                k += 1
+            return time.process_time() - t0
+
+        return run
+
+    runs = {"pid": controlled(None), "jacobian": controlled("jacobian"), "dsmc": controlled("dsmc")}
+    t_bare: list[float] = []
+    t_run: dict[str, list[float]] = {k: [] for k in runs}
     for _ in range(10):
-        state = (ch.positions(), ch.velocities())
-        ch.set_positions(q0)
-        ch.set_velocities(zero)
         t_bare.append(bare())
-        ch.set_positions(state[0])
-        ch.set_velocities(state[1])
-        t_ctl.append(controlled())
-    ratios = sorted(c / b for b, c in zip(t_bare, t_ctl, strict=True))
-    bare_sps = block / statistics.median(t_bare)
-    ctl_sps = block / statistics.median(t_ctl)
-    return {
+        for k, run in runs.items():
+            t_run[k].append(run())
+    out: dict[str, Any] = {
         "benchmark": "step",
         "character": name,
-        "dofs": ch.n_dofs,
+        "dofs": base.n_dofs,
         "steps": steps,
-        "bare_steps_per_s": bare_sps,
-        "controlled_steps_per_s": ctl_sps,
-        "controller_overhead": statistics.median(ratios) - 1.0,
-        "timing": "process CPU time, 10 interleaved blocks, medians",
-        "machine": _machine(),
+        "kin_hz": 1.0 / (cfg.track.dt * kin_every),
+        "bare_steps_per_s": block / statistics.median(t_bare),
     }
+    for k, ts in t_run.items():
+        out[f"{k}_steps_per_s"] = block / statistics.median(ts)
+        out[f"{k}_overhead"] = statistics.median(c / b for b, c in zip(t_bare, ts, strict=True)) - 1.0
+    for k in ("jacobian", "dsmc"):
+        out[f"{k}_kinematic_share"] = statistics.median(
+            (c - p) / b for b, c, p in zip(t_bare, t_run[k], t_run["pid"], strict=True)
+        )
+    out["learn"] = {"learner": cfg.learn.learner, "samples": cfg.learn.samples, "side": cfg.learn.side}
+    out["timing"] = "process CPU time, 10 interleaved blocks, medians"
+    out["machine"] = _machine()
+    return out
+
+
+def bench_map(
+    cfg: Config, *, character: str | None = None, samples: int = 60000, queries: int = 2000,
+    learn_samples: int = 10000, models: str | None = None,
+) -> dict[str, Any]:
+    """The learned map's costs on a real character: query latency, learning throughput, memory.
+
+    * ``query``: one ``predict_full`` for both arms (a 2-row batch, as the controller asks it) over the
+      cached naive map of ``samples`` samples, at the character's real postures and directions; median
+      and p99 wall time over ``queries`` calls, and the kd-tree search alone.
+    * ``learn``: samples stored per second for each learner, learning ``learn_samples`` samples afresh
+      (not cached); candidates per second too.
+    * ``memory``: bytes per stored sample held in memory (arrays and index) and on disk (the ``.npz``).
+    """
+    import dataclasses
+
+    import numpy as np
+
+    from pipeline.learn import learn_map, load_or_learn
+    from pipeline.sim.character import Character
+
+    name = character or cfg.character.name
+    ch = Character.load(name, dt=cfg.track.dt, height_m=cfg.character.height_m)
+    lc = dataclasses.replace(cfg.learn, learner="naive", samples=int(samples))
+    model, info = load_or_learn(ch, lc, models_dir=models)
+    arm = ch.arms[lc.side]
+    rng = np.random.default_rng(0)
+    q = rng.uniform(arm.lower, arm.upper, size=(queries, 2, arm.n))
+    d = rng.normal(size=(queries, 2, 3))
+    d /= np.linalg.norm(d, axis=2, keepdims=True)
+    X = np.concatenate((q, d), axis=2)
+    for i in range(min(50, queries)):
+        model.predict_full(X[i])
+
+    def timed(fn) -> np.ndarray:
+        t = np.empty(queries)
+        for i in range(queries):
+            t0 = time.perf_counter()
+            fn(X[i])
+            t[i] = time.perf_counter() - t0
+        return t * 1e6
+
+    lat, knn = timed(model.predict_full), timed(model.kneighbors)
+    out: dict[str, Any] = {
+        "benchmark": "map",
+        "character": name,
+        "arm_dofs": arm.n,
+        "query": {
+            "samples": int(model.n_samples_),
+            "n_neighbors": lc.n_neighbors,
+            "rows": 2,
+            "median_us": float(np.median(lat)),
+            "p99_us": float(np.percentile(lat, 99)),
+            "kneighbors_median_us": float(np.median(knn)),
+        },
+        "learn": {},
+    }
+    for learner in ("naive", "active"):
+        c = dataclasses.replace(cfg.learn, learner=learner, samples=int(learn_samples))
+        _, stats = learn_map(ch, c)
+        out["learn"][learner] = {
+            "samples": stats["samples"],
+            "seconds": stats["seconds"],
+            "samples_per_s": stats["samples_per_s"],
+            "candidates_per_s": stats["candidates_per_s"],
+        }
+    out["memory"] = {
+        "bytes_per_sample": model.nbytes_per_sample(),
+        "file_bytes_per_sample": Path(info["path"]).stat().st_size / model.n_samples_,
+    }
+    out["machine"] = _machine()
+    return out

@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeat", type=int, default=3, help="timed repetitions per file (median is kept)")
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("reach", parents=[common], help="the paper's reaching benchmark (full dynamics)")
-    b.add_argument("--controller", choices=("jacobian", "dsmc"), default="jacobian")
+    b.add_argument("--controller", choices=("jacobian", "dsmc"), help="direction provider (default: track.controller)")
     b.add_argument("--learner", choices=("naive", "active"), help="dsmc: how the map is learned (default: config)")
     b.add_argument(
         "--samples", metavar="N[,N...]",
@@ -98,9 +98,17 @@ def build_parser() -> argparse.ArgumentParser:
     b = bsub.add_parser("plot", parents=[common], help="draw one figure from several reach results")
     b.add_argument("results", nargs="+", metavar="RESULT.json")
     b.add_argument("--out", required=True, metavar="FILE.png")
-    b = bsub.add_parser("step", parents=[common], help="physics steps/s, bare and under PID + baseline")
+    b = bsub.add_parser("step", parents=[common], help="physics steps/s: bare, under PID + baseline, under PID + DSMC")
     b.add_argument("--character", metavar="NAME")
     b.add_argument("--steps", type=int, default=5000)
+    b.add_argument("--models", metavar="DIR", help="where the DSMC's learned map is cached")
+    b.add_argument("--json", metavar="FILE", help="write the results here")
+    b = bsub.add_parser("map", parents=[common], help="learned map: query latency, learning throughput, memory")
+    b.add_argument("--character", metavar="NAME")
+    b.add_argument("--samples", type=int, default=60000, help="size of the (cached) naive map that is queried")
+    b.add_argument("--queries", type=int, default=2000, help="timed queries (each: both arms)")
+    b.add_argument("--learn-samples", type=int, default=10000, help="samples learned afresh per learner, timed")
+    b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
     b.add_argument("--json", metavar="FILE", help="write the results here")
     return parser
 
@@ -248,10 +256,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 raise UsageError("--samples", f"{args.samples!r}: expected N[,N...]") from None
             if not samples or min(samples) < 1:
                 raise UsageError("--samples", "map sizes must be positive")
-        if args.controller != "dsmc" and (samples or args.learner):
+        controller = args.controller or cfg.track.controller
+        if controller != "dsmc" and (samples or args.learner):
             raise UsageError("--samples", "--samples and --learner apply to --controller dsmc")
         result = bench.bench_reach(
-            cfg, controller=args.controller, character=args.character, targets=args.targets,
+            cfg, controller=controller, character=args.character, targets=args.targets,
             protocol=args.protocol, seed=args.seed, side=args.side, learner=args.learner,
             samples=samples, models=args.models,
             progress=_progress(not args.no_progress, "bench reach"),
@@ -284,14 +293,35 @@ def cmd_bench(args: argparse.Namespace) -> int:
         print(f"plot: {args.out}")
         return EXIT_OK
     elif args.bench == "step":
-        result = bench.bench_step(cfg, character=args.character, steps=args.steps)
+        if args.steps < 1:
+            raise UsageError("--steps", "must be at least 1")
+        result = bench.bench_step(cfg, character=args.character, steps=args.steps, models=args.models)
         print(
-            f"{result['character']} ({result['dofs']} DoF): bare {result['bare_steps_per_s']:.0f} steps/s, "
-            f"PID + baseline {result['controlled_steps_per_s']:.0f} steps/s "
-            f"(overhead {100 * result['controller_overhead']:.0f}%)"
+            f"{result['character']} ({result['dofs']} DoF): bare {result['bare_steps_per_s']:.0f} steps/s; "
+            f"PID holding {result['pid_steps_per_s']:.0f} (+{100 * result['pid_overhead']:.0f}%)"
         )
+        for k in ("jacobian", "dsmc"):
+            print(
+                f"  PID + {k} tracking: {result[f'{k}_steps_per_s']:.0f} steps/s "
+                f"(+{100 * result[f'{k}_overhead']:.0f}%; its {result['kin_hz']:.0f} Hz kinematic loop "
+                f"+{100 * result[f'{k}_kinematic_share']:.0f}% of bare stepping)"
+            )
+    elif args.bench == "map":
+        if min(args.samples, args.queries, args.learn_samples) < 1:
+            raise UsageError("--samples", "--samples, --queries and --learn-samples must be at least 1")
+        result = bench.bench_map(
+            cfg, character=args.character, samples=args.samples, queries=args.queries,
+            learn_samples=args.learn_samples, models=args.models,
+        )
+        qr, mem = result["query"], result["memory"]
+        print(
+            f"map query ({qr['samples']} samples, K={qr['n_neighbors']}, both arms): median "
+            f"{qr['median_us']:.0f} us, p99 {qr['p99_us']:.0f} us; memory {mem['bytes_per_sample']:.0f} B/sample"
+        )
+        for learner, r in result["learn"].items():
+            print(f"learning ({learner}): {r['samples_per_s']:.0f} samples/s, {r['candidates_per_s']:.0f} candidates/s")
     else:
-        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step")
+        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map")
     if args.json:
         from pipeline.types import write_bytes_atomic
 

@@ -77,8 +77,8 @@ class CharacterConfig:
 class TrackConfig:
     """The control loop shared by the DSMC and the analytic baseline (dsmc.md section 2)."""
 
-    controller: Literal["jacobian"] = "jacobian"
-    """Direction provider of the outer loop: jacobian (damped least squares + null-space limit avoidance)."""
+    controller: Literal["jacobian", "dsmc"] = "dsmc"
+    """Direction provider of the outer loop: dsmc (the learned map, section learn) or jacobian (the analytic baseline: damped least squares + null-space limit avoidance)."""
     dt: float = 0.001
     """Physics and PID time step, seconds (1 kHz)."""
     kin_every: int = 10
@@ -115,8 +115,60 @@ class TrackConfig:
     """... of at least this fraction of the arm length, or it fails as stagnant."""
     dsmc_gain: Literal["online", "map"] = "online"
     """DSMC step size from the task-space gain measured online (dsmc.md 2.2 step 5), or from the map's stored gains (which the null-space part of random exploration biases low)."""
+    dsmc_search_eps: float = 0.5
+    """DSMC map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; 0.5 halves the query time and leaves reach failures unchanged, see README)."""
+    via_radius_rel: float = 0.02
+    """Tracking: the next target becomes active when the end point is within this fraction of the arm length of the current one (dsmc.md 2.5)."""
+    late_s: float = 0.1
+    """Tracking: ...or when the current target's time is this many seconds past."""
+    min_time_to_go_s: float = 0.05
+    """Tracking: speed towards a target = distance / max(time left, this), capped at v_max, so the captured timing is kept."""
     max_joint_velocity: float = 100.0
     """Joint speed (rad/s) beyond which the simulation counts as diverged."""
+
+
+@dataclass(frozen=True)
+class RetargetConfig:
+    """Stage 2: each captured hand path in the character's shoulder frame, scaled to its arm (dsmc.md 6.2)."""
+
+    end: Literal["auto", "hand", "wrist"] = "auto"
+    """Captured point that the character's end point follows: hand (where the capture has one), wrist, or auto (hand, else wrist)."""
+    torso_frame: bool = True
+    """Remove whole-body motion (walking, turning): paths relative to a torso frame from both shoulders (and pelvis or spine when present)."""
+    reach_fraction: float = 0.97
+    """Targets farther from the shoulder than this fraction of the character's arm length are pulled back to it (and counted)."""
+    max_gap_s: float = 0.1
+    """Gaps up to this long are interpolated linearly; longer ones split the path into separately tracked segments."""
+    min_segment_s: float = 0.25
+    """Segments shorter than this (after splitting at long gaps) are dropped, with a warning."""
+
+
+@dataclass(frozen=True)
+class SubsampleConfig:
+    """Stage 3: adaptive sub-sampling of each path into via-point targets (dsmc.md 5.2, DPPLA-style)."""
+
+    tolerance_rel: float = 0.01
+    """Largest synchronous Euclidean distance between the path and its piecewise-linear reconstruction, fraction of the arm length."""
+    lowpass_hz: float = 8.0
+    """Zero-phase Butterworth low-pass applied before sub-sampling, Hz (0 disables it)."""
+    lowpass_order: int = 4
+    """Order of that filter (applied forwards and backwards, so the response is of twice this order)."""
+    max_segment_s: float = 1.0
+    """Longest time between two targets, s; it also bounds the search, which keeps the cost linear in the capture's length."""
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """`dsmc run`: the whole pipeline per capture."""
+
+    methods: tuple[str, ...] = ("dsmc", "jacobian")
+    """Controllers tracked on the same targets: dsmc (learned map) and jacobian (analytic baseline)."""
+    record_hz: float = 200.0
+    """Rate at which joint states, torques and end points are recorded, Hz."""
+    body_hz: float = 30.0
+    """Rate at which body transforms are recorded (for Foxglove and the videos), Hz."""
+    max_duration_s: float | None = None
+    """Track at most this much of each capture (from its start), s; null tracks all of it."""
 
 
 @dataclass(frozen=True)
@@ -149,6 +201,8 @@ class LearnConfig:
     """Weight a_y of the joint angles in the neighbour metric, 1/rad."""
     sensory_scale: float = 1.0
     """Weight a_s of the unit direction in the neighbour metric (chord between directions, about the angle in rad)."""
+    min_acceptance: float = 0.01
+    """Active: when fewer than this share of 1000 candidates is stored, the threshold shrinks by 0.85 (down to 2 deg)."""
     max_candidates_factor: int = 40
     """Active: give up, with a warning, after samples x this many candidates (when eps_sensory_deg makes acceptance too rare)."""
     batch: int = 2048
@@ -161,6 +215,9 @@ SECTIONS: dict[str, type] = {
     "character": CharacterConfig,
     "track": TrackConfig,
     "learn": LearnConfig,
+    "retarget": RetargetConfig,
+    "subsample": SubsampleConfig,
+    "run": RunConfig,
 }
 """Config sections, by name. Each later stage adds its own."""
 
@@ -174,6 +231,9 @@ class Config:
     character: CharacterConfig = field(default_factory=CharacterConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     learn: LearnConfig = field(default_factory=LearnConfig)
+    retarget: RetargetConfig = field(default_factory=RetargetConfig)
+    subsample: SubsampleConfig = field(default_factory=SubsampleConfig)
+    run: RunConfig = field(default_factory=RunConfig)
 
     def to_json(self) -> dict[str, Any]:
         return {name: _plain(dataclasses.asdict(getattr(self, name))) for name in SECTIONS}

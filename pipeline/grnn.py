@@ -254,12 +254,13 @@ class IncrementalKNN:
         """Rebuild into one tree, with no spare capacity."""
         self.rebuild(spare=False)
 
-    def query(self, Zq: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def query(self, Zq: np.ndarray, k: int, eps: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """The ``k`` nearest points of each query row.
 
         Args:
             Zq: ``(M, dim)`` float64, C-contiguous, finite.
             k: neighbours per row, ``1 <= k <= n``.
+            eps: the tree's approximate search (0: exact; the buffer is always searched exactly).
 
         Returns:
             ``(d2, idx)``, each ``(M, k)``: squared distances (ascending, equal ones in index order) and
@@ -272,8 +273,11 @@ class IncrementalKNN:
         rows, ids = [], []
         if nt:
             kt = min(k, nt)
-            _, it = self.tree.query(Zq, k=kt)  # type: ignore[union-attr]
+            dt, it = self.tree.query(Zq, k=kt, eps=eps)  # type: ignore[union-attr]
             it = it.reshape(m, kt)
+            if eps > 0 and nt == n:
+                # Approximate anyway: the tree's own distances and order will do (no exact re-ranking).
+                return dt.reshape(m, kt) ** 2, self._ids[it]
             rows.append(it)
             ids.append(self._ids[it])
         nb = n - nt
@@ -571,28 +575,38 @@ class GRNNRegressor:
         """``(M, n_out)``: the map's answer for each query (``Prediction.y``, see :meth:`predict_full`)."""
         return self.predict_full(Xq).y
 
-    def predict_full(self, Xq: Any) -> Prediction:
+    def predict_full(self, Xq: Any, eps: float = 0.0) -> Prediction:
         """Answer, raw average, confidence, gain and fallback flag for each query.
 
         Args:
             Xq: ``(M, n_features)`` queries ξ = [joint state (rad), unit direction]; M = 2 for both arms.
+            eps: 0 searches the exact K nearest. ``eps > 0`` lets the kd-tree stop early (scipy's
+                approximate search): the k-th neighbour returned is no further than ``(1 + eps)`` times
+                the true k-th. In 9-10 D at 60k samples, 0.5 makes a controller's query about twice as
+                fast, with the K-th distance (the bandwidth) within 2% of exact (``dsmc bench map``).
 
         Returns:
             a :class:`Prediction` of ``(M, ...)`` arrays.
         """
         self._check_fitted()
+        if not (isinstance(eps, numbers.Real) and math.isfinite(eps) and eps >= 0):
+            raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
         r = self._resolved()
         Zq = self._check_query(Xq, r)
         m = Zq.shape[0]
         if m <= _QUERY_CHUNK:
-            return self._predict_block(Zq, r)
-        blocks = [self._predict_block(Zq[s : s + _QUERY_CHUNK], r) for s in range(0, m, _QUERY_CHUNK)]
+            return self._predict_block(Zq, r, eps)
+        blocks = [self._predict_block(Zq[s : s + _QUERY_CHUNK], r, eps) for s in range(0, m, _QUERY_CHUNK)]
         return Prediction(*(np.concatenate(parts) for parts in zip(*blocks, strict=True)))
 
-    def _predict_block(self, Zq: np.ndarray, r: _Resolved) -> Prediction:
-        m = Zq.shape[0]
+    def _predict_block(self, Zq: np.ndarray, r: _Resolved, eps: float = 0.0) -> Prediction:
         k = min(r.k, self.n_samples_)
-        d2, idx = self._index.query(Zq, k)
+        d2, idx = self._index.query(Zq, k, eps)
+        return self._kernel(d2, idx, r)
+
+    def _kernel(self, d2: np.ndarray, idx: np.ndarray, r: _Resolved) -> Prediction:
+        """The estimate from each row's K nearest samples: ``d2``, ``idx`` ``(M, K)`` ascending."""
+        m = d2.shape[0]
         h = np.maximum(d2[:, -1:], r.sigma_floor)
         w = np.exp((d2[:, :1] - d2) * (r.taper / h))
         if not self._unit_weights:

@@ -46,6 +46,9 @@ _TINY = 1e-12
 # "it may have" only costs a recomputation, never a different map.
 _STALE_SLACK = 1e-9
 _ACCEPTANCE_BINS = 10
+_ACCEPT_WINDOW = 1000  # active: candidates per acceptance check
+_EPS_SENSORY_SHRINK = 0.85  # active: eps_sensory is multiplied by this when acceptance falls too low
+_EPS_SENSORY_FLOOR_DEG = 2.0  # active: ...but never below this angle
 
 
 # ---------------------------------------------------------------------------------------------
@@ -65,6 +68,7 @@ def check_config(character: Character, cfg: LearnConfig) -> None:
         ("taper", math.isfinite(cfg.taper) and cfg.taper >= 0.0, "must be a finite number >= 0"),
         ("state_scale", math.isfinite(cfg.state_scale) and cfg.state_scale > 0.0, "must be > 0"),
         ("sensory_scale", math.isfinite(cfg.sensory_scale) and cfg.sensory_scale > 0.0, "must be > 0"),
+        ("min_acceptance", 0.0 <= cfg.min_acceptance < 1.0, "must be in [0, 1)"),
         ("max_candidates_factor", cfg.max_candidates_factor >= 1, "must be at least 1"),
         ("batch", cfg.batch >= 1, "must be at least 1"),
     ]
@@ -213,7 +217,9 @@ def learn_map(
     * naive: the map's answer misses the candidate's own step, |unit(f(y, ds)) - unit(dy)| > eps_i, with
       eps_i = max(eps_min, eps_start * (1 - i/p)^0.5) and i the samples stored so far;
     * active: the map's own step misses the hand direction: the angle between
-      FK(clip(y + step_rad * unit(f(y, ds)))) - FK(y) and ds exceeds eps_sensory_deg.
+      FK(clip(y + step_rad * unit(f(y, ds)))) - FK(y) and ds exceeds eps, which starts at
+      eps_sensory_deg and shrinks by 0.85 (not below 2 deg) whenever fewer than min_acceptance of a
+      window of 1000 candidates were stored, so that large maps stay affordable.
 
     A stored sample is input [y (rad), ds (unit)], output unit(dy) and gain |Δs|/|dy| (m/rad).
 
@@ -248,7 +254,9 @@ def learn_map(
         n_neighbors=K, taper=cfg.taper, state_scale=cfg.state_scale, sensory_scale=cfg.sensory_scale, n_state=arm.n
     )
     rng = np.random.default_rng(cfg.seed)
-    cos_eps = math.cos(math.radians(cfg.eps_sensory_deg))
+    eps_deg = cfg.eps_sensory_deg
+    cos_eps = math.cos(math.radians(eps_deg))
+    win_candidates = win_stored = 0  # the active learner's acceptance window
     max_candidates = p * cfg.max_candidates_factor if active else None
     stored_at = np.empty(p, dtype=np.int64)  # candidates drawn when sample i was stored
     n = candidates = invalid = recomputed = 0
@@ -261,7 +269,7 @@ def learn_map(
         if max_candidates is not None and candidates >= max_candidates:
             warnings.append(
                 f"stopped after {candidates} candidates (samples x learn.max_candidates_factor) with {n} of {p} "
-                f"samples stored: learn.eps_sensory_deg = {cfg.eps_sensory_deg:g} makes acceptance too rare"
+                f"samples stored: acceptance too rare at eps = {eps_deg:.3g} deg (raise learn.min_acceptance)"
             )
             break
         if pos == _GEN_BLOCK:
@@ -293,6 +301,15 @@ def learn_map(
         n_before = n
         for j in range(m):
             candidates += 1
+            if active and n >= K:
+                win_candidates += 1
+                if win_candidates == _ACCEPT_WINDOW:
+                    # Acceptance falls roughly as 1/n once the map is good at eps; a finer threshold keeps
+                    # large maps affordable and still stores only where the map errs the most.
+                    if win_stored < cfg.min_acceptance * _ACCEPT_WINDOW and eps_deg > _EPS_SENSORY_FLOOR_DEG:
+                        eps_deg = max(_EPS_SENSORY_FLOOR_DEG, eps_deg * _EPS_SENSORY_SHRINK)
+                        cos_eps = math.cos(math.radians(eps_deg))
+                    win_candidates = win_stored = 0
             if not valid[j]:
                 invalid += 1
                 continue
@@ -317,6 +334,8 @@ def learn_map(
             model.insert(X[j], u[j], float(g[j]))
             stored_at[n] = candidates
             n += 1
+            if batched:
+                win_stored += 1
             if batched and j + 1 < m:
                 # Answers of later candidates in this chunk change only if the new sample lies within their
                 # K-th neighbour radius; those are recomputed at their turn.
@@ -351,6 +370,7 @@ def learn_map(
         "bytes_per_sample": model.nbytes_per_sample(),
         "quality": quality,
         "quality_seconds": quality_seconds,
+        "eps_sensory_final_deg": eps_deg if active else None,
         "stopped_early": n < p,
         "warnings": warnings,
     }

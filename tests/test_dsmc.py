@@ -65,3 +65,35 @@ def test_bench_reach_dsmc_json_and_plot(tmp_path):
         assert e["query_us_median"] > 0
     assert d["baseline"]["controller"] == "jacobian" and d["baseline"]["targets"] == 3
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_step_and_map_json(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    models = str(tmp_path / "models")
+    common = ["--character", "paper6dof", "--models", models, "--no-progress", "--set", "learn.samples=400"]
+    step = tmp_path / "step.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "bench", "step", "--steps", "1000", *common, "--json", str(step)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    d = json.loads(step.read_text())
+    assert d["kin_hz"] == 100.0 and d["learn"]["samples"] == 400
+    for kind in ("bare", "jacobian", "dsmc"):
+        assert d[f"{kind}_steps_per_s"] > 0
+    # Control costs time: a controlled step can't be much cheaper than a bare one.
+    assert d["jacobian_overhead"] > -0.5 and d["dsmc_overhead"] > -0.5
+    mp = tmp_path / "map.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "bench", "map", "--samples", "500", "--queries", "50",
+         "--learn-samples", "300", *common, "--json", str(mp)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    d = json.loads(mp.read_text())
+    assert d["query"]["samples"] == 500 and d["query"]["n_neighbors"] == 40
+    assert 0 < d["query"]["median_us"] <= d["query"]["p99_us"]
+    assert {k: v["samples"] for k, v in d["learn"].items()} == {"naive": 300, "active": 300}
+    # 6 joint angles + 3 direction in, 6 out, gain and weight, plus the index: some hundreds of bytes.
+    assert 100 < d["memory"]["bytes_per_sample"] < 1000
+    assert d["memory"]["file_bytes_per_sample"] > 0

@@ -607,7 +607,9 @@ def make_provider(cfg: TrackConfig, model=None, model_side: str = "right") -> Di
             raise ValueError("the dsmc controller needs a learned map")
         from pipeline.sim.dsmc import DSMCDirection
 
-        return DSMCDirection(model, side=model_side, use_map_gain=cfg.dsmc_gain == "map")
+        return DSMCDirection(
+            model, side=model_side, use_map_gain=cfg.dsmc_gain == "map", search_eps=cfg.dsmc_search_eps
+        )
     raise ValueError(f"unknown controller {cfg.controller!r}")
 
 

@@ -35,6 +35,7 @@ class DSMCDirection:
             steps, whose null-space part the map's direction lacks, so they underestimate the gain
             along the map's answer (about 0.2 against 0.55 m/rad on paper6dof): steps come out too
             large and the hand oscillates around the target.
+        search_eps: approximate neighbour search (see :meth:`GRNNRegressor.predict_full`); 0 is exact.
     """
 
     model: GRNNRegressor
@@ -43,10 +44,12 @@ class DSMCDirection:
     low_confidence: int = 0
     queries: int = 0
     use_map_gain: bool = False
+    search_eps: float = 0.0
     _previous: dict = field(default_factory=dict, repr=False)
 
     def reset(self) -> None:
         self._previous.clear()
+
 
     def direction(
         self, character: Character, arm: Arm, q_arm: np.ndarray, ds: np.ndarray
@@ -65,7 +68,7 @@ class DSMCDirection:
             np.concatenate((q, d if arm.side == self.side else d * MIRROR))
             for arm, q, d in zip(arms, q_arms, dss, strict=True)
         ]
-        pred = self.model.predict_full(np.vstack(rows))
+        pred = self.model.predict_full(np.vstack(rows), eps=self.search_eps)
         self.queries += 1
         out = []
         for i, arm in enumerate(arms):
