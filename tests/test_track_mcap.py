@@ -1,0 +1,332 @@
+"""Tracking-results MCAP for Foxglove: write_track_mcap / read_track_mcap_summary."""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from pipeline.formats.mcap import read_track_mcap_summary, write_track_mcap
+
+S, BODIES, METHODS, SIDES = 50, ("torso", "upper_arm", "forearm"), ("dsmc", "jacobian"), ("left", "right")
+N_TARGETS = 4
+
+
+def _track(seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    t = 0.25 + np.arange(S) / 100.0
+    methods = {}
+    for k, m in enumerate(METHODS):
+        q = rng.normal(size=(S, len(BODIES), 4))
+        q /= np.linalg.norm(q, axis=-1, keepdims=True)
+        poses = np.concatenate([rng.normal(size=(S, len(BODIES), 3)), q], axis=-1)
+        paths = {s: {"times": t.copy(), "points": rng.normal(size=(S, 3)) + k} for s in SIDES}
+        methods[m] = {"bodies": list(BODIES), "body_times": t.copy(), "body_poses": poses, "paths": paths}
+    captured = {s: {"times": t.copy(), "points": rng.normal(size=(S, 3))} for s in SIDES}
+    targets = {
+        s: {"times": np.linspace(0.3, 0.7, N_TARGETS), "points": rng.normal(size=(N_TARGETS, 3))} for s in SIDES
+    }
+    meta = {"config": {"rate_hz": 100.0}, "note": "synthetic"}
+    return {"name": "synthetic", "meta": meta, "methods": methods, "captured": captured, "targets": targets}
+
+
+def _messages(path: Path) -> dict[str, list[tuple[int, str, dict]]]:
+    """topic -> [(log time, schema name, decoded JSON)] in file order."""
+    out: dict[str, list] = defaultdict(list)
+    with open(path, "rb") as fh:
+        for schema, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
+            assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+            assert json.loads(schema.data)["title"] == schema.name
+            assert msg.publish_time == msg.log_time
+            out[channel.topic].append((msg.log_time, schema.name, json.loads(msg.data)))
+    return out
+
+
+def _ns(stamp: dict) -> int:
+    return stamp["sec"] * 1_000_000_000 + stamp["nsec"]
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory) -> tuple[dict, Path]:
+    track = _track()
+    path = write_track_mcap(tmp_path_factory.mktemp("track") / "sub" / "t.mcap", track)
+    return track, path
+
+
+def _expected_topics() -> dict[str, tuple[str, int]]:
+    topics = {"/tf": ("foxglove.FrameTransforms", S), "/paths": ("foxglove.SceneUpdate", 1)}
+    for src in (*METHODS, "captured"):
+        for s in SIDES:
+            topics[f"/{src}/{s}/end_point"] = ("foxglove.PoseInFrame", S)
+    return topics
+
+
+def test_summary_topics_schemas_meta(written):
+    track, path = written
+    summary = read_track_mcap_summary(path)
+    want = _expected_topics()
+    assert summary["topics"] == {k: n for k, (_, n) in want.items()}
+    assert summary["schemas"] == {k: sc for k, (sc, _) in want.items()}
+    meta = summary["meta"]
+    assert meta["schema"] == "dsmc.track.mcap" and meta["schema_version"] == 1 and meta["name"] == "synthetic"
+    assert meta["config"] == {"rate_hz": 100.0} and meta["note"] == "synthetic"
+    assert summary["name"] == "synthetic"
+    with open(path, "rb") as fh:
+        records = [r for r in make_reader(fh).iter_metadata() if r.name == "dsmc.track"]
+    assert len(records) == 1 and records[0].metadata["schema_version"] == "1"
+
+
+def test_messages_counts_and_times(written):
+    track, path = written
+    msgs = _messages(path)
+    want = _expected_topics()
+    assert {k: (v[0][1], len(v)) for k, v in msgs.items()} == want
+    for topic, items in msgs.items():
+        times = [t for t, *_ in items]
+        assert all(b > a for a, b in zip(times, times[1:], strict=False)), topic
+    expect_ns = [round(t * 1e9) for t in track["methods"]["dsmc"]["body_times"].tolist()]
+    assert [t for t, *_ in msgs["/tf"]] == expect_ns
+    assert msgs["/paths"][0][0] == expect_ns[0]  # the earliest time in the track
+    for src in (*METHODS, "captured"):
+        for s in SIDES:
+            items = msgs[f"/{src}/{s}/end_point"]
+            src_path = (track["captured"] if src == "captured" else track["methods"][src]["paths"])[s]
+            got = np.array([[d["pose"]["position"][a] for a in "xyz"] for *_, d in items])
+            np.testing.assert_array_equal(got, src_path["points"])
+            for t, _, d in items:
+                assert d["frame_id"] == "world" and _ns(d["timestamp"]) == t
+                assert d["pose"]["orientation"] == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def test_tf_frames_and_quaternions(written):
+    track, path = written
+    tf = _messages(path)["/tf"]
+    frames = {f"{m}/{b}" for m in METHODS for b in BODIES}
+    for i, (t, _, d) in enumerate(tf):
+        assert {x["child_frame_id"] for x in d["transforms"]} == frames
+        assert len(d["transforms"]) == len(frames)
+        for x in d["transforms"]:
+            assert x["parent_frame_id"] == "world" and _ns(x["timestamp"]) == t
+            q = np.array([x["rotation"][a] for a in "xyzw"])
+            assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+            m, b = x["child_frame_id"].split("/")
+            pose = track["methods"][m]["body_poses"][i, BODIES.index(b)]
+            np.testing.assert_allclose([x["translation"][a] for a in "xyz"], pose[:3], rtol=0, atol=0)
+            np.testing.assert_allclose(q, pose[3:], atol=1e-12)
+
+
+def test_scene_update_lines_and_spheres(written):
+    track, path = written
+    (_, _, scene), = _messages(path)["/paths"]
+    assert scene["deletions"] == []
+    ents = {e["id"]: e for e in scene["entities"]}
+    want_lines = {f"captured/{s}": track["captured"][s] for s in SIDES}
+    want_lines |= {f"{m}/{s}": track["methods"][m]["paths"][s] for m in METHODS for s in SIDES}
+    assert set(ents) == set(want_lines) | {f"targets/{s}" for s in SIDES}
+    colors = {}
+    for eid, src in want_lines.items():
+        e = ents[eid]
+        assert e["frame_id"] == "world" and e["frame_locked"] is False
+        assert e["lifetime"] == {"sec": 0, "nsec": 0} and e["spheres"] == []
+        (line,) = e["lines"]
+        assert line["type"] == 0 and line["scale_invariant"] is False and line["thickness"] > 0
+        got = np.array([[p[a] for a in "xyz"] for p in line["points"]])
+        np.testing.assert_array_equal(got, src["points"])
+        colors[eid] = tuple(line["color"][c] for c in "rgba")
+    # one colour for the captured paths, one per method, all different
+    for s in SIDES:
+        assert colors[f"captured/{s}"] == colors["captured/left"]
+        assert colors[f"dsmc/{s}"] == colors["dsmc/left"] and colors[f"jacobian/{s}"] == colors["jacobian/left"]
+    assert len({colors["captured/left"], colors["dsmc/left"], colors["jacobian/left"]}) == 3
+    for s in SIDES:
+        e = ents[f"targets/{s}"]
+        assert e["lines"] == [] and len(e["spheres"]) == N_TARGETS
+        got = np.array([[sp["pose"]["position"][a] for a in "xyz"] for sp in e["spheres"]])
+        np.testing.assert_array_equal(got, track["targets"][s]["points"])
+        assert all(sp["size"]["x"] > 0 for sp in e["spheres"])
+        meta = {kv["key"]: kv["value"] for kv in e["metadata"]}
+        assert json.loads(meta["times"]) == track["targets"][s]["times"].tolist()
+
+
+def _set(track: dict, keys: tuple, value) -> dict:
+    t = copy.deepcopy(track)
+    d = t
+    for k in keys[:-1]:
+        d = d[k]
+    d[keys[-1]] = value(d[keys[-1]]) if callable(value) else value
+    return t
+
+
+def _nan_at(a, idx):
+    a = np.array(a, dtype=float)
+    a[idx] = np.nan
+    return a
+
+
+BAD = [
+    (("methods", "dsmc", "body_poses"), lambda a: _nan_at(a, (3, 1, 0)), r"methods\.dsmc\.body_poses.*non-finite"),
+    (("methods", "dsmc", "body_poses"), lambda a: a[:, :2], r"methods\.dsmc\.body_poses.*shape"),
+    (("methods", "dsmc", "body_poses"), lambda a: a * 2.0, r"methods\.dsmc\.body_poses.*norm"),
+    (("methods", "jacobian", "body_times"), lambda a: a[:-1], r"methods\.jacobian\.body_poses.*shape"),
+    (("methods", "jacobian", "body_times"), lambda a: a[::-1], r"methods\.jacobian\.body_times.*increase"),
+    (("methods", "jacobian", "bodies"), ["a", "a", "b"], r"methods\.jacobian\.bodies.*repeated"),
+    (("methods", "dsmc", "paths", "left", "points"), lambda a: a[:-1], r"methods\.dsmc\.paths\.left\.points.*lengths"),
+    (("methods", "dsmc", "paths", "up"), {"times": [0.0], "points": [[0, 0, 0]]}, r"methods\.dsmc\.paths.*side"),
+    (("captured", "right", "times"), lambda a: _nan_at(a, 5), r"captured\.right\.times.*non-finite"),
+    (("captured", "right", "points"), lambda a: a[:, :2], r"captured\.right\.points.*shape"),
+    (("captured", "left", "times"), lambda a: a - 1.0, r"captured\.left\.times.*\[0, 2\*\*32\)"),
+    (("targets", "left", "points"), lambda a: a[:-1], r"targets\.left\.points.*lengths"),
+    (("targets", "left", "points"), [["a", "b", "c"]] * N_TARGETS, r"targets\.left\.points.*numbers"),
+    (("targets", "left"), {"times": [0.5]}, r"targets\.left.*missing points"),
+    (("meta",), {"x": np.int64(1)}, r"meta.*JSON"),
+    (("meta",), {"x": float("nan")}, r"meta.*JSON"),
+    (("meta",), {"schema_version": 2}, r"meta.*schema_version"),
+    (("name",), "", r"name"),
+]
+
+
+@pytest.mark.parametrize(("keys", "value", "match"), BAD, ids=[m for *_, m in BAD])
+def test_bad_input_raises_and_writes_nothing(tmp_path, keys, value, match):
+    path = tmp_path / "bad.mcap"
+    with pytest.raises(ValueError, match=match):
+        write_track_mcap(path, _set(_track(), keys, value))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bad_structure(tmp_path):
+    path = tmp_path / "bad.mcap"
+    good = _track()
+    with pytest.raises(ValueError, match=r"body_poses belong to each methods"):
+        write_track_mcap(path, {**good, "body_poses": np.zeros((S, 3, 7))})
+    with pytest.raises(ValueError, match=r"missing targets"):
+        write_track_mcap(path, {k: v for k, v in good.items() if k != "targets"})
+    with pytest.raises(ValueError, match=r"method name 'captured'"):
+        write_track_mcap(path, {**good, "methods": {"captured": good["methods"]["dsmc"]}})
+    with pytest.raises(ValueError, match=r"method name 'targets'"):
+        write_track_mcap(path, {**good, "methods": {"targets": good["methods"]["dsmc"]}})
+    with pytest.raises(ValueError, match=r"method name 'a/b'"):
+        write_track_mcap(path, {**good, "methods": {"a/b": good["methods"]["dsmc"]}})
+    with pytest.raises(ValueError, match=r"methods: expected a non-empty dict"):
+        write_track_mcap(path, {**good, "methods": {}})
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_failed_write_keeps_previous_file(tmp_path, monkeypatch):
+    from pipeline.formats import mcap as fmt
+
+    path = write_track_mcap(tmp_path / "t.mcap", _track(seed=1))
+    before = path.read_bytes()
+
+    def boom(*_a, **_k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(fmt, "_scene_update", boom)  # fails half-way through writing the file
+    with pytest.raises(RuntimeError, match="disk full"):
+        write_track_mcap(path, _track(seed=2))
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["t.mcap"]
+    with pytest.raises(ValueError):
+        write_track_mcap(path, _set(_track(), ("methods", "dsmc", "body_poses"), lambda a: _nan_at(a, 0)))
+    assert path.read_bytes() == before
+
+
+def test_optional_sides_and_empty_targets(tmp_path):
+    track = _track()
+    del track["methods"]["jacobian"]["paths"]["right"]
+    track["captured"] = {"left": track["captured"]["left"]}
+    track["targets"] = {"right": {"times": [], "points": np.zeros((0, 3))}}
+    summary = read_track_mcap_summary(write_track_mcap(tmp_path / "t.mcap", track))
+    assert "/jacobian/right/end_point" not in summary["topics"]
+    assert "/captured/right/end_point" not in summary["topics"]
+    assert summary["topics"]["/dsmc/right/end_point"] == S and summary["topics"]["/tf"] == S
+    (_, _, scene), = _messages(tmp_path / "t.mcap")["/paths"]
+    ents = {e["id"]: e for e in scene["entities"]}
+    assert ents["targets/right"]["spheres"] == [] and "targets/left" not in ents
+
+
+def _fits(value, schema: dict, where: str = "") -> None:
+    """``value`` holds every ``required`` key of ``schema`` and no key it does not list (recursively)."""
+    if "properties" in schema:
+        assert isinstance(value, dict), where
+        assert set(schema.get("required", ())) <= set(value), where
+        assert set(value) <= set(schema["properties"]), (where, set(value) - set(schema["properties"]))
+        for k, v in value.items():
+            _fits(v, schema["properties"][k], f"{where}.{k}")
+    elif schema.get("type") == "array":
+        assert isinstance(value, list), where
+        for i, v in enumerate(value):
+            _fits(v, schema["items"], f"{where}[{i}]")
+    elif "oneOf" in schema:
+        assert value in [c["const"] for c in schema["oneOf"]], where
+    else:
+        kinds = {"number": (int, float), "integer": int, "string": str, "boolean": bool, "object": dict}
+        assert isinstance(value, kinds[schema["type"]]), where
+
+
+def test_messages_fit_their_channel_schemas(written):
+    _, path = written
+    with open(path, "rb") as fh:
+        for schema, channel, msg in make_reader(fh).iter_messages():
+            _fits(json.loads(msg.data), json.loads(schema.data), channel.topic)
+
+
+def test_messages_parse_as_foxglove_protobuf(written):
+    """Field names and types checked against Foxglove's own descriptors (the dev-only protobuf package)."""
+    _, path = written
+    pytest.importorskip("foxglove_schemas_protobuf")
+    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+    from google.protobuf.json_format import ParseDict
+
+    def proto_json(v, key=""):
+        # Foxglove JSON time / duration {sec, nsec} -> protobuf JSON Timestamp / Duration strings.
+        if isinstance(v, dict) and set(v) == {"sec", "nsec"}:
+            if key == "lifetime":
+                return f"{v['sec']}.{v['nsec']:09d}s"
+            return np.datetime_as_string(np.datetime64(v["sec"] * 10**9 + v["nsec"], "ns")) + "Z"
+        if isinstance(v, dict):
+            return {k: proto_json(x, k) for k, x in v.items()}
+        if isinstance(v, list):
+            return [proto_json(x, key) for x in v]
+        return v
+
+    types = {
+        "foxglove.FrameTransforms": FrameTransforms,
+        "foxglove.PoseInFrame": PoseInFrame,
+        "foxglove.SceneUpdate": SceneUpdate,
+    }
+    parsed = defaultdict(list)
+    with open(path, "rb") as fh:
+        for schema, _, msg in make_reader(fh).iter_messages():
+            p = ParseDict(proto_json(json.loads(msg.data)), types[schema.name]())  # unknown field names raise
+            parsed[schema.name].append(p)
+    assert {k: len(v) for k, v in parsed.items()} == {
+        "foxglove.FrameTransforms": S, "foxglove.PoseInFrame": 6 * S, "foxglove.SceneUpdate": 1,
+    }
+    (scene,) = parsed["foxglove.SceneUpdate"]
+    line = scene.entities[0].lines[0]
+    assert line.type == 0 and not line.scale_invariant and len(line.points) == S
+    assert scene.entities[0].lifetime.ToNanoseconds() == 0
+    assert scene.entities[0].timestamp.ToNanoseconds() == 250_000_000
+    assert parsed["foxglove.FrameTransforms"][0].transforms[0].timestamp.ToNanoseconds() == 250_000_000
+
+
+def test_methods_on_different_timelines_share_tf(tmp_path):
+    track = _track()
+    jac = track["methods"]["jacobian"]
+    jac["body_times"] = jac["body_times"][::2] + 0.005  # between the dsmc samples
+    jac["body_poses"] = jac["body_poses"][::2]
+    path = write_track_mcap(tmp_path / "t.mcap", track)
+    tf = _messages(path)["/tf"]
+    assert len(tf) == S + S // 2
+    times = [t for t, *_ in tf]
+    assert times == sorted(times) and len(set(times)) == len(times)
+    for _, _, d in tf:
+        methods = {x["child_frame_id"].split("/")[0] for x in d["transforms"]}
+        assert len(methods) == 1 and len(d["transforms"]) == len(BODIES)
