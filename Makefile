@@ -10,7 +10,7 @@ OUT    ?= out
 SAMPLES := data/samples
 DSMC   := $(BIN)/dsmc
 
-.PHONY: help setup demo test bench lint ingest inspect learn clean
+.PHONY: help setup demo test bench bench-fig3 lint ingest subsample inspect learn clean
 
 help:  ## Show this help
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z_-]+:.*## / {printf "  \033[1m%-10s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -25,27 +25,40 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)  ## Create .venv and install the project with its dev and dask extras
 
-demo: $(STAMP)  ## Run the pipeline on the bundled sample captures and print where the results are
-	$(DSMC) ingest $(SAMPLES) --out $(OUT)/demo/ingest
-	@for f in $(SAMPLES)/*.*; do case "$$f" in *.md) ;; *) $(DSMC) inspect "$$f" || exit $$?;; esac; done
-	@echo "demo results: $(OUT)/demo/ingest (summary: $(OUT)/demo/ingest/summary.csv)"
+demo: $(STAMP)  ## Run the whole pipeline on the bundled sample captures and print where the results are
+	$(DSMC) run $(SAMPLES) --out $(OUT)/demo
+	@echo "demo results: $(OUT)/demo (per capture: metrics.json, track.mcap for Foxglove; summary.csv, run.json)"
 
 test: $(STAMP)  ## Run the test suite
 	$(BIN)/python -m pytest -q
 
-bench: $(STAMP)  ## Run the benchmarks and write JSON results under out/bench
+FIG3_SAMPLES := 1000,2000,5000,10000,20000,40000,60000,80000
+
+bench: $(STAMP)  ## Run the benchmarks (about 2 hours on 2 cores) and write JSON results under out/bench
 	$(DSMC) bench ingest $(SAMPLES) --json $(OUT)/bench/ingest.json
+	$(DSMC) bench map --json $(OUT)/bench/map.json
 	$(DSMC) bench step --json $(OUT)/bench/step.json
+	$(DSMC) bench step --character paper6dof --json $(OUT)/bench/step_paper6dof.json
+	$(DSMC) bench track $(SAMPLES)/cmu_13_26_direct_traffic_wave.bvh --json $(OUT)/bench/track.json
 	$(DSMC) bench reach --controller jacobian --protocol central --targets 1000 --json $(OUT)/bench/reach_jacobian_central.json
 	$(DSMC) bench reach --controller jacobian --protocol full --targets 1000 --json $(OUT)/bench/reach_jacobian_full.json
-	$(DSMC) bench reach --controller jacobian --character paper6dof --protocol central --targets 1000 --json $(OUT)/bench/reach_jacobian_paper6dof_central.json
-	$(DSMC) bench reach --controller jacobian --character paper6dof --protocol full --targets 1000 --json $(OUT)/bench/reach_jacobian_paper6dof_full.json
+	$(MAKE) --no-print-directory bench-fig3
+
+bench-fig3: $(STAMP)  ## Figure 3: DSMC reach failures against map size, both learners (paper6dof), and its plot
+	$(DSMC) bench reach --controller dsmc --learner naive --character paper6dof --protocol central --samples $(FIG3_SAMPLES) --targets 1000 --json $(OUT)/bench/fig3_naive_central.json
+	$(DSMC) bench reach --controller dsmc --learner active --character paper6dof --protocol central --samples $(FIG3_SAMPLES) --targets 1000 --json $(OUT)/bench/fig3_active_central.json
+	$(DSMC) bench reach --controller dsmc --learner naive --character paper6dof --protocol full --samples 20000,60000 --targets 1000 --json $(OUT)/bench/fig3_naive_full.json
+	$(DSMC) bench reach --controller dsmc --learner active --character paper6dof --protocol full --samples 20000,60000 --targets 1000 --json $(OUT)/bench/fig3_active_full.json
+	$(DSMC) bench plot $(OUT)/bench/fig3_naive_central.json $(OUT)/bench/fig3_active_central.json --out $(OUT)/bench/fig3.png
 
 lint: $(STAMP)  ## Lint with ruff
 	$(BIN)/ruff check pipeline tests
 
 ingest: $(STAMP)  ## Stage 1: ingest INPUT (default: the samples) into canonical captures under out/ingest
 	$(DSMC) ingest $(or $(INPUT),$(SAMPLES)) --out $(OUT)/ingest
+
+subsample: $(STAMP)  ## Stages 1-3: retarget and sub-sample INPUT (default: the samples) into targets under out/subsample
+	$(DSMC) subsample $(or $(INPUT),$(SAMPLES)) --out $(OUT)/subsample
 
 inspect: $(STAMP)  ## Describe one capture file: make inspect FILE=path
 	$(DSMC) inspect $(or $(FILE),$(SAMPLES)/cmu_13_26_direct_traffic_wave.bvh)

@@ -42,14 +42,18 @@ track:                   # the control loop shared by the DSMC and the analytic 
   stagnation_frac: 0.001
   dsmc_gain: online      # online: measured task-space gain of the last tick's motion | map: the map's stored gains
   dsmc_search_eps: 0.5   # DSMC map queries: approximate kd-tree search within (1 + eps) of the true K-th neighbour; 0 exact
+  tracking_bandwidth_hz: 12.0  # tracking a capture: PID bandwidth (captured gestures are faster than the reaches)
+  tracking_v_max: 6.0    # tracking: task-space speed cap, m/s (a waving hand reaches 4-5 m/s)
+  tracking_eta_max: 0.3  # tracking: largest joint step per tick, rad
+  tracking_leash: 0.6    # tracking: largest reference-to-posture distance, rad
   via_radius_rel: 0.02   # tracking: next target when within this fraction of the arm length of the current one
   late_s: 0.1            # tracking: ...or when the current target's time is this many seconds past
   min_time_to_go_s: 0.05 # tracking: speed = distance / max(time left, this), capped at v_max
   max_joint_velocity: 100.0  # rad/s: faster counts as diverged
 
 learn:                   # the sensory-motor map, learned by exploring the arm (dsmc.md section 4); cached under data/models
-  learner: naive         # naive (paper: joint-space novelty test) | active (sensory-space novelty test, section 4.2 A)
-  samples: 60000         # samples p stored in the map
+  learner: active        # active (sensory-space novelty test, section 4.2 A) | naive (the paper: joint-space novelty test)
+  samples: 20000         # samples p stored in the map (the naive learner needs about 60000)
   seed: 0                # exploration seed: one seed, one map
   side: right            # arm the map is learned on; the other arm mirrors the query direction (y -> -y)
   step_rad: 0.01         # rad, exploratory joint step (and the active learner's probe)

@@ -242,7 +242,7 @@ def bench_reach(
             entry = _summarise(_reach_once(ch, ctl, problems, side, track, progress), arm.length)
             entry.update(
                 samples=int(p),
-                query_us_median=_query_us(model, ch, lc.side),
+                query_us_median=_query_us(model, ch, lc.side, eps=track.dsmc_search_eps),
                 learn_seconds=info.get("original_learn_seconds", info.get("learn_seconds")),
                 map_cached=bool(info.get("cached")),
                 map_path=str(info.get("path")),
@@ -260,8 +260,9 @@ def bench_reach(
     return out
 
 
-def _query_us(model, ch, side: str, n: int = 300) -> float:
-    """Median wall time (microseconds) of one map query for both arms (a 2-row batch)."""
+def _query_us(model, ch, side: str, n: int = 300, eps: float = 0.0) -> float:
+    """Median wall time (microseconds) of one map query for both arms (a 2-row batch), searched as the
+    controller searches (``eps``, see ``track.dsmc_search_eps``)."""
     import numpy as np
 
     rng = np.random.default_rng(0)
@@ -273,7 +274,7 @@ def _query_us(model, ch, side: str, n: int = 300) -> float:
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         x = np.hstack((q, d))
         t0 = time.perf_counter()
-        model.predict_full(x)
+        model.predict_full(x, eps=eps)
         times.append(time.perf_counter() - t0)
     return float(np.median(times) * 1e6)
 
@@ -379,8 +380,9 @@ def bench_map(
     """The learned map's costs on a real character: query latency, learning throughput, memory.
 
     * ``query``: one ``predict_full`` for both arms (a 2-row batch, as the controller asks it) over the
-      cached naive map of ``samples`` samples, at the character's real postures and directions; median
-      and p99 wall time over ``queries`` calls, and the kd-tree search alone.
+      cached naive map of ``samples`` samples, at random postures within the limits and random
+      directions; median and p99 wall time over ``queries`` calls with the exact search, the kd-tree
+      search alone, and the same with the controller's approximate search (``track.dsmc_search_eps``).
     * ``learn``: samples stored per second for each learner, learning ``learn_samples`` samples afresh
       (not cached); candidates per second too.
     * ``memory``: bytes per stored sample held in memory (arrays and index) and on disk (the ``.npz``).
@@ -413,7 +415,9 @@ def bench_map(
             t[i] = time.perf_counter() - t0
         return t * 1e6
 
+    eps = cfg.track.dsmc_search_eps
     lat, knn = timed(model.predict_full), timed(model.kneighbors)
+    lat_eps = timed(lambda x: model.predict_full(x, eps=eps))
     out: dict[str, Any] = {
         "benchmark": "map",
         "character": name,
@@ -425,6 +429,9 @@ def bench_map(
             "median_us": float(np.median(lat)),
             "p99_us": float(np.percentile(lat, 99)),
             "kneighbors_median_us": float(np.median(knn)),
+            "search_eps": eps,
+            "eps_median_us": float(np.median(lat_eps)),
+            "eps_p99_us": float(np.percentile(lat_eps, 99)),
         },
         "learn": {},
     }
@@ -443,3 +450,45 @@ def bench_map(
     }
     out["machine"] = _machine()
     return out
+
+
+def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None) -> dict[str, Any]:
+    """Wall time of tracking whole captures, per method, on one core (one process, one thread).
+
+    Per input: the capture's duration, the time spent preparing it (ingest, retarget, subsample), and
+    per method the wall time of the simulation, its steps and real-time factor (simulated seconds per
+    wall second). The learned map is loaded (or learned) once, before any timing.
+    """
+    import dataclasses
+
+    from pipeline.ingest import expand_inputs
+    from pipeline.learn import load_or_learn
+    from pipeline.run import prepare
+    from pipeline.sim.character import Character
+    from pipeline.sim.control import make_provider
+    from pipeline.track import track
+
+    ch = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
+    model, _ = load_or_learn(ch, cfg.learn, models_dir=models)
+    results = []
+    for path, _ in expand_inputs(inputs):
+        t0 = time.perf_counter()
+        pr = prepare(path, cfg, ch)
+        entry: dict[str, Any] = {
+            "file": path.name,
+            "duration_s": pr.capture.duration_s,
+            "targets": {s: int(sum(len(t) for t, _ in p.segments)) for s, p in pr.plans.items()},
+            "prepare_s": time.perf_counter() - t0,
+        }
+        for method in cfg.run.methods:
+            tc = dataclasses.replace(cfg.track, controller=method)
+            provider = make_provider(tc, model, model_side=cfg.learn.side)
+            t0 = time.perf_counter()
+            res = track(ch, provider, pr.plans, dataclasses.replace(cfg, track=tc), method)
+            wall = time.perf_counter() - t0
+            entry[method] = {
+                "status": res.status, "wall_s": wall, "steps": res.steps,
+                "real_time_factor": res.steps * ch.dt / wall if wall > 0 else None,
+            }
+        results.append(entry)
+    return {"benchmark": "track", "character": ch.name, "results": results, "machine": _machine()}

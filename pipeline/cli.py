@@ -74,6 +74,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--models", metavar="DIR", help="model cache folder (default: data/models in a checkout)")
     p.add_argument("--force", action="store_true", help="relearn even if the cache holds this map")
 
+    p = sub.add_parser("subsample", parents=[common], help="retarget and sub-sample captures into via-point targets")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="capture files, folders or globs")
+    p.add_argument("--out", required=True, metavar="DIR", help="writes DIR/<capture>/targets.json")
+
+    p = sub.add_parser("run", parents=[common], help="the whole pipeline: ingest to metrics, per capture")
+    p.add_argument("inputs", nargs="+", metavar="INPUT", help="capture files, folders or globs")
+    p.add_argument("--out", required=True, metavar="DIR", help="results folder (DIR/<capture>/, summary.csv, run.json)")
+    p.add_argument("--models", metavar="DIR", help="model cache folder (default: data/models in a checkout)")
+
     p = sub.add_parser("bench", parents=[common], help="benchmarks (JSON results)")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH", parser_class=_Parser)
     b = bsub.add_parser("ingest", parents=[common], help="reader throughput and memory per file")
@@ -102,6 +111,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--character", metavar="NAME")
     b.add_argument("--steps", type=int, default=5000)
     b.add_argument("--models", metavar="DIR", help="where the DSMC's learned map is cached")
+    b.add_argument("--json", metavar="FILE", help="write the results here")
+    b = bsub.add_parser("track", parents=[common], help="wall time of tracking whole captures, per method")
+    b.add_argument("inputs", nargs="+", metavar="INPUT")
+    b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("map", parents=[common], help="learned map: query latency, learning throughput, memory")
     b.add_argument("--character", metavar="NAME")
@@ -306,6 +319,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 f"(+{100 * result[f'{k}_overhead']:.0f}%; its {result['kin_hz']:.0f} Hz kinematic loop "
                 f"+{100 * result[f'{k}_kinematic_share']:.0f}% of bare stepping)"
             )
+    elif args.bench == "track":
+        result = bench.bench_track(cfg, args.inputs, models=args.models)
+        for r in result["results"]:
+            line = f"{r['file']} ({r['duration_s']:.1f} s): prepare {r['prepare_s']:.2f} s"
+            for m in cfg.run.methods:
+                line += f"; {m} {r[m]['wall_s']:.1f} s wall ({r[m]['real_time_factor']:.1f}x real time)"
+            print(line)
     elif args.bench == "map":
         if min(args.samples, args.queries, args.learn_samples) < 1:
             raise UsageError("--samples", "--samples, --queries and --learn-samples must be at least 1")
@@ -316,12 +336,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
         qr, mem = result["query"], result["memory"]
         print(
             f"map query ({qr['samples']} samples, K={qr['n_neighbors']}, both arms): median "
-            f"{qr['median_us']:.0f} us, p99 {qr['p99_us']:.0f} us; memory {mem['bytes_per_sample']:.0f} B/sample"
+            f"{qr['median_us']:.0f} us, p99 {qr['p99_us']:.0f} us (eps {qr['search_eps']:g}: median "
+            f"{qr['eps_median_us']:.0f} us, p99 {qr['eps_p99_us']:.0f} us); memory {mem['bytes_per_sample']:.0f} B/sample"
         )
         for learner, r in result["learn"].items():
             print(f"learning ({learner}): {r['samples_per_s']:.0f} samples/s, {r['candidates_per_s']:.0f} candidates/s")
     else:
-        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map")
+        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track")
     if args.json:
         from pipeline.types import write_bytes_atomic
 
@@ -330,12 +351,74 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_subsample(args: argparse.Namespace) -> int:
+    from pipeline.run import subsample_batch
+
+    cfg = _config(args)
+    rows = subsample_batch(args.inputs, Path(args.out), cfg, progress=_progress(not args.no_progress, "subsample"))
+    failed = 0
+    for r in rows:
+        if r["status"] != "ok":
+            failed += 1
+            print(f"error: {r['error']}", file=sys.stderr)
+            continue
+        for side, segs in r["arms"].items():
+            n = sum(s["targets"] for s in segs)
+            samples = sum(s["samples"] for s in segs)
+            worst = max(s["max_error_m"] for s in segs)
+            print(
+                f"{r['capture']} {side}: {n} targets from {samples} samples in {len(segs)} segment(s) "
+                f"(compression {100 * (1 - n / samples):.1f}%, max error {1000 * worst:.1f} mm)"
+            )
+    print(f"targets: {args.out}/<capture>/targets.json")
+    return _batch_exit(rows)
+
+
+def _batch_exit(rows) -> int:
+    if any(r.get("internal") for r in rows):
+        return EXIT_INTERNAL
+    ok = sum(r["status"] == "ok" for r in rows)
+    if ok == len(rows):
+        return EXIT_OK
+    return EXIT_PARTIAL if ok else EXIT_INPUT
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from pipeline.run import run_batch
+
+    cfg = _config(args)
+    out = Path(args.out)
+    rows = run_batch(
+        args.inputs, out, cfg, models=args.models, debug=args.debug,
+        progress=_progress(not args.no_progress, "run"),
+    )
+    for r in rows:
+        if r["status"] != "ok":
+            print(f"error: {r['error']}", file=sys.stderr)
+    width = max(len(r["capture"]) for r in rows)
+    for r in rows:
+        line = f"{r['capture']:<{width}}  {r['status']:<6}"
+        for m, arms in r.get("results", {}).items():
+            for side, v in arms.items():
+                rel = v.get("rmse_lag_rel")
+                line += (
+                    f"  {m}/{side}: rmse_lag {100 * rel:.1f}% L, {v['targets_reached']}/{v['targets']} targets"
+                    if rel is not None and rel == rel else f"  {m}/{side}: -"
+                )
+        print(line)
+    ok = sum(r["status"] == "ok" for r in rows)
+    print(f"{ok} of {len(rows)} captures ok; results in {out} (summary: {out / 'summary.csv'}, manifest: {out / 'run.json'})")
+    return _batch_exit(rows)
+
+
 COMMANDS = {
     "inspect": cmd_inspect,
     "ingest": cmd_ingest,
     "config": cmd_config,
     "landmarks": cmd_landmarks,
     "learn": cmd_learn,
+    "subsample": cmd_subsample,
+    "run": cmd_run,
     "bench": cmd_bench,
 }
 

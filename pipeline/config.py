@@ -117,6 +117,14 @@ class TrackConfig:
     """DSMC step size from the task-space gain measured online (dsmc.md 2.2 step 5), or from the map's stored gains (which the null-space part of random exploration biases low)."""
     dsmc_search_eps: float = 0.5
     """DSMC map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; 0.5 halves the query time and leaves reach failures unchanged, see README)."""
+    tracking_bandwidth_hz: float = 12.0
+    """Tracking a capture: PID bandwidth (replaces bandwidth_hz; captured gestures are faster than the benchmark's reaches)."""
+    tracking_v_max: float = 6.0
+    """Tracking a capture: task-space speed cap, m/s (replaces v_max; a waving hand reaches 4-5 m/s)."""
+    tracking_eta_max: float = 0.3
+    """Tracking a capture: largest joint step per tick, rad (replaces eta_max)."""
+    tracking_leash: float = 0.6
+    """Tracking a capture: largest distance of the reference from the measured posture, rad (replaces leash)."""
     via_radius_rel: float = 0.02
     """Tracking: the next target becomes active when the end point is within this fraction of the arm length of the current one (dsmc.md 2.5)."""
     late_s: float = 0.1
@@ -175,10 +183,10 @@ class RunConfig:
 class LearnConfig:
     """How the sensory-motor map is learned by exploring the character's own arm (dsmc.md section 4)."""
 
-    learner: Literal["naive", "active"] = "naive"
+    learner: Literal["naive", "active"] = "active"
     """naive: the paper's joint-space novelty test (section 4.1); active: the sensory-space novelty test (section 4.2 A)."""
-    samples: int = 60000
-    """Samples p to store in the map (the paper: about 0.5% reach failures at 60k)."""
+    samples: int = 20000
+    """Samples p to store in the map (the paper's naive learner needs about 60k; the active one does as well with 20k, see README)."""
     seed: int = 0
     """Seed of the exploration (random postures and joint steps); one seed always gives the same map."""
     side: Literal["left", "right"] = "right"

@@ -246,7 +246,7 @@ def test_cache_reuses_the_map_and_keeps_the_stats(paper, tmp_path):
     m1, info1 = load_or_learn(paper, cfg, tmp_path)
     path = Path(info1["path"])
     assert not info1["cached"] and path.is_file() and path.parent == tmp_path
-    assert path.name == f"paper6dof-naive-p300-s0-{model_key(paper, cfg)}.npz"
+    assert path.name == f"paper6dof-{cfg.learner}-p300-s0-{model_key(paper, cfg)}.npz"
     side = json.loads(path.with_suffix(".json").read_text())
     assert side["stats"] == info1["stats"] and side["key"] == info1["key"] and side["character"] == "paper6dof"
     assert side["stats"]["samples"] == 300 and "median_deg" in side["stats"]["quality"]
@@ -263,10 +263,11 @@ def test_cache_reuses_the_map_and_keeps_the_stats(paper, tmp_path):
 
 
 def test_every_setting_that_changes_the_map_changes_the_key(paper, default):
-    base = LearnConfig(samples=300)
+    base = LearnConfig(samples=300, learner="naive")
     k0 = model_key(paper, base)
     assert len(k0) == 16 and int(k0, 16) >= 0 and model_key(paper, base) == k0
-    changed = [{"seed": 1}, {"samples": 301}, {"learner": "active"}, {"eps_min": 0.2}, {"side": "left"}]
+    changed = [{"seed": 1}, {"samples": 301}, {"learner": "active"}, {"eps_min": 0.2}, {"side": "left"},
+               {"min_acceptance": 0.02}]
     keys = {model_key(paper, dataclasses.replace(base, **c)) for c in changed}
     assert len(keys) == len(changed) and k0 not in keys
     assert model_key(default, base) != k0
@@ -317,7 +318,7 @@ def test_cli_learns_then_reuses(tmp_path):
            "--models", str(tmp_path), "--no-progress"]
     first = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)
     assert first.returncode == 0, first.stderr
-    files = sorted(tmp_path.glob("paper6dof-naive-p800-s0-*.npz"))
+    files = sorted(tmp_path.glob("paper6dof-active-p800-s0-*.npz"))
     assert len(files) == 1 and f"map: {files[0]}" in first.stdout
     assert "learned" in first.stdout and "800 samples" in first.stdout and "acceptance" in first.stdout
     second = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, env=env, timeout=300)

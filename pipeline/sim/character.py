@@ -1486,6 +1486,32 @@ class Character:
             J[:, cols] = J[:, cols] @ _right_jacobian(r)
         return J
 
+    def ik(self, side: str, target: np.ndarray, q0: np.ndarray | None = None, iters: int = 200) -> np.ndarray:
+        """An arm posture ``(n_arm,)`` rad inside the limits whose end point is nearest ``target`` ``(3,)`` m.
+
+        Damped least squares from ``q0`` (default: the neutral posture), clamped to the limits at each
+        iteration; kinematic only, and the character's state is restored. For placing an arm at the
+        start of a tracked path before the simulation starts.
+        """
+        arm = self.arm(side)
+        target = self._vec(target, 3, "target")
+        idx = arm.dofs.tolist()
+        saved = np.asarray(self.skeleton.getPositions(idx))
+        q = np.clip(arm.neutral if q0 is None else self._vec(q0, arm.n, "q0"), arm.lower, arm.upper).astype(np.float64)
+        lam2 = (0.05 * arm.length) ** 2
+        try:
+            for _ in range(iters):
+                self.skeleton.setPositions(idx, q)
+                e = target - self.end_point(side)
+                if e @ e < (1e-4 * arm.length) ** 2:
+                    break
+                J = self.jacobian(side)
+                dq = J.T @ np.linalg.solve(J @ J.T + lam2 * np.eye(3), e)
+                q = np.clip(q + dq, arm.lower, arm.upper)
+            return q
+        finally:
+            self.skeleton.setPositions(idx, saved)
+
     def fk(self, side: str, q_arm: np.ndarray) -> np.ndarray:
         """``(3,)`` world end point for arm posture ``q_arm`` ``(n_arm,)`` rad; the state is restored."""
         arm = self.arm(side)

@@ -294,6 +294,8 @@ class _ArmLoop:
     qd_ref: np.ndarray
     gain: float
     target: np.ndarray | None = None
+    #: controller time (s) the target is due at (tracking), or None (reaching)
+    arrive_at: float | None = None
     distance: float = float("inf")
     #: the reference was clamped to a limit at the last tick (its outward push must be dropped)
     at_limit: bool = True
@@ -338,6 +340,8 @@ class Controller:
             z.flags.writeable = False
         self.k = 0
         self.ticks = 0
+        #: the joint torques of the last step, ``(n_dofs,)`` N·m (generalized forces)
+        self.tau = np.zeros(n)
         self.reset()
 
     # -- set-up ------------------------------------------------------------------------------------
@@ -377,12 +381,29 @@ class Controller:
         self._update_gravity()
         self._pack()
 
-    def set_target(self, side: str, target: np.ndarray | None) -> None:
-        """Aim one arm's end point at ``target`` (``(3,)`` m, world), or hold the arm where it is (None)."""
+    def set_target(
+        self, side: str, target: np.ndarray | None, arrive_at: float | None = None, keep_history: bool = False
+    ) -> None:
+        """Aim one arm's end point at ``target`` (``(3,)`` m, world), or hold the arm where it is (None).
+
+        Args:
+            arrive_at: controller time (s, ``k * dt``) at which the target should be reached: the speed
+                is then distance / max(time left, ``min_time_to_go_s``), capped at ``v_max`` (dsmc.md
+                2.5), instead of the reaching law ``min(v_max, k_e * distance)``.
+            keep_history: a via-point switch along one movement: keep the measured motion that the
+                online gain estimate uses (a new reach forgets it).
+        """
         loop = self.loops[side]
         loop.target = None if target is None else np.asarray(target, dtype=np.float64).copy()
+        loop.arrive_at = arrive_at
         loop.distance = float("inf")
-        loop.s_last = loop.q_last = loop.s_prev = loop.q_prev_meas = None
+        if not keep_history:
+            loop.s_last = loop.q_last = loop.s_prev = loop.q_prev_meas = None
+
+    @property
+    def time(self) -> float:
+        """Controller time, s: steps taken since :meth:`reset` times ``dt``."""
+        return self.k * self.ch.dt
 
     def _update_gravity(self) -> None:
         if self.cfg.gravity_compensation:
@@ -440,7 +461,10 @@ class Controller:
                 dsm = loop.s_last - loop.s_prev
                 loop.gain = 0.8 * loop.gain + 0.2 * math.sqrt(dsm @ dsm) / nq
         g = max(gain if gain is not None else loop.gain, cfg.gain_floor * arm.length)
-        v_des = min(cfg.v_max, cfg.k_e * r)
+        if loop.arrive_at is None:
+            v_des = min(cfg.v_max, cfg.k_e * r)
+        else:
+            v_des = min(cfg.v_max, r / max(loop.arrive_at - self.k * self.ch.dt, cfg.min_time_to_go_s))
         eta = min(cfg.eta_max, v_des * dt_k / g)
         q_free = loop.q_ref + eta * u
         q_ref = np.minimum(np.maximum(q_free, arm.lower), arm.upper)
@@ -470,6 +494,7 @@ class Controller:
         q_d = self._q_d
         q_d += self._q_step
         tau = self.pid.torque_ff(q_d, q_all, qd_all)
+        self.tau = tau
         # The character's step() validates its argument; at 1 kHz we call DART directly.
         skel.setForces(tau)
         self.ch.world.step()

@@ -1,0 +1,414 @@
+"""`dsmc run`: ingest -> retarget -> subsample -> learn (cached) -> track -> metrics, per capture.
+
+The orchestrator is the only module that calls every stage; the stages never import each other.
+Per capture, in ``OUT/<capture>/``:
+
+* ``metrics.json``: ``capture``, ``file``, ``status`` (``ok`` | ``failed``), ``error``, ``frames``,
+  ``duration_s``, and ``results.<method>.<arm>`` with the path and via-point metrics
+  (:func:`pipeline.metrics.arm_metrics`), plus what each stage reported;
+* ``track.mcap``: body transforms, captured and simulated end-point paths and targets (Foxglove);
+* ``track.npz``: the recorded arrays (schema ``dsmc.track``), from which the report is drawn;
+* ``targets.json``: the retargeted, sub-sampled targets per arm and segment.
+
+In ``OUT``: ``summary.csv`` (one row per input) and ``run.json`` (code version, resolved config and
+its hash, input hashes, per-capture status, error and timings). Every file is written atomically,
+and one bad capture never stops the others.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+import traceback
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline import __version__, metrics
+from pipeline.config import Config
+from pipeline.errors import ConfigError, PipelineError
+from pipeline.ingest import expand_inputs, ingest_one
+from pipeline.types import save_npz_atomic, write_bytes_atomic
+
+TRACK_SCHEMA = "dsmc.track"
+TRACK_SCHEMA_VERSION = 1
+METHODS = ("dsmc", "jacobian")
+SUMMARY_METRICS = ("rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached")
+
+
+def check_run_config(cfg: Config) -> None:
+    """Raise ConfigError (one line naming the key) for ``run`` settings no run can use."""
+    bad = [m for m in cfg.run.methods if m not in METHODS]
+    if bad or not cfg.run.methods or len(set(cfg.run.methods)) != len(cfg.run.methods):
+        raise ConfigError("run.methods", f"must be distinct names from {', '.join(METHODS)}; got {list(cfg.run.methods)}")
+    for key in ("record_hz", "body_hz"):
+        v = getattr(cfg.run, key)
+        if not (math.isfinite(v) and 0 < v <= 1.0 / cfg.track.dt):
+            raise ConfigError(f"run.{key}", f"must be in (0, {1.0 / cfg.track.dt:g}] Hz, got {v}")
+    if cfg.run.max_duration_s is not None and not cfg.run.max_duration_s > 0:
+        raise ConfigError("run.max_duration_s", f"must be > 0 or null, got {cfg.run.max_duration_s}")
+
+
+def _folder_names(files: Sequence[tuple[Path, Path]]) -> list[str]:
+    """One output folder per input: the file's stem, or stem_ext where two inputs share a stem."""
+    stems = [f.stem for f, _ in files]
+    return [
+        f"{f.stem}_{f.suffix.lstrip('.').lower()}" if stems.count(f.stem) > 1 else f.stem for f, _ in files
+    ]
+
+
+class _Stages:
+    """What every capture shares: the character, the learned map, the providers (made once)."""
+
+    def __init__(self, cfg: Config, models: str | Path | None):
+        from pipeline.sim.character import Character
+
+        self.cfg = cfg
+        self.models = models
+        self.character = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
+        self._model = None
+        self.learn_info: dict[str, Any] = {}
+
+    def model(self):
+        if self._model is None:
+            from pipeline.learn import load_or_learn
+
+            self._model, self.learn_info = load_or_learn(self.character, self.cfg.learn, models_dir=self.models)
+        return self._model
+
+    def provider(self, method: str):
+        from pipeline.sim.control import make_provider
+
+        tc = replace(self.cfg.track, controller=method)
+        if method == "dsmc":
+            return make_provider(tc, self.model(), model_side=self.cfg.learn.side), tc
+        return make_provider(tc), tc
+
+
+@dataclass
+class Prepared:
+    """A capture taken through ingest, retarget and subsample (everything before the simulation)."""
+
+    capture: Any
+    lm: Any
+    retargeted: Any
+    plans: dict[str, Any]
+    captured: dict[str, list[tuple[np.ndarray, np.ndarray]]]
+    subsample: dict[str, list[dict[str, Any]]]
+    targets_json: dict[str, list[dict[str, list]]]
+    timings: dict[str, float]
+
+
+def prepare(path: Path, cfg: Config, ch) -> Prepared:
+    """Ingest, retarget onto ``ch`` and sub-sample one capture file."""
+    from pipeline.retarget import retarget
+    from pipeline.subsample import subsample
+    from pipeline.track import Plan
+
+    timings: dict[str, float] = {}
+    t = time.perf_counter()
+    capture, lm = ingest_one(path, cfg)
+    timings["ingest_s"] = time.perf_counter() - t
+    if lm is None:
+        from pipeline.landmarks import resolve
+
+        lm = resolve(capture, cfg.landmarks.preset, cfg.landmarks.mapping, require=True)
+
+    t = time.perf_counter()
+    shoulders = {s: ch.shoulder_point(s) for s in ch.sides}
+    lengths = {s: ch.arms[s].length for s in ch.sides}
+    rt = retarget(capture, lm, cfg.retarget, shoulders, lengths)
+    timings["retarget_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    limit = cfg.run.max_duration_s
+    plans, targets_json, captured = {}, {}, {}
+    sub_stats: dict[str, list[dict[str, Any]]] = {}
+    for side, arm_path in rt.arms.items():
+        segs, caps, stats, tj = [], [], [], []
+        for seg in arm_path.segments:
+            times, points = seg.times, seg.points
+            if limit is not None:
+                keep = times <= limit
+                if keep.sum() < 2:
+                    continue
+                times, points = times[keep], points[keep]
+            tg = subsample(times, points, cfg.subsample, lengths[side])
+            segs.append((tg.times, tg.points))
+            caps.append((times, points))
+            stats.append(tg.stats)
+            tj.append({"times": tg.times.tolist(), "points": tg.points.tolist(), "stats": tg.stats})
+        if segs:
+            plans[side] = Plan(side, segs)
+            captured[side] = caps
+            sub_stats[side] = stats
+            targets_json[side] = tj
+    timings["subsample_s"] = time.perf_counter() - t
+    if not plans:
+        raise PipelineError(f"{capture.source.file}: nothing to track within run.max_duration_s = {limit}")
+    return Prepared(capture, lm, rt, plans, captured, sub_stats, targets_json, timings)
+
+
+def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """The whole pipeline for one capture; returns its ``metrics.json`` dict (also written)."""
+    from pipeline.track import track
+
+    cfg, ch = st.cfg, st.character
+    lengths = {s: ch.arms[s].length for s in ch.sides}
+    pr = prepare(path, cfg, ch)
+    capture, lm, rt, plans, captured, sub_stats, targets_json, timings = (
+        pr.capture, pr.lm, pr.retargeted, pr.plans, pr.captured, pr.subsample, pr.targets_json, pr.timings)
+
+    folder = out_dir / name
+    folder.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(folder / "targets.json", (json.dumps(_finite(targets_json)) + "\n").encode())
+
+    results: dict[str, dict[str, Any]] = {}
+    tracks = {}
+    errors = []
+    for method in cfg.run.methods:
+        t = time.perf_counter()
+        provider, tc = st.provider(method)
+        if method == "dsmc":
+            timings["learn_s"] = time.perf_counter() - t
+            t = time.perf_counter()
+        if note:
+            note(f"{name}: tracking with {method}")
+        res = track(ch, provider, plans, replace(cfg, track=tc), method)
+        timings[f"track_{method}_s"] = time.perf_counter() - t
+        tracks[method] = res
+        if res.status != "ok":
+            errors.append(res.error)
+        results[method] = {
+            side: metrics.arm_metrics(
+                res.times, res.end_points[side], captured[side], res.arms[side].targets, lengths[side],
+                reached_rel=cfg.track.via_radius_rel,
+            )
+            for side in plans
+        }
+
+    t = time.perf_counter()
+    _write_track(folder, capture.name, tracks, captured, plans, cfg)
+    timings["write_s"] = time.perf_counter() - t
+    out = {
+        "capture": name,
+        "file": str(path),
+        "status": "failed" if errors else "ok",
+        "error": "; ".join(errors),
+        "frames": capture.n_frames,
+        "duration_s": capture.duration_s,
+        "rate_hz": capture.rate_hz,
+        "character": ch.name,
+        "arm_length_m": {s: lengths[s] for s in plans},
+        "results": results,
+        "retarget": {s: a.stats for s, a in rt.arms.items()},
+        "subsample": sub_stats,
+        "landmarks": lm.to_json(),
+        "warnings": list(capture.warnings) + rt.warnings,
+        "simulation": {
+            m: {"status": r.status, "error": r.error, "steps": r.steps, "seconds": r.seconds,
+                "real_time_factor": (r.steps * ch.dt) / r.seconds if r.seconds > 0 else None}
+            for m, r in tracks.items()
+        },
+        "timings": timings,
+        "sha256": capture.source.sha256,
+    }
+    write_bytes_atomic(folder / "metrics.json", (json.dumps(_finite(out), indent=2) + "\n").encode())
+    return out
+
+
+def _write_track(folder: Path, name: str, tracks: dict, captured: dict, plans: dict, cfg: Config) -> None:
+    from pipeline.formats.mcap import write_track_mcap
+
+    arrays: dict[str, np.ndarray] = {}
+    meta = {"schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "capture": name, "methods": {}}
+    for m, r in tracks.items():
+        meta["methods"][m] = {"status": r.status, "error": r.error, "bodies": r.bodies, "dof_names": r.dof_names,
+                              "sides": sorted(r.end_points), "targets": {s: a.targets for s, a in r.arms.items()}}
+        arrays[f"{m}/times"] = r.times
+        arrays[f"{m}/q"] = r.q
+        arrays[f"{m}/qd"] = r.qd
+        arrays[f"{m}/tau"] = r.tau
+        arrays[f"{m}/body_times"] = r.body_times
+        arrays[f"{m}/body_poses"] = r.body_poses
+        for s, e in r.end_points.items():
+            arrays[f"{m}/end_{s}"] = e
+    for s, segs in captured.items():
+        for j, (t, p) in enumerate(segs):
+            arrays[f"captured/{s}/{j}/times"] = t
+            arrays[f"captured/{s}/{j}/points"] = p
+        for j, (t, p) in enumerate(plans[s].segments):
+            arrays[f"targets/{s}/{j}/times"] = t
+            arrays[f"targets/{s}/{j}/points"] = p
+    meta["segments"] = {s: len(v) for s, v in captured.items()}
+    arrays["meta"] = np.frombuffer(json.dumps(_finite(meta)).encode(), dtype=np.uint8)
+    save_npz_atomic(folder / "track.npz", arrays)
+
+    def cat(segs):
+        return {"times": np.concatenate([t for t, _ in segs]), "points": np.concatenate([p for _, p in segs])}
+
+    doc = {
+        "name": name,
+        "meta": {"capture": name, "character": cfg.character.name, "methods": list(tracks)},
+        "methods": {
+            m: {"bodies": r.bodies, "body_times": r.body_times, "body_poses": r.body_poses,
+                "paths": {s: {"times": r.times, "points": r.end_points[s]} for s in plans}}
+            for m, r in tracks.items() if len(r.body_times)
+        },
+        "captured": {s: cat(v) for s, v in captured.items()},
+        "targets": {s: cat(p.segments) for s, p in plans.items()},
+    }
+    write_track_mcap(folder / "track.mcap", doc)
+
+
+def _sha256(path: Path) -> str | None:
+    import hashlib
+
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+    except OSError:
+        return None
+    return h.hexdigest()
+
+
+def _finite(v: Any) -> Any:
+    """JSON has no NaN or infinity: they become null."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_finite(x) for x in v]
+    if isinstance(v, np.generic):
+        return _finite(v.item())
+    return v
+
+
+def run_batch(
+    inputs: Sequence[str],
+    out_dir: str | Path,
+    cfg: Config,
+    *,
+    models: str | Path | None = None,
+    debug: bool = False,
+    progress: Callable[[Iterable], Iterable] | None = None,
+    note: Callable[[str], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run every input; returns one summary dict per input (``capture``, ``file``, ``status``, ``error``...)."""
+    check_run_config(cfg)
+    files = expand_inputs(inputs)
+    names = _folder_names(files)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    st = _Stages(cfg, models)
+    rows: list[dict[str, Any]] = []
+    items = list(zip(files, names, strict=True))
+    for (path, _), name in progress(items) if progress else items:
+        t = time.perf_counter()
+        try:
+            m = run_one(path, name, out_dir, st, note)
+        except PipelineError as exc:
+            m = {"capture": name, "file": str(path), "status": "failed", "error": str(exc)}
+        except Exception as exc:  # one capture's bug must not cost the batch its other results
+            if debug:
+                raise
+            m = {"capture": name, "file": str(path), "status": "failed",
+                 "error": f"{path}: internal error: {type(exc).__name__}: {exc}",
+                 "internal": True, "traceback": traceback.format_exc()}
+        m["seconds"] = time.perf_counter() - t
+        m.setdefault("sha256", _sha256(path))
+        rows.append(m)
+        if m["status"] == "failed" and "results" not in m:
+            folder = out_dir / name
+            folder.mkdir(parents=True, exist_ok=True)
+            write_bytes_atomic(folder / "metrics.json", (json.dumps(_finite(m), indent=2) + "\n").encode())
+        # Rewritten after every capture, so an interrupted batch still says what it did.
+        _write_summary(out_dir, rows)
+        _write_manifest(out_dir, cfg, rows, st, time.perf_counter() - t_all)
+    return rows
+
+
+def subsample_batch(
+    inputs: Sequence[str], out_dir: str | Path, cfg: Config, *,
+    progress: Callable[[Iterable], Iterable] | None = None,
+) -> list[dict[str, Any]]:
+    """`dsmc subsample`: ingest, retarget and sub-sample each input into ``OUT/<capture>/targets.json``.
+
+    Returns per input ``capture``, ``file``, ``status``, ``error`` and ``arms`` (side -> the per-segment
+    sub-sampling stats).
+    """
+    from pipeline.sim.character import Character
+
+    files = expand_inputs(inputs)
+    names = _folder_names(files)
+    out_dir = Path(out_dir)
+    ch = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
+    rows = []
+    items = list(zip(files, names, strict=True))
+    for (path, _), name in progress(items) if progress else items:
+        try:
+            pr = prepare(path, cfg, ch)
+        except PipelineError as exc:
+            rows.append({"capture": name, "file": str(path), "status": "failed", "error": str(exc)})
+            continue
+        folder = out_dir / name
+        folder.mkdir(parents=True, exist_ok=True)
+        doc = {"capture": name, "file": str(path), "character": ch.name, "arms": pr.targets_json,
+               "retarget": {s: a.stats for s, a in pr.retargeted.arms.items()},
+               "warnings": list(pr.capture.warnings) + pr.retargeted.warnings}
+        write_bytes_atomic(folder / "targets.json", (json.dumps(_finite(doc), indent=1) + "\n").encode())
+        rows.append({"capture": name, "file": str(path), "status": "ok", "error": "", "arms": pr.subsample})
+    return rows
+
+
+def _write_summary(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+    cfg_methods = sorted({m for r in rows for m in r.get("results", {})}, key=lambda m: METHODS.index(m))
+    fields = ["capture", "file", "status", "error", "frames", "duration_s"]
+    for m in cfg_methods or list(METHODS):
+        for s in ("left", "right"):
+            fields += [f"{m}_{s}_{k}" for k in SUMMARY_METRICS]
+    fields.append("seconds")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", extrasaction="ignore")
+    w.writeheader()
+    for r in rows:
+        row = {k: r.get(k, "") for k in ("capture", "file", "status", "error", "frames", "duration_s", "seconds")}
+        for m, arms in r.get("results", {}).items():
+            for s, vals in arms.items():
+                for k in SUMMARY_METRICS:
+                    v = vals.get(k)
+                    row[f"{m}_{s}_{k}"] = "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else (
+                        f"{v:.6g}" if isinstance(v, float) else v)
+        for k in ("duration_s", "seconds"):
+            if isinstance(row.get(k), float):
+                row[k] = f"{row[k]:.3f}"
+        w.writerow(row)
+    write_bytes_atomic(out_dir / "summary.csv", buf.getvalue().encode())
+
+
+def _write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: _Stages, seconds: float) -> None:
+    doc = {
+        "schema": "dsmc.run",
+        "schema_version": 1,
+        "code_version": __version__,
+        "config": cfg.to_json(),
+        "config_sha256": cfg.digest(),
+        "character": st.character.name,
+        "model": {k: st.learn_info.get(k) for k in ("path", "key", "cached", "original_learn_seconds")} if st.learn_info else None,
+        "inputs": [{"file": r["file"], "sha256": r.get("sha256")} for r in rows],
+        "captures": [
+            {k: r.get(k) for k in ("capture", "file", "status", "error", "seconds", "timings")} for r in rows
+        ],
+        "seconds": seconds,
+    }
+    write_bytes_atomic(out_dir / "run.json", (json.dumps(_finite(doc), indent=2) + "\n").encode())

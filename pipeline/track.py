@@ -1,0 +1,240 @@
+"""Stage 5, track: a simulated character follows the via-point targets of both arms at 1 kHz.
+
+One controller per method (the DSMC, or the analytic Jacobian baseline) drives both arms at once on
+its own copy of the character (dsmc.md 2.5): each arm pursues its targets in time order, switching
+to the next when the end point comes within ``track.via_radius_rel`` of the arm length or when the
+target's time is ``track.late_s`` past, at a speed that keeps the captured timing. Between two
+segments of a path (a long gap) the arm moves to the next segment's first target, unscored; before
+its first target, each arm is placed there kinematically (inverse kinematics) at rest.
+
+Arrays: times ``(N,)`` s on the capture's clock (the first target of the capture is simulated time
+0 plus its capture time); points ``(N, 3)`` m, world frame of the character (right-handed, Z up);
+joint arrays ``(S, n_dofs)`` rad, rad/s and N·m in DART's DoF order.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from pipeline.config import Config, TrackConfig
+from pipeline.errors import SimulationDiverged
+from pipeline.sim.character import Character
+from pipeline.sim.control import Controller, DirectionProvider
+
+
+def tracking_config(tc: TrackConfig) -> TrackConfig:
+    """The loop settings for tracking a capture: the ``tracking_*`` keys replace their reaching twins."""
+    return replace(
+        tc, bandwidth_hz=tc.tracking_bandwidth_hz, v_max=tc.tracking_v_max, eta_max=tc.tracking_eta_max,
+        leash=tc.tracking_leash,
+    )
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One arm's targets, per segment: ``segments`` is a list of ``(times (K,), points (K, 3))``."""
+
+    side: str
+    segments: Sequence[tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass
+class ArmRecord:
+    """What one arm did.
+
+    Attributes:
+        targets: ``(K,)`` per scored target (all segments, in order): ``time`` (s), ``point`` ``(3,)``
+            m, ``segment``, ``min_distance_m`` while it was active, ``closest_time_s``, ``reached``
+            (within ``track.via_radius_rel`` of the arm length while active).
+    """
+
+    side: str
+    targets: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass
+class TrackResult:
+    """One method's simulation of one capture.
+
+    Attributes:
+        method: ``dsmc`` or ``jacobian``.
+        status: ``ok`` or ``failed``; ``error`` says why (a diverging simulation).
+        times: ``(S,)`` s, capture clock, at ``run.record_hz``.
+        q, qd, tau: ``(S, n_dofs)`` joint positions (rad), velocities (rad/s), torques (N·m).
+        end_points: side -> ``(S, 3)`` m.
+        body_times: ``(F,)`` s at ``run.body_hz``; body_poses ``(F, B, 7)`` world [x, y, z, qx, qy, qz, qw].
+        bodies: the B body names; dof_names: the n_dofs DoF names.
+        arms: side -> :class:`ArmRecord`.
+        seconds: wall time of the simulation; steps: physics steps taken.
+    """
+
+    method: str
+    status: str
+    error: str
+    times: np.ndarray
+    q: np.ndarray
+    qd: np.ndarray
+    tau: np.ndarray
+    end_points: dict[str, np.ndarray]
+    body_times: np.ndarray
+    body_poses: np.ndarray
+    bodies: list[str]
+    dof_names: list[str]
+    arms: dict[str, ArmRecord]
+    seconds: float
+    steps: int
+
+
+@dataclass
+class _Via:
+    time: float  # capture clock, s
+    point: np.ndarray
+    segment: int
+    record: dict[str, Any] | None = None
+
+
+def _schedule(plan: Plan) -> list[_Via]:
+    out: list[_Via] = []
+    for j, (times, points) in enumerate(plan.segments):
+        # A later segment's first target is where the arm goes during the gap before it.
+        out.extend(_Via(float(t), np.asarray(p, dtype=np.float64), j) for t, p in zip(times, points, strict=True))
+    return out
+
+
+def track(
+    character: Character,
+    provider: DirectionProvider,
+    plans: Mapping[str, Plan],
+    cfg: Config,
+    method: str,
+    *,
+    progress: Callable[[float], None] | None = None,
+) -> TrackResult:
+    """Simulate ``character`` (a fresh clone is used) following ``plans`` with ``provider``.
+
+    Args:
+        character: the character; its state is not changed.
+        provider: the outer loop's direction provider (DSMC map or Jacobian).
+        plans: side -> :class:`Plan`; an arm without a plan holds its neutral posture.
+        cfg: the config (``track`` and ``run`` sections).
+        method: the name recorded (``dsmc`` or ``jacobian``).
+        progress: optional callback with the fraction simulated, in [0, 1].
+    """
+    tc, rc = tracking_config(cfg.track), cfg.run
+    ch = character.clone()
+    ch.reset()
+    dt = ch.dt
+    schedules = {s: _schedule(p) for s, p in plans.items() if p.segments}
+    if not schedules:
+        raise ValueError("nothing to track: no arm has a target")
+    t0 = min(v[0].time for v in schedules.values())
+    t_end = max(v[-1].time for v in schedules.values()) + tc.late_s + 0.2
+    q = ch.positions().copy()
+    for side, vias in schedules.items():
+        arm = ch.arms[side]
+        q[arm.dofs] = ch.ik(side, vias[0].point)
+    ctl = Controller(ch, tc, provider)
+    ctl.reset(q)
+
+    n_steps = int(math.ceil((t_end - t0) / dt))
+    rec_every = max(1, int(round(1.0 / (rc.record_hz * dt))))
+    body_every = max(1, int(round(1.0 / (rc.body_hz * dt))))
+    n_rec = n_steps // rec_every + 1
+    n_body = n_steps // body_every + 1
+    n = ch.n_dofs
+    times = np.empty(n_rec)
+    Q, QD, TAU = np.empty((n_rec, n)), np.empty((n_rec, n)), np.empty((n_rec, n))
+    ends = {s: np.empty((n_rec, 3)) for s in ch.sides}
+    body_times = np.empty(n_body)
+    poses = np.empty((n_body, len(ch.body_names), 7))
+    arms = {s: ArmRecord(s) for s in schedules}
+    active = {s: 0 for s in schedules}
+    r_via = {s: tc.via_radius_rel * ch.arms[s].length for s in schedules}
+    for side, vias in schedules.items():
+        for v in vias:
+            v.record = {
+                "time": v.time, "point": v.point.tolist(), "segment": v.segment,
+                "min_distance_m": math.inf, "closest_time_s": None, "reached": False,
+            }
+            arms[side].targets.append(v.record)
+        _aim(ctl, side, vias[0], t0, keep=False)
+
+    status, error = "ok", ""
+    i_rec = i_body = 0
+    wall = time.perf_counter()
+    k = 0
+    try:
+        for k in range(n_steps + 1):
+            t = t0 + k * dt
+            if k % tc.kin_every == 0:
+                for side, vias in schedules.items():
+                    _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tc.late_s)
+            if k % rec_every == 0:
+                times[i_rec] = t
+                Q[i_rec] = ch.skeleton.getPositions()
+                QD[i_rec] = ch.skeleton.getVelocities()
+                TAU[i_rec] = ctl.tau
+                for s in ch.sides:
+                    ends[s][i_rec] = ch.end_point(s)
+                i_rec += 1
+            if k % body_every == 0:
+                body_times[i_body] = t
+                poses[i_body] = _poses(ch.body_transforms())
+                i_body += 1
+            if k == n_steps:
+                break
+            ctl.step()
+            if progress is not None and k % 1000 == 0:
+                progress(k / n_steps)
+    except SimulationDiverged as exc:
+        status, error = "failed", f"{method}: simulation diverged at t = {t0 + k * dt:.3f} s: {exc}"
+    if progress is not None:
+        progress(1.0)
+    return TrackResult(
+        method=method, status=status, error=error,
+        times=times[:i_rec], q=Q[:i_rec], qd=QD[:i_rec], tau=TAU[:i_rec],
+        end_points={s: e[:i_rec] for s, e in ends.items()},
+        body_times=body_times[:i_body], body_poses=poses[:i_body], bodies=list(ch.body_names),
+        dof_names=list(ch.dof_names), arms=arms, seconds=time.perf_counter() - wall, steps=k,
+    )
+
+
+def _aim(ctl: Controller, side: str, via: _Via, t0: float, keep: bool) -> None:
+    ctl.set_target(side, via.point, arrive_at=via.time - t0, keep_history=keep)
+
+
+def _via_tick(
+    ctl: Controller, ch: Character, side: str, vias: list[_Via], active: dict[str, int], r_via: float,
+    t: float, t0: float, late_s: float,
+) -> None:
+    """dsmc.md 2.5: score the active target, and move on when it is reached or late."""
+    i = active[side]
+    via = vias[i]
+    e = via.point - ch.end_point(side)
+    r = math.sqrt(e @ e)
+    rec = via.record
+    if r < rec["min_distance_m"]:
+        rec["min_distance_m"], rec["closest_time_s"] = r, t
+    if r < r_via:
+        rec["reached"] = True
+    if i + 1 < len(vias) and (r < r_via or t > via.time + late_s):
+        nxt = vias[i + 1]
+        # Within a segment the movement goes on; across a gap the next reach starts afresh.
+        _aim(ctl, side, nxt, t0, keep=nxt.segment == via.segment)
+        active[side] = i + 1
+
+
+def _poses(T: np.ndarray) -> np.ndarray:
+    """``(B, 4, 4)`` transforms -> ``(B, 7)`` [x, y, z, qx, qy, qz, qw]."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.empty((T.shape[0], 7))
+    out[:, :3] = T[:, :3, 3]
+    out[:, 3:] = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+    return out

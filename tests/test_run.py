@@ -1,0 +1,112 @@
+"""`dsmc run` and `dsmc subsample` end to end on the bundled samples, with a small learned map."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from dsmc_testutil import ROOT, SAMPLES
+
+from pipeline.formats.mcap import read_track_mcap_summary
+from pipeline.run import TRACK_SCHEMA, TRACK_SCHEMA_VERSION
+from pipeline.types import load_npz_safe, read_meta
+
+SMALL = ["--set", "learn.samples=1500", "--no-progress"]
+
+
+def dsmc(*args: str) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "pipeline", *args], capture_output=True, text=True, cwd=ROOT,
+                          env=env, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("run")
+    inputs = tmp / "in"
+    inputs.mkdir()
+    shutil.copy(SAMPLES / "pyomeca_markers.trc", inputs)
+    shutil.copy(SAMPLES / "cmu_12_01_walk.bvh", inputs)
+    (inputs / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n{\n")
+    out = tmp / "out"
+    proc = dsmc("run", str(inputs), "--out", str(out), "--models", str(tmp / "models"),
+                "--set", "run.max_duration_s=2.5", *SMALL)
+    return proc, out
+
+
+def test_batch_goes_on_past_a_bad_file(batch):
+    proc, out = batch
+    assert proc.returncode == 3, proc.stderr  # some inputs failed
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("error: ")]
+    assert len(errors) == 1 and "broken.bvh" in errors[0] and "Traceback" not in proc.stderr
+    rows = {r["capture"]: r for r in csv.DictReader((out / "summary.csv").open())}
+    assert set(rows) == {"broken", "cmu_12_01_walk", "pyomeca_markers"}
+    assert rows["broken"]["status"] == "failed" and rows["broken"]["error"].startswith(str(out.parent / "in"))
+    for name in ("cmu_12_01_walk", "pyomeca_markers"):
+        assert rows[name]["status"] == "ok" and rows[name]["error"] == ""
+        assert float(rows[name]["jacobian_right_rmse_lag_rel"]) < 0.1
+    failed = json.loads((out / "broken" / "metrics.json").read_text())
+    assert failed["status"] == "failed" and "broken.bvh" in failed["error"]
+
+
+def test_metrics_json_has_every_method_and_arm(batch):
+    _, out = batch
+    m = json.loads((out / "cmu_12_01_walk" / "metrics.json").read_text())
+    assert (m["capture"], m["status"], m["error"]) == ("cmu_12_01_walk", "ok", "")
+    assert m["frames"] == 523 and m["duration_s"] == pytest.approx(4.35, abs=0.01)
+    for method in ("dsmc", "jacobian"):
+        for side in ("left", "right"):
+            r = m["results"][method][side]
+            for key in ("rmse_m", "rmse_lag_m", "rmse_lag_rel", "targets", "targets_reached"):
+                assert key in r, (method, side, key)
+            assert 0 < r["rmse_lag_m"] <= r["rmse_m"] and r["targets"] >= 2
+            assert r["rmse_lag_rel"] == pytest.approx(r["rmse_lag_m"] / m["arm_length_m"][side])
+            assert 0 <= r["targets_reached"] <= r["targets"]
+            assert r["samples"] <= 2.5 * 120 + 1  # run.max_duration_s
+    one_arm = json.loads((out / "pyomeca_markers" / "metrics.json").read_text())
+    assert set(one_arm["results"]["dsmc"]) == {"right"}
+
+
+def test_run_manifest_and_artefacts(batch):
+    _, out = batch
+    run = json.loads((out / "run.json").read_text())
+    assert run["config_sha256"] and run["config"]["learn"]["samples"] == 1500
+    assert {c["status"] for c in run["captures"]} == {"ok", "failed"}
+    assert all(len(i["sha256"]) == 64 for i in run["inputs"])
+    folder = out / "cmu_12_01_walk"
+    arrays = load_npz_safe(folder / "track.npz")
+    meta = read_meta(arrays, folder / "track.npz", TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
+    assert set(meta["methods"]) == {"dsmc", "jacobian"}
+    q = arrays["dsmc/q"]
+    assert q.shape[1] == len(meta["methods"]["dsmc"]["dof_names"]) and np.isfinite(q).all()
+    summary = read_track_mcap_summary(folder / "track.mcap")
+    assert summary["schemas"]["/tf"] == "foxglove.FrameTransforms"
+    assert summary["schemas"]["/paths"] == "foxglove.SceneUpdate"
+    for topic in ("/dsmc/left/end_point", "/jacobian/right/end_point", "/captured/right/end_point"):
+        assert summary["schemas"][topic] == "foxglove.PoseInFrame" and summary["topics"][topic] > 100
+    targets = json.loads((folder / "targets.json").read_text())
+    assert set(targets) == {"left", "right"}
+    assert not list(out.rglob("*.tmp*"))  # every write was atomic
+
+
+def test_subsample_command(tmp_path):
+    proc = dsmc("subsample", str(SAMPLES / "cmu_13_26_direct_traffic_wave.bvh"), "--out", str(tmp_path), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads((tmp_path / "cmu_13_26_direct_traffic_wave" / "targets.json").read_text())
+    for side in ("left", "right"):
+        (seg,) = doc["arms"][side]
+        st = seg["stats"]
+        assert st["max_error_m"] <= st["tolerance_m"] + 1e-12
+        assert len(seg["times"]) == st["targets"] < 0.25 * st["samples"]
+    assert "targets from" in proc.stdout
+
+
+def test_run_rejects_bad_run_config(tmp_path):
+    proc = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(tmp_path), "--set", "run.methods=[dsmc, ik]")
+    assert proc.returncode == 2 and "run.methods" in proc.stderr and "Traceback" not in proc.stderr

@@ -1,0 +1,100 @@
+"""Stage 5: tracking via-point targets on the real DART character, and the path metrics."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from pipeline import metrics
+from pipeline.config import Config
+from pipeline.sim.character import Character
+from pipeline.sim.control import make_provider
+from pipeline.track import Plan, track
+
+
+@pytest.fixture(scope="module")
+def paper6dof():
+    return Character.load("paper6dof")
+
+
+def _circle(ch: Character, side: str, duration: float = 2.0, rate: float = 100.0, radius: float = 0.08):
+    """A slow circle (0.5 Hz, ~0.25 m/s) in front of the shoulder: ``(times (N,), points (N, 3))``."""
+    t = np.arange(int(duration * rate) + 1) / rate
+    c = ch.shoulder_point(side) + np.array([0.35, 0.0, -0.25])
+    a = 2 * np.pi * 0.5 * t
+    return t, c + radius * np.stack([np.zeros_like(a), np.cos(a), np.sin(a)], axis=1)
+
+
+def _jacobian_cfg() -> tuple[Config, object]:
+    cfg = Config()
+    tc = dataclasses.replace(cfg.track, controller="jacobian")
+    return dataclasses.replace(cfg, track=tc), make_provider(tc)
+
+
+def test_tracks_a_slow_circle_with_both_arms(paper6dof):
+    cfg, provider = _jacobian_cfg()
+    paths = {s: _circle(paper6dof, s) for s in ("left", "right")}
+    # Every 5th sample as a target: via points 50 ms apart.
+    plans = {s: Plan(s, [(t[::5], p[::5])]) for s, (t, p) in paths.items()}
+    res = track(paper6dof, provider, plans, cfg, "jacobian")
+    assert res.status == "ok" and res.error == ""
+    assert res.q.shape == (len(res.times), paper6dof.n_dofs) and res.tau.shape == res.q.shape
+    assert res.body_poses.shape[1:] == (len(paper6dof.body_names), 7)
+    np.testing.assert_allclose(np.linalg.norm(res.body_poses[..., 3:], axis=-1), 1.0, atol=1e-9)
+    assert abs(np.diff(res.times).mean() - 1 / cfg.run.record_hz) < 1e-9
+    for s, (t, p) in paths.items():
+        L = paper6dof.arms[s].length
+        m = metrics.arm_metrics(res.times, res.end_points[s], [(t, p)], res.arms[s].targets, L)
+        assert m["rmse_lag_rel"] < 0.02, (s, m)
+        assert m["targets_reached"] >= 0.95 * m["targets"], (s, m)
+        assert m["rmse_lag_m"] <= m["rmse_m"] + 1e-12 and abs(m["lag_s"]) <= metrics.LAG_MAX_S
+
+
+def test_character_state_untouched_and_deterministic(paper6dof):
+    cfg, provider = _jacobian_cfg()
+    q0 = paper6dof.positions().copy()
+    t, p = _circle(paper6dof, "right", duration=0.5)
+    plans = {"right": Plan("right", [(t[::5], p[::5])])}
+    a = track(paper6dof, provider, plans, cfg, "jacobian")
+    b = track(paper6dof, make_provider(cfg.track), plans, cfg, "jacobian")
+    np.testing.assert_array_equal(paper6dof.positions(), q0)
+    np.testing.assert_array_equal(a.q, b.q)
+    # The arm without a plan holds its neutral posture.
+    left = paper6dof.arms["left"].dofs
+    assert np.abs(a.q[:, left] - q0[left]).max() < 0.02
+
+
+def test_gap_between_segments_is_crossed_unscored(paper6dof):
+    cfg, provider = _jacobian_cfg()
+    t, p = _circle(paper6dof, "right", duration=3.0)
+    first, second = slice(0, 101), slice(200, 301)  # a 1 s gap between them
+    plans = {"right": Plan("right", [(t[first][::5], p[first][::5]), (t[second][::5], p[second][::5])])}
+    res = track(paper6dof, provider, plans, cfg, "jacobian")
+    segs = {r["segment"] for r in res.arms["right"].targets}
+    assert segs == {0, 1}
+    m = metrics.arm_metrics(res.times, res.end_points["right"], [(t[first], p[first]), (t[second], p[second])],
+                            res.arms["right"].targets, paper6dof.arms["right"].length)
+    assert m["samples"] == 202 and m["rmse_lag_rel"] < 0.03
+
+
+def test_diverging_simulation_marks_the_method_failed(paper6dof):
+    cfg, provider = _jacobian_cfg()
+    cfg = dataclasses.replace(cfg, track=dataclasses.replace(cfg.track, max_joint_velocity=0.05))
+    t, p = _circle(paper6dof, "right", duration=1.0)
+    res = track(paper6dof, provider, {"right": Plan("right", [(t[::5], p[::5])])}, cfg, "jacobian")
+    assert res.status == "failed" and "diverged" in res.error and "jacobian" in res.error
+    assert len(res.times) < 100  # the recording stops where the simulation did
+
+
+def test_lag_rmse_recovers_a_known_delay():
+    t = np.arange(0, 4, 1 / 120)
+    c = np.stack([np.sin(2 * t), np.cos(3 * t), 0.1 * t], axis=1)
+    ts = np.arange(0, 4.2, 1 / 200)
+    x = np.stack([np.sin(2 * (ts - 0.1)), np.cos(3 * (ts - 0.1)), 0.1 * (ts - 0.1)], axis=1)
+    r0 = metrics.rmse(ts, x, t, c)
+    r, lag = metrics.lag_rmse(ts, x, t, c)
+    assert lag == pytest.approx(0.1, abs=1e-9) and r < 1e-4 < r0
+    assert math.isnan(metrics.rmse(ts, x, t + 100.0, c))
