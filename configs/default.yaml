@@ -46,6 +46,7 @@ track:                   # the control loop shared by the DSMC and the analytic 
   tracking_v_max: 6.0    # tracking: task-space speed cap, m/s (a waving hand reaches 4-5 m/s)
   tracking_eta_max: 0.3  # tracking: largest joint step per tick, rad
   tracking_leash: 0.6    # tracking: largest reference-to-posture distance, rad
+  tracking_lead_s: 0.1   # tracking: aim at each target this much before its captured time (cancels the loop's delay)
   via_radius_rel: 0.02   # tracking: next target when within this fraction of the arm length of the current one
   late_s: 0.1            # tracking: ...or when the current target's time is this many seconds past
   min_time_to_go_s: 0.05 # tracking: speed = distance / max(time left, this), capped at v_max

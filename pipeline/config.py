@@ -125,6 +125,8 @@ class TrackConfig:
     """Tracking a capture: largest joint step per tick, rad (replaces eta_max)."""
     tracking_leash: float = 0.6
     """Tracking a capture: largest distance of the reference from the measured posture, rad (replaces leash)."""
+    tracking_lead_s: float = 0.1
+    """Tracking a capture: each target is aimed at this much before its captured time, which cancels the loop's own delay (PID and prefilter)."""
     via_radius_rel: float = 0.02
     """Tracking: the next target becomes active when the end point is within this fraction of the arm length of the current one (dsmc.md 2.5)."""
     late_s: float = 0.1

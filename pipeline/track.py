@@ -174,7 +174,7 @@ def track(
             t = t0 + k * dt
             if k % tc.kin_every == 0:
                 for side, vias in schedules.items():
-                    _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tc.late_s)
+                    _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tc.late_s, tc.tracking_lead_s)
             if k % rec_every == 0:
                 times[i_rec] = t
                 Q[i_rec] = ch.skeleton.getPositions()
@@ -206,12 +206,13 @@ def track(
 
 
 def _aim(ctl: Controller, side: str, via: _Via, t0: float, keep: bool) -> None:
-    ctl.set_target(side, via.point, arrive_at=via.time - t0, keep_history=keep)
+    # Aimed ahead of the capture's clock by the loop's own delay (track.tracking_lead_s).
+    ctl.set_target(side, via.point, arrive_at=via.time - t0 - ctl.cfg.tracking_lead_s, keep_history=keep)
 
 
 def _via_tick(
     ctl: Controller, ch: Character, side: str, vias: list[_Via], active: dict[str, int], r_via: float,
-    t: float, t0: float, late_s: float,
+    t: float, t0: float, late_s: float, lead_s: float,
 ) -> None:
     """dsmc.md 2.5: score the active target, and move on when it is reached or late."""
     i = active[side]
@@ -223,7 +224,7 @@ def _via_tick(
         rec["min_distance_m"], rec["closest_time_s"] = r, t
     if r < r_via:
         rec["reached"] = True
-    if i + 1 < len(vias) and (r < r_via or t > via.time + late_s):
+    if i + 1 < len(vias) and (r < r_via or t > via.time - lead_s + late_s):
         nxt = vias[i + 1]
         # Within a segment the movement goes on; across a gap the next reach starts afresh.
         _aim(ctl, side, nxt, t0, keep=nxt.segment == via.segment)
