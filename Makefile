@@ -13,7 +13,7 @@ DSMC   := $(BIN)/dsmc
 .PHONY: help setup demo test bench bench-fig3 lint ingest subsample inspect learn clean
 
 help:  ## Show this help
-	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z_-]+:.*## / {printf "  \033[1m%-10s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
+	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  \033[1m%-11s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
 
 $(STAMP): pyproject.toml
 	@test -n "$(PYTHON)" || { echo "error: python3.11 not found" >&2; exit 2; }
@@ -47,8 +47,8 @@ bench: $(STAMP)  ## Run the benchmarks (about 2 hours on 2 cores) and write JSON
 bench-fig3: $(STAMP)  ## Figure 3: DSMC reach failures against map size, both learners (paper6dof), and its plot
 	$(DSMC) bench reach --controller dsmc --learner naive --character paper6dof --protocol central --samples $(FIG3_SAMPLES) --targets 1000 --json $(OUT)/bench/fig3_naive_central.json
 	$(DSMC) bench reach --controller dsmc --learner active --character paper6dof --protocol central --samples $(FIG3_SAMPLES) --targets 1000 --json $(OUT)/bench/fig3_active_central.json
-	$(DSMC) bench reach --controller dsmc --learner naive --character paper6dof --protocol full --samples 20000,60000 --targets 1000 --json $(OUT)/bench/fig3_naive_full.json
-	$(DSMC) bench reach --controller dsmc --learner active --character paper6dof --protocol full --samples 20000,60000 --targets 1000 --json $(OUT)/bench/fig3_active_full.json
+	$(DSMC) bench reach --controller dsmc --learner naive --character paper6dof --protocol full --samples 20000,80000 --targets 1000 --json $(OUT)/bench/fig3_naive_full.json
+	$(DSMC) bench reach --controller dsmc --learner active --character paper6dof --protocol full --samples 20000,80000 --targets 1000 --json $(OUT)/bench/fig3_active_full.json
 	$(DSMC) bench plot $(OUT)/bench/fig3_naive_central.json $(OUT)/bench/fig3_active_central.json --out $(OUT)/bench/fig3.png
 
 lint: $(STAMP)  ## Lint with ruff

@@ -194,7 +194,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
         }
 
     t = time.perf_counter()
-    _write_track(folder, capture.name, tracks, captured, plans, cfg)
+    _write_track(folder, capture.name, tracks, captured, plans, cfg, ch, capture, lm)
     timings["write_s"] = time.perf_counter() - t
     out = {
         "capture": name,
@@ -223,11 +223,47 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
     return out
 
 
-def _write_track(folder: Path, name: str, tracks: dict, captured: dict, plans: dict, cfg: Config) -> None:
+# Stick-figure bones between landmarks, for drawing the capture beside the simulation.
+_LANDMARK_BONES = (
+    ("left_shoulder", "right_shoulder"), ("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
+    ("left_wrist", "left_hand"), ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"),
+    ("right_wrist", "right_hand"), ("sternum", "spine"), ("spine", "pelvis"),
+)
+
+
+def _capture_figure(capture, lm) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """The capture as drawn beside the simulation: every point ``(T, P, 3)`` m (canonical frame, NaN in
+    gaps) and the landmarks ``(T, L, 3)`` with the bones between them (index pairs into the landmarks)."""
+    from pipeline.landmarks import LANDMARKS
+
+    names = [n for n in LANDMARKS if n in lm.points]
+    pos = np.stack([lm.path(capture, n)[0] for n in names], axis=1) if names else np.empty((capture.n_frames, 0, 3))
+    bones = [[names.index(a), names.index(b)] for a, b in _LANDMARK_BONES if a in names and b in names]
+    arrays = {"capture/time": capture.time, "capture/points": capture.points, "capture/landmarks": pos}
+    return arrays, {"point_names": list(capture.point_names), "landmark_names": names, "landmark_bones": bones,
+                    "rate_hz": capture.rate_hz}
+
+
+def _write_track(folder: Path, name: str, tracks: dict, captured: dict, plans: dict, cfg: Config, ch, capture,
+                 lm) -> None:
+    """``track.npz`` (everything the plots, videos and report are drawn from) and ``track.mcap``."""
     from pipeline.formats.mcap import write_track_mcap
 
-    arrays: dict[str, np.ndarray] = {}
-    meta = {"schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "capture": name, "methods": {}}
+    fig_arrays, fig_meta = _capture_figure(capture, lm)
+    arrays: dict[str, np.ndarray] = dict(fig_arrays)
+    meta = {
+        "schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "capture": name, "methods": {},
+        "character": ch.name, "capture_figure": fig_meta,
+        "arm_length_m": {s: ch.arms[s].length for s in ch.sides},
+        "shoulders": {s: ch.shoulder_point(s).tolist() for s in ch.sides},
+        "arm_dofs": {s: ch.arms[s].dofs.tolist() for s in ch.sides},
+        "torque_limits": {s: ch.arms[s].torque_limits.tolist() for s in ch.sides},
+        "shapes": [
+            {"body": sh.body, "kind": sh.kind, "size": list(sh.size), "transform": sh.transform.tolist(),
+             "rgba": list(sh.rgba)}
+            for sh in ch.shapes
+        ],
+    }
     for m, r in tracks.items():
         meta["methods"][m] = {"status": r.status, "error": r.error, "bodies": r.bodies, "dof_names": r.dof_names,
                               "sides": sorted(r.end_points), "targets": {s: a.targets for s, a in r.arms.items()}}
