@@ -39,7 +39,10 @@ from pipeline.types import save_npz_atomic, write_bytes_atomic
 TRACK_SCHEMA = "dsmc.track"
 TRACK_SCHEMA_VERSION = 1
 METHODS = ("dsmc", "jacobian")
-SUMMARY_METRICS = ("rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached")
+SUMMARY_METRICS = (
+    "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
+    "speed_corr", "peak_speed_ratio", "sim_sparc", "sim_power_law_beta", "torque_rms_nm",
+)
 
 
 def check_run_config(cfg: Config) -> None:
@@ -185,17 +188,27 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
         tracks[method] = res
         if res.status != "ok":
             errors.append(res.error)
+        t = time.perf_counter()
         results[method] = {
             side: metrics.arm_metrics(
                 res.times, res.end_points[side], captured[side], res.arms[side].targets, lengths[side],
-                reached_rel=cfg.track.via_radius_rel,
+                reached_rel=cfg.track.via_radius_rel, tau=res.tau[:, ch.arms[side].dofs],
+                torque_limits=ch.arms[side].torque_limits,
             )
             for side in plans
         }
+        timings[f"metrics_{method}_s"] = time.perf_counter() - t
+    # The capture's own movement, to compare with the simulated paths' (smoothness, the power law).
+    capture_movement = {side: metrics.path_movement(captured[side]) for side in plans}
 
     t = time.perf_counter()
     _write_track(folder, capture.name, tracks, captured, plans, cfg, ch, capture, lm)
     timings["write_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    from pipeline.viz.plots import plot_capture
+
+    plot_capture(folder)
+    timings["plots_s"] = time.perf_counter() - t
     out = {
         "capture": name,
         "file": str(path),
@@ -207,6 +220,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
         "character": ch.name,
         "arm_length_m": {s: lengths[s] for s in plans},
         "results": results,
+        "capture_movement": capture_movement,
         "retarget": {s: a.stats for s, a in rt.arms.items()},
         "subsample": sub_stats,
         "landmarks": lm.to_json(),

@@ -16,6 +16,7 @@ from dsmc_testutil import ROOT, SAMPLES
 from pipeline.formats.mcap import read_track_mcap_summary
 from pipeline.run import TRACK_SCHEMA, TRACK_SCHEMA_VERSION
 from pipeline.types import load_npz_safe, read_meta
+from pipeline.viz.plots import PLOT_FILES
 
 SMALL = ["--set", "learn.samples=1500", "--no-progress"]
 
@@ -69,6 +70,9 @@ def test_metrics_json_has_every_method_and_arm(batch):
             assert r["rmse_lag_rel"] == pytest.approx(r["rmse_lag_m"] / m["arm_length_m"][side])
             assert 0 <= r["targets_reached"] <= r["targets"]
             assert r["samples"] <= 2.5 * 120 + 1  # run.max_duration_s
+            assert r["frechet_m"] > 0 and r["dtw_m"] > 0 and -1 <= r["speed_corr"] <= 1 and r["torque_rms_nm"] > 0
+    assert set(m["capture_movement"]) == {"left", "right"}
+    assert m["capture_movement"]["right"]["peak_speed_mps"] > 0
     one_arm = json.loads((out / "pyomeca_markers" / "metrics.json").read_text())
     assert set(one_arm["results"]["dsmc"]) == {"right"}
 
@@ -90,6 +94,8 @@ def test_run_manifest_and_artefacts(batch):
     assert summary["schemas"]["/paths"] == "foxglove.SceneUpdate"
     for topic in ("/dsmc/left/end_point", "/jacobian/right/end_point", "/captured/right/end_point"):
         assert summary["schemas"][topic] == "foxglove.PoseInFrame" and summary["topics"][topic] > 100
+    for name in PLOT_FILES:
+        assert (folder / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     targets = json.loads((folder / "targets.json").read_text())
     assert set(targets) == {"left", "right"}
     assert not list(out.rglob("*.tmp*"))  # every write was atomic

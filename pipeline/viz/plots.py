@@ -60,3 +60,194 @@ def plot_reach(results: Mapping[str, Any] | Sequence[Mapping[str, Any]], path: P
     write_atomic(path, lambda fh: fig.savefig(fh, format="png"))
     plt.close(fig)
     return path
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-capture figures (the paper's Figure 4a and its companions), drawn from track.npz
+# ---------------------------------------------------------------------------------------------
+
+TRACK_SCHEMA = "dsmc.track"
+TRACK_SCHEMA_VERSION = 1
+PLOT_FILES = ("path3d.png", "projections.png", "speed.png", "error.png", "torques.png", "thumbnail.png")
+"""What :func:`plot_capture` writes into ``<capture>/plots/``."""
+
+_METHOD_STYLE = {"dsmc": ("tab:blue", "DSMC"), "jacobian": ("tab:green", "Jacobian baseline")}
+_AXES = "xyz"
+
+
+def _load(folder: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    from pipeline.types import load_npz_safe, read_meta
+
+    path = Path(folder) / "track.npz"
+    arrays = load_npz_safe(path)
+    return arrays, read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
+
+
+def _segments(arrays: Mapping[str, Any], kind: str, side: str, n: int) -> list[tuple[Any, Any]]:
+    return [(arrays[f"{kind}/{side}/{j}/times"], arrays[f"{kind}/{side}/{j}/points"]) for j in range(n)]
+
+
+def _interp(t, times, points):
+    import numpy as np
+
+    return np.stack([np.interp(t, times, points[:, k]) for k in range(3)], axis=1)
+
+
+def _projection_planes(points) -> list[tuple[int, int]]:
+    """The two coordinate planes in which the captured paths spread the most (largest product of the
+    two axes' standard deviations): the most informative 2-D views."""
+    import numpy as np
+
+    sd = np.nanstd(points, axis=0)
+    planes = [(0, 1), (0, 2), (1, 2)]
+    return sorted(planes, key=lambda p: -sd[p[0]] * sd[p[1]])[:2]
+
+
+def plot_capture(folder: Path) -> list[Path]:
+    """Write the per-capture figures into ``folder/plots/`` from ``folder/track.npz``.
+
+    * ``path3d.png``: the captured end-point path of each arm with its targets, and the simulated
+      paths (DSMC and baseline) overlaid, in 3-D (the paper's Figure 4a);
+    * ``projections.png``: the same in the two most informative coordinate planes;
+    * ``speed.png``: end-point speed against time, captured and simulated;
+    * ``error.png``: distance between the simulated and captured end points against time;
+    * ``torques.png``: each arm joint's torque against time, per method, with its limit;
+    * ``thumbnail.png``: a small projection for the report's index.
+
+    Returns the paths written. Every file is written atomically.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    folder = Path(folder)
+    arrays, meta = _load(folder)
+    out_dir = folder / "plots"
+    sides = sorted(meta.get("segments", {}))
+    methods = [m for m in meta["methods"] if f"{m}/times" in arrays]
+    captured = {s: _segments(arrays, "captured", s, meta["segments"][s]) for s in sides}
+    targets = {s: _segments(arrays, "targets", s, meta["segments"][s]) for s in sides}
+    title = meta.get("capture", folder.name)
+    written: list[Path] = []
+
+    def save(fig, name: str) -> None:
+        path = out_dir / name
+        write_atomic(path, lambda fh: fig.savefig(fh, format="png"))
+        plt.close(fig)
+        written.append(path)
+
+    def draw_paths(ax, dims, thin=False) -> None:
+        for s in sides:
+            for j, (t, p) in enumerate(captured[s]):
+                ax.plot(*(p[:, d] for d in dims), color="k", lw=0.8 if thin else 1.2,
+                        label="captured" if (s, j) == (sides[0], 0) else None)
+            if not thin:
+                for j, (t, p) in enumerate(targets[s]):
+                    ax.plot(*(p[:, d] for d in dims), ".", color="tab:red", ms=3,
+                            label="targets" if (s, j) == (sides[0], 0) else None)
+            for m in methods:
+                col, lab = _METHOD_STYLE.get(m, ("tab:gray", m))
+                tm, pm = arrays[f"{m}/times"], arrays[f"{m}/end_{s}"]
+                for j, (t, _) in enumerate(captured[s]):
+                    sel = (tm >= t[0]) & (tm <= t[-1])
+                    ax.plot(*(pm[sel][:, d] for d in dims), color=col, lw=0.8, alpha=0.85,
+                            label=lab if (s, j) == (sides[0], 0) else None)
+
+    # 3-D (Figure 4a)
+    fig = plt.figure(figsize=(8, 7), dpi=110)
+    ax = fig.add_subplot(projection="3d")
+    draw_paths(ax, (0, 1, 2))
+    ax.set_xlabel("x (m, forward)")
+    ax.set_ylabel("y (m, left)")
+    ax.set_zlabel("z (m, up)")
+    allp = np.concatenate([p for s in sides for _, p in captured[s]])
+    ctr, half = (allp.max(0) + allp.min(0)) / 2, max(float((allp.max(0) - allp.min(0)).max()) / 2, 0.05)
+    ax.set_xlim(ctr[0] - half, ctr[0] + half)
+    ax.set_ylim(ctr[1] - half, ctr[1] + half)
+    ax.set_zlim(ctr[2] - half, ctr[2] + half)
+    ax.set_title(f"{title}: end-point paths ({', '.join(sides)} arm{'s' if len(sides) > 1 else ''})")
+    ax.legend(loc="upper left", fontsize=8)
+    save(fig, "path3d.png")
+
+    planes = _projection_planes(allp)
+    fig, axs = plt.subplots(1, 2, figsize=(12, 5.5), dpi=110)
+    for ax, (a, b) in zip(axs, planes, strict=True):
+        draw_paths(ax, (a, b))
+        ax.set_xlabel(f"{_AXES[a]} (m)")
+        ax.set_ylabel(f"{_AXES[b]} (m)")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.set_title(f"{_AXES[a]}-{_AXES[b]} plane")
+    axs[0].legend(fontsize=8)
+    fig.suptitle(f"{title}: end-point paths, two most informative projections")
+    fig.tight_layout()
+    save(fig, "projections.png")
+
+    # Speed and error against time, one row per arm.
+    fig_s, axs_s = plt.subplots(len(sides), 1, figsize=(12, 3.2 * len(sides)), dpi=110, squeeze=False)
+    fig_e, axs_e = plt.subplots(len(sides), 1, figsize=(12, 3.2 * len(sides)), dpi=110, squeeze=False)
+    for row, s in enumerate(sides):
+        ax_s, ax_e = axs_s[row, 0], axs_e[row, 0]
+        for j, (t, p) in enumerate(captured[s]):
+            if len(t) < 3:
+                continue
+            ax_s.plot(t, _speed(t, p), color="k", lw=1, label="captured" if j == 0 else None)
+            for m in methods:
+                col, lab = _METHOD_STYLE.get(m, ("tab:gray", m))
+                x = _interp(t, arrays[f"{m}/times"], arrays[f"{m}/end_{s}"])
+                ax_s.plot(t, _speed(t, x), color=col, lw=0.8, label=lab if j == 0 else None)
+                ax_e.plot(t, 100 * np.linalg.norm(x - p, axis=1), color=col, lw=0.8, label=lab if j == 0 else None)
+        for ax, what in ((ax_s, "speed (m/s)"), (ax_e, "error (cm)")):
+            ax.set_ylabel(f"{s}: {what}")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8, loc="upper right")
+        ax_s.set_xlabel("time (s)")
+        ax_e.set_xlabel("time (s)")
+    fig_s.suptitle(f"{title}: end-point speed")
+    fig_e.suptitle(f"{title}: distance from the captured end point")
+    fig_s.tight_layout()
+    fig_e.tight_layout()
+    save(fig_s, "speed.png")
+    save(fig_e, "error.png")
+
+    # Joint torques, one panel per arm and method.
+    n_m = max(1, len(methods))
+    fig, axs = plt.subplots(len(sides), n_m, figsize=(6.5 * n_m, 3.4 * len(sides)), dpi=110, squeeze=False,
+                            sharey="row")
+    for row, s in enumerate(sides):
+        dofs = meta["arm_dofs"][s]
+        limits = meta.get("torque_limits", {}).get(s)
+        for col_i, m in enumerate(methods):
+            ax = axs[row, col_i]
+            tau = arrays[f"{m}/tau"][:, dofs]
+            names = meta["methods"][m]["dof_names"]
+            for k, d in enumerate(dofs):
+                ax.plot(arrays[f"{m}/times"], tau[:, k], lw=0.7, label=names[d].replace(f"{s}_", ""))
+            if limits:
+                ax.axhline(max(limits), color="k", lw=0.6, ls=":")
+                ax.axhline(-max(limits), color="k", lw=0.6, ls=":")
+            ax.set_title(f"{_METHOD_STYLE.get(m, ('', m))[1]}, {s} arm", fontsize=10)
+            ax.set_xlabel("time (s)")
+            ax.grid(alpha=0.3)
+        axs[row, 0].set_ylabel("torque (N·m)")
+        axs[row, -1].legend(fontsize=7, loc="upper right", ncol=2)
+    fig.suptitle(f"{title}: arm joint torques")
+    fig.tight_layout()
+    save(fig, "torques.png")
+
+    fig, ax = plt.subplots(figsize=(3.2, 2.4), dpi=80)
+    draw_paths(ax, planes[0], thin=True)
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_axis_off()
+    fig.tight_layout(pad=0.1)
+    save(fig, "thumbnail.png")
+    return written
+
+
+def _speed(t, p):
+    """Speed (m/s) of a path ``p`` ``(N, 3)`` at ``t`` ``(N,)``, central differences."""
+    import numpy as np
+
+    return np.linalg.norm(np.gradient(p, t, axis=0), axis=1)
