@@ -140,11 +140,11 @@ def plot_capture(folder: Path) -> list[Path]:
 
     def draw_paths(ax, dims, thin=False) -> None:
         for s in sides:
-            for j, (t, p) in enumerate(captured[s]):
+            for j, (_t, p) in enumerate(captured[s]):
                 ax.plot(*(p[:, d] for d in dims), color="k", lw=0.8 if thin else 1.2,
                         label="captured" if (s, j) == (sides[0], 0) else None)
             if not thin:
-                for j, (t, p) in enumerate(targets[s]):
+                for j, (_t, p) in enumerate(targets[s]):
                     ax.plot(*(p[:, d] for d in dims), ".", color="tab:red", ms=3,
                             label="targets" if (s, j) == (sides[0], 0) else None)
             for m in methods:
