@@ -10,7 +10,7 @@ OUT    ?= out
 SAMPLES := data/samples
 DSMC   := $(BIN)/dsmc
 
-.PHONY: help setup demo test bench bench-fig3 lint ingest subsample inspect learn clean
+.PHONY: help setup demo test bench bench-fig3 lint ingest subsample inspect report learn clean
 
 help:  ## Show this help
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  \033[1m%-11s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -27,7 +27,7 @@ setup: $(STAMP)  ## Create .venv and install the project with its dev and dask e
 
 demo: $(STAMP)  ## Run the whole pipeline on the bundled sample captures and print where the results are
 	$(DSMC) run $(SAMPLES) --out $(OUT)/demo
-	@echo "demo results: $(OUT)/demo (per capture: metrics.json, track.mcap for Foxglove; summary.csv, run.json)"
+	@echo "demo report: $(OUT)/demo/report.html (per capture: metrics.json, plots, video.webm, track.mcap for Foxglove)"
 
 test: $(STAMP)  ## Run the test suite
 	$(BIN)/python -m pytest -q
@@ -62,6 +62,9 @@ subsample: $(STAMP)  ## Stages 1-3: retarget and sub-sample INPUT (default: the 
 
 inspect: $(STAMP)  ## Describe one capture file: make inspect FILE=path
 	$(DSMC) inspect $(or $(FILE),$(SAMPLES)/cmu_13_26_direct_traffic_wave.bvh)
+
+report: $(STAMP)  ## Stage 6: rebuild plots, videos and the HTML report of DIR (default: the demo's)
+	$(DSMC) report $(or $(DIR),$(OUT)/demo)
 
 learn: $(STAMP)  ## Stage 4: learn the sensory-motor map of the default character (cached)
 	$(DSMC) learn

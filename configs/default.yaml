@@ -88,3 +88,14 @@ run:                     # dsmc run: the whole pipeline per capture
   record_hz: 200.0       # joint states, torques and end points recorded at this rate
   body_hz: 30.0          # body transforms recorded at this rate (Foxglove, videos)
   max_duration_s: null   # track at most this much of each capture (null: all of it)
+
+video:                   # stage 6: a video per capture, drawn from the recorded body transforms
+  enabled: true          # false: plots and report pages only
+  fps: 30.0              # the capture's own timing at this frame rate
+  width: 1280
+  height: 720
+  azimuth_deg: 35.0      # camera yaw about Z; 0 looks at the character's front (it faces +X)
+  elevation_deg: 12.0    # camera elevation, degrees
+  fov_deg: 35.0          # vertical field of view, degrees
+  method: dsmc           # the simulated character drawn: dsmc | jacobian
+  formats: [webm, mp4]   # webm (VP9, plays in browsers) and mp4 (mp4v)

@@ -83,6 +83,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (DIR/<capture>/, summary.csv, run.json)")
     p.add_argument("--models", metavar="DIR", help="model cache folder (default: data/models in a checkout)")
 
+    p = sub.add_parser("report", parents=[common], help="rebuild plots, videos and the HTML report of a dsmc run folder")
+    p.add_argument("dir", metavar="DIR", help="a dsmc run --out folder")
+    p.add_argument("--no-video", action="store_true", help="keep the videos as they are (faster)")
+
+    p = sub.add_parser("compare", parents=[common], help="per-capture metric differences between two runs")
+    p.add_argument("dir_a", metavar="DIR_A")
+    p.add_argument("dir_b", metavar="DIR_B")
+    p.add_argument("--html", metavar="FILE", help="where the HTML comparison goes (default: DIR_B/compare.html)")
+    p.add_argument("--json", metavar="FILE", help="also write the differences as JSON")
+
     p = sub.add_parser("bench", parents=[common], help="benchmarks (JSON results)")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH", parser_class=_Parser)
     b = bsub.add_parser("ingest", parents=[common], help="reader throughput and memory per file")
@@ -408,7 +418,32 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(line)
     ok = sum(r["status"] == "ok" for r in rows)
     print(f"{ok} of {len(rows)} captures ok; results in {out} (summary: {out / 'summary.csv'}, manifest: {out / 'run.json'})")
+    print(f"report: {out / 'report.html'}")
     return _batch_exit(rows)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from pipeline.run import rebuild_report
+
+    cfg = _config(args)
+    path = rebuild_report(args.dir, cfg, videos=not args.no_video, progress=_progress(not args.no_progress, "report"))
+    print(f"report: {path}")
+    return EXIT_OK
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from pipeline.report import compare_runs, format_comparison
+
+    html = Path(args.html) if args.html else None
+    cmp = compare_runs(Path(args.dir_a), Path(args.dir_b), html)
+    print(format_comparison(cmp))
+    if args.json:
+        from pipeline.types import write_bytes_atomic
+
+        write_bytes_atomic(Path(args.json), (json.dumps(cmp, indent=2) + "\n").encode())
+        print(f"differences: {args.json}")
+    print(f"comparison: {html or Path(args.dir_b) / 'compare.html'}")
+    return EXIT_OK
 
 
 COMMANDS = {
@@ -419,6 +454,8 @@ COMMANDS = {
     "learn": cmd_learn,
     "subsample": cmd_subsample,
     "run": cmd_run,
+    "report": cmd_report,
+    "compare": cmd_compare,
     "bench": cmd_bench,
 }
 

@@ -182,6 +182,30 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class VideoConfig:
+    """Stage 6: the rendered video of each capture (drawn from the recorded body transforms)."""
+
+    enabled: bool = True
+    """Render a video per capture in dsmc run and dsmc report (false: plots and pages only)."""
+    fps: float = 30.0
+    """Frames per second; the video keeps the capture's own timing."""
+    width: int = 1280
+    """Frame width, pixels."""
+    height: int = 720
+    """Frame height, pixels."""
+    azimuth_deg: float = 35.0
+    """Camera yaw about the world Z axis; 0 looks at the character's front (it faces +X)."""
+    elevation_deg: float = 12.0
+    """Camera elevation above the horizontal, degrees."""
+    fov_deg: float = 35.0
+    """Camera vertical field of view, degrees."""
+    method: Literal["dsmc", "jacobian"] = "dsmc"
+    """Which simulated character is drawn (the other method's end-point path is drawn too)."""
+    formats: tuple[str, ...] = ("webm", "mp4")
+    """Containers written: webm (VP9, plays in browsers) and mp4 (mp4v)."""
+
+
+@dataclass(frozen=True)
 class LearnConfig:
     """How the sensory-motor map is learned by exploring the character's own arm (dsmc.md section 4)."""
 
@@ -228,6 +252,7 @@ SECTIONS: dict[str, type] = {
     "retarget": RetargetConfig,
     "subsample": SubsampleConfig,
     "run": RunConfig,
+    "video": VideoConfig,
 }
 """Config sections, by name. Each later stage adds its own."""
 
@@ -244,6 +269,7 @@ class Config:
     retarget: RetargetConfig = field(default_factory=RetargetConfig)
     subsample: SubsampleConfig = field(default_factory=SubsampleConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    video: VideoConfig = field(default_factory=VideoConfig)
 
     def to_json(self) -> dict[str, Any]:
         return {name: _plain(dataclasses.asdict(getattr(self, name))) for name in SECTIONS}

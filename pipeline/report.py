@@ -29,11 +29,11 @@ ARM_ORDER = ("left", "right")
 # The plots drawn per capture, in the order a reader wants them; any other PNG follows alphabetically.
 PLOT_ORDER = ("path3d.png", "projections.png", "speed.png", "error.png", "torques.png")
 PLOT_CAPTIONS = {
-    "path3d.png": "Captured and simulated end-point paths in 3D, with the targets",
-    "projections.png": "The paths projected on the character's planes",
-    "speed.png": "End-point speed over time",
-    "error.png": "Tracking error over time",
-    "torques.png": "Joint torques over time",
+    "path3d.png": "End-point paths in 3-D: captured, with its targets, and simulated by the DSMC and the baseline",
+    "projections.png": "The same paths in the two most informative coordinate planes",
+    "speed.png": "End-point speed against time, captured and simulated",
+    "error.png": "Distance between the simulated and the captured end points against time",
+    "torques.png": "Each arm joint's torque against time, per method, with its limit",
 }
 THUMBNAIL = "thumbnail.png"
 VIDEOS = (("video.webm", "video/webm"), ("video.mp4", "video/mp4"))
@@ -41,7 +41,8 @@ VIDEOS = (("video.webm", "video/webm"), ("video.mp4", "video/mp4"))
 MAIN_METRICS = ("rmse_lag_rel", "rmse_lag_m", "lag_s", "targets_reached")
 # Which way is better, for colouring differences: -1 lower is better, +1 higher is better.
 _BETTER = {"rmse_m": -1, "rmse_lag_m": -1, "rmse_lag_rel": -1, "max_error_m": -1, "via_error_mean_m": -1,
-           "via_error_max_m": -1, "targets_reached": 1, "targets_reached_frac": 1}
+           "via_error_max_m": -1, "dtw_m": -1, "frechet_m": -1, "torque_saturation_frac": -1,
+           "targets_reached": 1, "targets_reached_frac": 1, "targets_within_1pct": 1, "speed_corr": 1}
 
 _env = None
 
@@ -168,6 +169,10 @@ def _unit(key: str) -> str:
         return "s"
     if key.endswith("_hz"):
         return "Hz"
+    if key.endswith("_mps"):
+        return "m/s"
+    if key.endswith("_nm"):
+        return "N·m"
     return ""
 
 
@@ -375,12 +380,13 @@ def _fact_groups(m: Mapping[str, Any]) -> list[dict[str, Any]]:
         if isinstance(d, dict) and d:
             groups.append({"title": title, "items": [(str(k), _fact(str(k), v)) for k, v in d.items()]})
 
-    for section in ("retarget", "subsample", "simulation"):
+    for section in ("retarget", "subsample", "simulation", "capture_movement"):
         d = m.get(section)
         if not isinstance(d, dict):
             continue
         for part in _ordered(d, ARM_ORDER if section != "simulation" else METHOD_ORDER):
-            add(f"{section} · {part}", _subsample_summary(d[part]) if section == "subsample" else d[part])
+            add(f"{section.replace('_', ' ')} · {part}",
+                _subsample_summary(d[part]) if section == "subsample" else d[part])
     lm = m.get("landmarks")
     if isinstance(lm, dict):
         add("landmarks", {k: lm[k] for k in ("preset", "sides") if k in lm})

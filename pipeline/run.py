@@ -10,8 +10,9 @@ Per capture, in ``OUT/<capture>/``:
 * ``track.npz``: the recorded arrays (schema ``dsmc.track``), from which the report is drawn;
 * ``targets.json``: the retargeted, sub-sampled targets per arm and segment.
 
-In ``OUT``: ``summary.csv`` (one row per input) and ``run.json`` (code version, resolved config and
-its hash, input hashes, per-capture status, error and timings). Every file is written atomically,
+In ``OUT``: ``summary.csv`` (one row per input), ``run.json`` (code version, resolved config and
+its hash, input hashes, per-capture status, error and timings) and ``report.html``; per capture also
+``plots/*.png``, ``video.webm`` and ``video.mp4`` and ``index.html``. Every file is written atomically,
 and one bad capture never stops the others.
 """
 
@@ -209,6 +210,10 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
 
     plot_capture(folder)
     timings["plots_s"] = time.perf_counter() - t
+    if cfg.video.enabled:
+        t = time.perf_counter()
+        render_capture_video(folder, cfg)
+        timings["video_s"] = time.perf_counter() - t
     out = {
         "capture": name,
         "file": str(path),
@@ -317,6 +322,39 @@ def _write_track(folder: Path, name: str, tracks: dict, captured: dict, plans: d
     write_track_mcap(folder / "track.mcap", doc)
 
 
+def video_settings(cfg: Config):
+    from pipeline.viz.video import VideoSettings
+
+    v = cfg.video
+    return VideoSettings(fps=v.fps, width=v.width, height=v.height, azimuth_deg=v.azimuth_deg,
+                         elevation_deg=v.elevation_deg, fov_deg=v.fov_deg, method=v.method, formats=tuple(v.formats))
+
+
+def render_capture_video(folder: Path, cfg: Config, progress=None) -> dict[str, Path]:
+    """The capture's video(s) from its ``track.npz`` (``video`` section)."""
+    from pipeline.viz.video import render_video
+
+    return render_video(folder, video_settings(cfg), progress=progress)
+
+
+def rebuild_report(run_dir: str | Path, cfg: Config, *, videos: bool = True,
+                   progress: Callable[[Iterable], Iterable] | None = None) -> Path:
+    """`dsmc report DIR`: plots (and, with ``videos``, videos) of every capture folder holding a
+    ``track.npz``, redrawn from the stored results without simulating again, then the HTML report."""
+    from pipeline.report import build_report
+    from pipeline.viz.plots import plot_capture
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(str(run_dir), "no such results folder")
+    folders = sorted(p.parent for p in run_dir.glob("*/track.npz"))
+    for folder in progress(folders) if progress else folders:
+        plot_capture(folder)
+        if videos and cfg.video.enabled:
+            render_capture_video(folder, cfg)
+    return build_report(run_dir)
+
+
 def _sha256(path: Path) -> str | None:
     import hashlib
 
@@ -385,6 +423,9 @@ def run_batch(
         # Rewritten after every capture, so an interrupted batch still says what it did.
         _write_summary(out_dir, rows)
         _write_manifest(out_dir, cfg, rows, st, time.perf_counter() - t_all)
+    from pipeline.report import build_report
+
+    build_report(out_dir)
     return rows
 
 

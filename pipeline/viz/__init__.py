@@ -1,1 +1,1 @@
-"""Drawing: the only importers of matplotlib (and, later, cv2)."""
+"""Drawing: plots.py is the only importer of matplotlib, video.py the only importer of cv2."""

@@ -1,0 +1,933 @@
+"""The per-capture video: the simulated character beside the captured figure, drawn from ``track.npz``.
+
+Everything is drawn from the stored arrays (no DART, no simulation), so ``dsmc report`` can draw it
+again later. This is the only module of the project that imports ``cv2``.
+
+A frame (``settings.width`` x ``settings.height``, BGR) holds:
+
+* a title bar: the capture's name, the method drawn (and the one whose path is drawn beside it), and
+  the capture time ``t``;
+* on the left (60%), the simulated character of ``settings.method``: every recorded shape at its
+  body's pose (capsules and spheres shaded by a Lambert light across their width, boxes as shaded
+  faces, far to near) above a 1 m / 0.25 m ground grid at z = 0, and over it, within t +- 1.5 s, the
+  captured end-point path per arm (grey, the future lighter) and the targets (red, the past paler);
+  the last 1.5 s of the simulated end point (fading; every other method's thinner) and where the
+  capture's hand is at ``t`` (a green ring);
+* on the right (40%), the capture in its own frame: every marker (dots), the landmarks' stick figure
+  (with a neck from the shoulders' midpoint to the trunk), the last 1.5 s of each hand and the same
+  ring, on its own grid.
+
+Both panels have a fixed camera (``azimuth_deg`` about Z, 0 looking along -X at the character's
+front; ``elevation_deg`` up; vertical ``fov_deg``) that looks at the centre of the bounding box of
+everything drawn in that panel over the whole take, as near as lets all of it fit, so the character
+never leaves the frame and walking shows. The capture's azimuth is counted from its own median
+facing (from its shoulders), so that both are seen from the same side.
+
+Timing is the capture's own: frame k shows capture time ``t0 + k / fps`` over the method's recorded
+body times; body poses are interpolated between their samples (linear positions, normalised linear
+quaternions), the capture panel shows the capture frame nearest ``t``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.errors import InputError
+
+TRACK_SCHEMA = "dsmc.track"
+TRACK_SCHEMA_VERSION = 1
+
+# Container -> (fourcc, codec name for messages).
+_CODECS = {"webm": ("VP90", "VP9"), "mp4": ("mp4v", "MPEG-4 part 2 (mp4v)")}
+
+_VP9_CRF = 36
+_SHIFT = 4  # sub-pixel bits for cv2 drawing
+_ONE = 1 << _SHIFT
+_SIM_FRACTION = 0.6
+_TRAIL_S = 1.5
+_NEAR = 0.05
+
+# Colours, BGR.
+_SKY = (247, 247, 246)
+_GROUND = (228, 230, 226)
+_GRID_MAJOR = (170, 172, 168)
+_GRID_MINOR = (208, 210, 206)
+_TITLE_BG = (48, 42, 38)
+_TITLE_FG = (245, 245, 245)
+_TEXT = (60, 60, 60)
+_CAPTURED = (150, 150, 150)
+_TARGET = (40, 40, 215)
+_TARGET_PAST = (120, 120, 225)
+_CAPTURED_NEXT = (195, 195, 195)
+_TRAIL = (170, 40, 150)
+_TRAIL_OTHER = (0, 120, 245)
+_RING = (60, 165, 30)
+_MARKER = (175, 140, 105)
+_BONE = (70, 62, 56)
+
+
+@dataclass(frozen=True)
+class VideoSettings:
+    """How a capture's video is drawn (plain defaults; ``dsmc`` fills them from the ``video`` config)."""
+
+    fps: float = 30.0
+    width: int = 1280
+    height: int = 720
+    azimuth_deg: float = 35.0
+    """Camera yaw about the world Z axis; 0 looks along -X at the character's front (it faces +X)."""
+    elevation_deg: float = 12.0
+    fov_deg: float = 35.0
+    """Vertical field of view."""
+    method: str = "dsmc"
+    """The simulated character drawn; every other method's end-point path is drawn too, thinner."""
+    formats: tuple[str, ...] = ("webm", "mp4")
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.fps) and 0 < self.fps <= 240):
+            raise ValueError(f"video fps must be in (0, 240], got {self.fps}")
+        if not (160 <= self.width <= 7680 and 120 <= self.height <= 4320) or self.width % 2 or self.height % 2:
+            raise ValueError(f"video size must be even, 160..7680 x 120..4320 (4:2:0 video), got {self.width}x{self.height}")
+        if not (math.isfinite(self.fov_deg) and 5 <= self.fov_deg <= 120):
+            raise ValueError(f"video fov_deg must be in [5, 120], got {self.fov_deg}")
+        if not (math.isfinite(self.elevation_deg) and -80 <= self.elevation_deg <= 80):
+            raise ValueError(f"video elevation_deg must be in [-80, 80], got {self.elevation_deg}")
+        if not math.isfinite(self.azimuth_deg):
+            raise ValueError(f"video azimuth_deg must be finite, got {self.azimuth_deg}")
+        bad = [f for f in self.formats if f not in _CODECS]
+        if bad or len(set(self.formats)) != len(self.formats):
+            raise ValueError(f"video formats must be distinct names from {', '.join(_CODECS)}; got {list(self.formats)}")
+
+
+@dataclass(frozen=True, eq=False)
+class _Shape:
+    body: int
+    kind: str  # capsule | cylinder | sphere | box | ellipsoid
+    size: tuple[float, ...]
+    transform: np.ndarray  # (4, 4) in the body frame
+    bgr: tuple[float, float, float]  # 0..255
+
+
+@dataclass(eq=False)
+class TrackData:
+    """What the video is drawn from, read from one ``track.npz``."""
+
+    folder: Path
+    capture: str
+    methods: dict[str, dict[str, Any]]
+    """Per method: ``bodies`` (names), ``body_times`` (F,), ``body_poses`` (F, B, 7) [x y z qx qy qz qw],
+    ``times`` (N,), ``end`` {side: (N, 3)}, ``status``, ``error``."""
+    shapes: list[dict[str, Any]]
+    captured: dict[str, list[tuple[np.ndarray, np.ndarray]]]
+    """Per side, the captured end-point path segments ``(times, points)`` in the character's frame."""
+    targets: dict[str, list[tuple[np.ndarray, np.ndarray]]]
+    capture_time: np.ndarray
+    capture_points: np.ndarray
+    capture_landmarks: np.ndarray
+    landmark_names: list[str]
+    landmark_bones: list[tuple[int, int]]
+    _renderers: dict[VideoSettings, _Renderer] = field(default_factory=dict, repr=False)
+
+    def frame_times(self, settings: VideoSettings) -> np.ndarray:
+        """The capture times of the video's frames: ``t0 + k / fps`` over the method's body times."""
+        bt = self._method(settings.method)["body_times"]
+        t0, t1 = float(bt[0]), float(bt[-1])
+        n = int(math.floor((t1 - t0) * settings.fps + 1e-6)) + 1
+        return t0 + np.arange(n) / settings.fps
+
+    def _method(self, method: str) -> dict[str, Any]:
+        if method not in self.methods:
+            raise InputError(self.folder, f"track.npz has no method {method!r} (it has {', '.join(self.methods) or 'none'})")
+        m = self.methods[method]
+        if len(m["body_times"]) == 0:
+            raise InputError(self.folder, f"track.npz has no body poses for method {method!r}")
+        return m
+
+
+def load_track(folder: str | Path) -> TrackData:
+    """Read ``folder/track.npz`` (schema ``dsmc.track`` v1). Raises InputError(folder, reason)."""
+    from pipeline.types import load_npz_safe, read_meta
+
+    folder = Path(folder)
+    path = folder / "track.npz"
+    try:
+        arrays = load_npz_safe(path)
+        meta = read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
+    except InputError as exc:
+        raise InputError(folder, f"track.npz: {exc.reason}") from None
+
+    def arr(key: str, ndim: int, last: int | None = None) -> np.ndarray:
+        if key not in arrays:
+            raise InputError(folder, f"track.npz lacks {key}")
+        a = np.asarray(arrays[key], dtype=np.float64)
+        if a.ndim != ndim or (last is not None and a.shape[-1] != last):
+            raise InputError(folder, f"track.npz: {key} has shape {a.shape}")
+        return a
+
+    try:
+        methods: dict[str, dict[str, Any]] = {}
+        for name, m in meta["methods"].items():
+            bt = arr(f"{name}/body_times", 1)
+            bp = arr(f"{name}/body_poses", 3, 7)
+            bodies = list(m["bodies"])
+            if bp.shape[:2] != (len(bt), len(bodies)):
+                raise InputError(folder, f"track.npz: {name}/body_poses has shape {bp.shape} for {len(bt)} times and {len(bodies)} bodies")
+            times = arr(f"{name}/times", 1)
+            end = {}
+            for s in m.get("sides", []):
+                e = arr(f"{name}/end_{s}", 2, 3)
+                if len(e) != len(times):
+                    raise InputError(folder, f"track.npz: {name}/end_{s} has {len(e)} rows for {len(times)} times")
+                end[s] = e
+            methods[name] = {"bodies": bodies, "body_times": bt, "body_poses": bp, "times": times, "end": end,
+                             "status": m.get("status", "ok"), "error": m.get("error", "")}
+        captured: dict[str, list] = {}
+        targets: dict[str, list] = {}
+        for s, n in meta.get("segments", {}).items():
+            captured[s] = [(arr(f"captured/{s}/{j}/times", 1), arr(f"captured/{s}/{j}/points", 2, 3)) for j in range(n)]
+            targets[s] = [(arr(f"targets/{s}/{j}/times", 1), arr(f"targets/{s}/{j}/points", 2, 3)) for j in range(n)
+                          if f"targets/{s}/{j}/points" in arrays]
+        fig = meta.get("capture_figure", {})
+        ctime = arr("capture/time", 1)
+        cpoints = arr("capture/points", 3, 3)
+        clm = arr("capture/landmarks", 3, 3)
+        if len(cpoints) != len(ctime) or len(clm) != len(ctime):
+            raise InputError(folder, "track.npz: capture/points, capture/landmarks and capture/time disagree in length")
+        bones = [(int(a), int(b)) for a, b in fig.get("landmark_bones", [])
+                 if 0 <= int(a) < clm.shape[1] and 0 <= int(b) < clm.shape[1]]
+        return TrackData(
+            folder=folder, capture=str(meta.get("capture", folder.name)), methods=methods,
+            shapes=list(meta.get("shapes", [])), captured=captured, targets=targets, capture_time=ctime,
+            capture_points=cpoints, capture_landmarks=clm, landmark_names=list(fig.get("landmark_names", [])),
+            landmark_bones=bones,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(folder, f"track.npz: malformed ({type(exc).__name__}: {exc})") from None
+
+
+# ----------------------------------------------------------------------------------------------
+# Geometry
+
+
+def _quat_to_R(q: np.ndarray) -> np.ndarray:
+    """(..., 4) [x y z w] -> (..., 3, 3)."""
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def _poses_at(times: np.ndarray, poses: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
+    """Body positions (B, 3) and rotations (B, 3, 3) at ``t``: linear in position, nlerp in rotation."""
+    if len(times) == 1:
+        p, q = poses[0, :, :3], poses[0, :, 3:]
+    else:
+        i = int(np.clip(np.searchsorted(times, t, side="right") - 1, 0, len(times) - 2))
+        dt = times[i + 1] - times[i]
+        a = float(np.clip((t - times[i]) / dt, 0.0, 1.0)) if dt > 0 else 0.0
+        p = (1 - a) * poses[i, :, :3] + a * poses[i + 1, :, :3]
+        q0, q1 = poses[i, :, 3:], poses[i + 1, :, 3:]
+        q1 = np.where((np.sum(q0 * q1, axis=-1) < 0)[:, None], -q1, q1)
+        q = (1 - a) * q0 + a * q1
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    q = np.where(n > 1e-12, q / np.maximum(n, 1e-12), np.array([0.0, 0.0, 0.0, 1.0]))
+    return p, _quat_to_R(q)
+
+
+@dataclass(frozen=True, eq=False)
+class _Camera:
+    eye: np.ndarray
+    target: np.ndarray
+    basis: np.ndarray  # rows: right, up, forward (world)
+    f: float  # pixels
+    cx: float
+    cy: float
+    w: int
+    h: int
+
+    @staticmethod
+    def framing(points: np.ndarray, w: int, h: int, s: VideoSettings, pad: float | np.ndarray = 0.1,
+                margin: float = 0.92, heading: float = 0.0) -> _Camera:
+        """Look at the centre of the points' bounding box from azimuth/elevation (azimuth from
+        ``heading``, the yaw of the figure's front), as near as lets every point (with ``pad`` metres
+        around it, one for all or one per point) fit in ``margin`` of the panel."""
+        az, el = math.radians(s.azimuth_deg) + heading, math.radians(s.elevation_deg)
+        toward = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+        fwd = -toward
+        right = np.cross(fwd, [0.0, 0.0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        basis = np.stack([right, up, fwd])
+        tv = math.tan(math.radians(s.fov_deg) / 2)
+        th = tv * w / h
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        pad = np.broadcast_to(np.asarray(pad, dtype=np.float64), (len(pts),))
+        ok = np.all(np.isfinite(pts), axis=1)
+        pts, pad = pts[ok], pad[ok]
+        if len(pts) == 0:
+            pts, pad = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.8]]), np.full(2, 0.1)
+        if len(pts) > 20000:
+            pts, pad = pts[:: len(pts) // 20000 + 1], pad[:: len(pts) // 20000 + 1]
+        centre = ((pts - pad[:, None]).min(axis=0) + (pts + pad[:, None]).max(axis=0)) / 2
+        c = (pts - centre) @ basis.T
+        d = max(
+            float(np.max((np.abs(c[:, 0]) + pad) / (th * margin) - c[:, 2])),
+            float(np.max((np.abs(c[:, 1]) + pad) / (tv * margin) - c[:, 2])),
+            float(np.max(-c[:, 2] + pad)) + 0.3,
+            0.5,
+        )
+        return _Camera(centre - fwd * d, centre, basis, (h / 2) / tv, w / 2, h / 2, w, h)
+
+    def cam(self, p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p, dtype=np.float64) - self.eye) @ self.basis.T
+
+    def project(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World points (..., 3) -> pixel coordinates (..., 2) and depth (...)."""
+        c = self.cam(p)
+        z = c[..., 2]
+        zs = np.where(z > _NEAR, z, np.nan)
+        uv = np.stack([self.cx + self.f * c[..., 0] / zs, self.cy - self.f * c[..., 1] / zs], axis=-1)
+        return uv, z
+
+    def horizon(self) -> float:
+        """Image row of the horizon (no roll: a horizontal line)."""
+        fwd, up = self.basis[2], self.basis[1]
+        hz = np.array([fwd[0], fwd[1], 0.0])
+        n = np.linalg.norm(hz)
+        if n < 1e-9:
+            return -1e9 if fwd[2] < 0 else 1e9
+        hz /= n
+        return float(self.cy - self.f * (hz @ up) / (hz @ fwd))
+
+
+def _fix(uv: np.ndarray) -> np.ndarray:
+    """Float pixels -> int32 fixed point for cv2 drawing with ``shift=_SHIFT`` (NaN -> far away)."""
+    out = np.nan_to_num(np.asarray(uv, dtype=np.float64), nan=-1e5)
+    return np.round(np.clip(out, -1e5, 1e5) * _ONE).astype(np.int32)
+
+
+def _pt(uv: np.ndarray) -> tuple[int, int]:
+    return int(round(float(uv[0]) * _ONE)), int(round(float(uv[1]) * _ONE))
+
+
+def _scale(bgr: tuple[float, ...], k: float) -> tuple[int, int, int]:
+    return tuple(int(min(255.0, max(0.0, c * k))) for c in bgr)  # type: ignore[return-value]
+
+
+def _mix(a: tuple[int, ...], b: tuple[int, ...], t: float) -> tuple[int, int, int]:
+    return tuple(int(round(x + (y - x) * t)) for x, y in zip(a, b, strict=True))  # type: ignore[return-value]
+
+
+def _heading(data: TrackData) -> float:
+    """The capture's median facing (yaw of x = y x z, y from the right shoulder to the left, z up),
+    so that its camera sees it from the same side as the character; 0 without both shoulders."""
+    names = data.landmark_names
+    if "left_shoulder" not in names or "right_shoulder" not in names:
+        return 0.0
+    lm = data.capture_landmarks
+    y = lm[:, names.index("left_shoulder")] - lm[:, names.index("right_shoulder")]
+    fx, fy = y[:, 1], -y[:, 0]  # (y x z) for z = (0, 0, 1)
+    ok = np.isfinite(fx) & np.isfinite(fy) & (np.hypot(fx, fy) > 1e-6)
+    if not ok.any():
+        return 0.0
+    v = np.array([fx[ok], fy[ok]]) / np.hypot(fx[ok], fy[ok])
+    m = np.median(v, axis=1)
+    return float(math.atan2(m[1], m[0])) if np.hypot(*m) > 1e-6 else 0.0
+
+
+def _robust_box(points: np.ndarray, q: float = 0.5) -> tuple[np.ndarray, np.ndarray] | None:
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[np.all(np.isfinite(p), axis=1)]
+    if len(p) == 0:
+        return None
+    if q > 0 and len(p) > 50:
+        return np.percentile(p, q, axis=0), np.percentile(p, 100 - q, axis=0)
+    return p.min(axis=0), p.max(axis=0)
+
+
+# ----------------------------------------------------------------------------------------------
+# Drawing
+
+
+class _Renderer:
+    """Everything that does not change between frames (cameras, backgrounds, projected static
+    overlays), made once per (track, settings)."""
+
+    def __init__(self, data: TrackData, s: VideoSettings):
+        import cv2
+
+        self.cv2 = cv2
+        self.data, self.s = data, s
+        m = data._method(s.method)
+        self.m = m
+        self.others = [k for k, v in data.methods.items() if k != s.method and len(v["times"])]
+        self.k = k = min(s.width / 1280, s.height / 720)
+        self.title_h = max(22, int(round(40 * k)))
+        self.font = cv2.FONT_HERSHEY_SIMPLEX
+        W, H = s.width, s.height
+        self.sim_w = int(round(W * _SIM_FRACTION))
+        self.panel_h = H - self.title_h
+        index = {b: i for i, b in enumerate(m["bodies"])}
+        self.shapes = []
+        for sh in data.shapes:
+            if sh.get("body") not in index or sh.get("kind") not in ("capsule", "cylinder", "sphere", "box", "ellipsoid"):
+                continue
+            rgba = list(sh.get("rgba", (0.8, 0.8, 0.8, 1.0)))
+            self.shapes.append(_Shape(index[sh["body"]], sh["kind"], tuple(float(x) for x in sh["size"]),
+                                      np.asarray(sh["transform"], dtype=np.float64).reshape(4, 4),
+                                      (255 * rgba[2], 255 * rgba[1], 255 * rgba[0])))
+        self._shape_body = np.array([sh.body for sh in self.shapes], dtype=int)
+        self._shape_R = np.array([sh.transform[:3, :3] for sh in self.shapes]).reshape(-1, 3, 3)
+        self._shape_t = np.array([sh.transform[:3, 3] for sh in self.shapes]).reshape(-1, 3)
+
+        # Simulated panel: frame every shape over the whole take and the paths drawn.
+        bt = m["body_times"]
+        sample = np.unique(np.linspace(0, len(bt) - 1, min(len(bt), 200)).round().astype(int))
+        extents = [self._shape_extent(float(bt[j])) for j in sample]
+        pts = [p for p, _ in extents]
+        pads = [r for _, r in extents]
+        for segs in list(data.captured.values()) + list(data.targets.values()):
+            pts += [p for _, p in segs]
+            pads += [np.full(len(p), 0.03) for _, p in segs]
+        for e in m["end"].values():
+            pts.append(e)
+            pads.append(np.full(len(e), 0.03))
+        self.sim_cam = _Camera.framing(np.concatenate(pts), self.sim_w, self.panel_h, s, pad=np.concatenate(pads))
+        self.sim_floor = 0.0
+        self.light = self._light(self.sim_cam)
+
+        # Capture panel: the landmarks and (robustly) every marker over the whole capture.
+        cpts = np.concatenate([data.capture_landmarks.reshape(-1, 3), data.capture_points.reshape(-1, 3)])
+        cbox = _robust_box(cpts, q=0.5)
+        self.cap_floor = min(0.0, float(cbox[0][2])) if cbox is not None else 0.0
+        if cbox is not None:  # robustly: a few stray markers should not shrink the figure
+            inside = np.all((cpts >= cbox[0] - 0.05) & (cpts <= cbox[1] + 0.05), axis=1)
+            cpts = cpts[inside]
+        self.cap_w = W - self.sim_w
+        self.cap_heading = _heading(data)
+        self.cap_cam = _Camera.framing(cpts, self.cap_w, self.panel_h, s, pad=0.06, heading=self.cap_heading)
+
+        # Static overlays, projected once.
+        sc = self.sim_cam
+        self.cap_paths = [(t[::self._stride(t)], sc.project(p[::self._stride(t)])[0])
+                          for segs in data.captured.values() for t, p in segs if len(p) > 1]
+        self.target_uv = [(t, sc.project(p)[0]) for segs in data.targets.values() for t, p in segs]
+        self.trails: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
+        for name in [s.method, *self.others]:
+            mm = data.methods[name]
+            self.trails[name] = (mm["times"], {side: sc.project(e)[0] for side, e in mm["end"].items()})
+        names = data.landmark_names
+        # the stick figure's bones, and a neck from the shoulders' midpoint to the top of the trunk
+        self.cap_bones = list(data.landmark_bones)
+        self.cap_neck = None
+        if "left_shoulder" in names and "right_shoulder" in names:
+            top = next((n for n in ("sternum", "spine", "pelvis") if n in names), None)
+            if top is not None:
+                self.cap_neck = (names.index("left_shoulder"), names.index("right_shoulder"), names.index(top))
+        self.cap_hands = {}
+        for side in ("left", "right"):
+            for nm in (f"{side}_hand", f"{side}_wrist"):
+                if nm in names:
+                    self.cap_hands[side] = names.index(nm)
+                    break
+        self.background = self._background()
+
+    def _shape_world(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Every shape's world rotation (S, 3, 3) and origin (S, 3) at ``t``."""
+        p, R = _poses_at(self.m["body_times"], self.m["body_poses"], t)
+        bR = R[self._shape_body]
+        return np.einsum("sij,sjk->sik", bR, self._shape_R), np.einsum("sij,sj->si", bR, self._shape_t) + p[self._shape_body]
+
+    def _shape_extent(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Points that bound every shape at ``t``, each with its radius around it (for framing)."""
+        if not self.shapes:
+            p, _ = _poses_at(self.m["body_times"], self.m["body_poses"], t)
+            return p, np.full(len(p), 0.1)
+        SR, St = self._shape_world(t)
+        pts, pads = [], []
+        for i, sh in enumerate(self.shapes):
+            if sh.kind in ("capsule", "cylinder"):
+                a = SR[i][:, 2] * sh.size[1] / 2
+                pts += [St[i] - a, St[i] + a]
+                pads += [sh.size[0]] * 2
+            elif sh.kind == "box":
+                c = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) * np.asarray(sh.size) / 2
+                pts += list(c @ SR[i].T + St[i])
+                pads += [0.0] * 8
+            else:
+                pts.append(St[i])
+                pads.append(sh.size[0] if sh.kind == "sphere" else float(np.max(sh.size)) / 2)
+        return np.array(pts), np.array(pads) + 0.01
+
+    @staticmethod
+    def _stride(t: np.ndarray) -> int:
+        if len(t) < 3:
+            return 1
+        dt = float(np.median(np.diff(t)))
+        return max(1, int(round((1 / 60) / dt))) if dt > 0 else 1
+
+    @staticmethod
+    def _light(cam: _Camera) -> np.ndarray:
+        right, up, fwd = cam.basis
+        lv = -0.45 * right + 0.75 * up - 0.55 * fwd
+        return lv / np.linalg.norm(lv)
+
+    # -- static layers -----------------------------------------------------------------------
+
+    def _background(self) -> np.ndarray:
+        cv2, s = self.cv2, self.s
+        img = np.empty((s.height, s.width, 3), np.uint8)
+        sim = img[self.title_h:, :self.sim_w]
+        cap = img[self.title_h:, self.sim_w:]
+        for view, cam, floor in ((sim, self.sim_cam, self.sim_floor), (cap, self.cap_cam, self.cap_floor)):
+            view[:] = _SKY
+            hz = int(np.clip(math.ceil(cam.horizon()), 0, cam.h))
+            view[hz:] = _GROUND
+            self._grid(view, cam, floor)
+        cv2.line(img, (self.sim_w, self.title_h), (self.sim_w, s.height), (190, 190, 190), max(1, int(round(self.k))),
+                 cv2.LINE_AA)
+        img[:self.title_h] = _TITLE_BG
+        # Title: name and method (the time is drawn per frame).
+        ty = int(self.title_h * 0.66)
+        fs = 0.62 * self.k
+        cv2.putText(img, self.data.capture, (int(12 * self.k), ty), self.font, fs, _TITLE_FG,
+                    max(1, int(round(1.4 * self.k))), cv2.LINE_AA)
+        meth = f"method: {self.s.method}"
+        if self.m["status"] != "ok":
+            meth += f" ({self.m['status']})"
+        if self.others:
+            meth += f"   vs {', '.join(self.others)} (thin)"
+        (tw, _), _ = cv2.getTextSize(meth, self.font, fs, 1)
+        cv2.putText(img, meth, (int(s.width * 0.5 - tw / 2), ty), self.font, fs, _TITLE_FG, 1, cv2.LINE_AA)
+        # Panel captions.
+        self._text(sim, f"simulated character ({self.s.method})", (10, 22), 0.55)
+        self._text(cap, "capture (its own frame, seen from the same side)", (10, 22), 0.55)
+        self._legend(sim)
+        return img
+
+    def _text(self, img, txt, xy, scale, colour=_TEXT, thick=1):
+        k = self.k
+        self.cv2.putText(img, txt, (int(xy[0] * k), int(xy[1] * k)), self.font, scale * k, colour,
+                         max(1, int(round(thick * k))), self.cv2.LINE_AA)
+
+    def _legend(self, img) -> None:
+        cv2, k = self.cv2, self.k
+        items: list[tuple[str, str, tuple[int, int, int]]] = [
+            ("line", f"captured hand path, t +- {_TRAIL_S:g} s", _CAPTURED),
+            ("dot", f"targets, t +- {_TRAIL_S:g} s", _TARGET),
+            ("trail", f"{self.s.method} hand, last {_TRAIL_S:g} s", _TRAIL),
+        ]
+        items += [("thin", f"{o} hand, last {_TRAIL_S:g} s", _TRAIL_OTHER) for o in self.others]
+        items.append(("ring", "captured hand now", _RING))
+        lh = int(round(19 * k))
+        y0 = img.shape[0] - int(round(10 * k)) - lh * (len(items) - 1)
+        x0 = int(round(14 * k))
+        for i, (kind, label, col) in enumerate(items):
+            y = y0 + i * lh
+            a, b = (x0, y - int(4 * k)), (x0 + int(24 * k), y - int(4 * k))
+            if kind == "line":
+                cv2.line(img, a, b, col, 1, cv2.LINE_AA)
+            elif kind == "trail":
+                cv2.line(img, a, b, col, max(1, int(round(2.5 * k))), cv2.LINE_AA)
+            elif kind == "thin":
+                cv2.line(img, a, b, col, max(1, int(round(1.2 * k))), cv2.LINE_AA)
+            elif kind == "dot":
+                cv2.circle(img, ((a[0] + b[0]) // 2, a[1]), max(2, int(round(3.5 * k))), col, -1, cv2.LINE_AA)
+            else:
+                cv2.circle(img, ((a[0] + b[0]) // 2, a[1]), max(3, int(round(6 * k))), col, max(1, int(round(2 * k))),
+                           cv2.LINE_AA)
+            cv2.putText(img, label, (x0 + int(32 * k), y), self.font, 0.45 * k, _TEXT, 1, cv2.LINE_AA)
+
+    def _grid(self, img, cam: _Camera, z: float) -> None:
+        """1 m lines (darker) and 0.25 m lines on the plane ``z`` around the camera's target, fading
+        out with distance; segments clipped at the near plane."""
+        cv2 = self.cv2
+        ox, oy = math.floor(float(cam.target[0])), math.floor(float(cam.target[1]))
+        half = 7.0
+        step = 0.25
+        n = int(half / step)
+        piece = 0.25
+        for major in (False, True):
+            for i in range(-n, n + 1):
+                v = i * step
+                is_major = abs(v - round(v)) < 1e-9
+                if is_major != major:
+                    continue
+                base = _GRID_MAJOR if major else _GRID_MINOR
+                for axis in (0, 1):
+                    ts = np.arange(-half, half + 1e-9, piece)
+                    pts = np.zeros((len(ts), 3))
+                    pts[:, axis] = ts + (ox if axis == 0 else oy)
+                    pts[:, 1 - axis] = v + (oy if axis == 0 else ox)
+                    pts[:, 2] = z
+                    uv, depth = cam.project(pts)
+                    for j in range(len(ts) - 1):
+                        if not (depth[j] > _NEAR and depth[j + 1] > _NEAR):
+                            continue
+                        r = math.hypot(ts[j] + piece / 2, v) / half
+                        fade = min(1.0, max(0.0, (r - 0.45) / 0.55))
+                        col = _mix(base, _GROUND, fade)
+                        if fade >= 1.0:
+                            continue
+                        cv2.line(img, _pt(uv[j]), _pt(uv[j + 1]), col, 1, cv2.LINE_AA, _SHIFT)
+
+    # -- per frame ------------------------------------------------------------------------------
+
+    def frame(self, t: float) -> np.ndarray:
+        img = self.background.copy()
+        sim = img[self.title_h:, :self.sim_w]
+        cap = img[self.title_h:, self.sim_w:]
+        self._draw_character(sim, t)
+        self._draw_sim_overlays(sim, t)
+        self._draw_capture(cap, t)
+        cv2, k = self.cv2, self.k
+        label = f"t = {t:.2f} s"
+        fs = 0.62 * k
+        (tw, _), _ = cv2.getTextSize(label, self.font, fs, 1)
+        cv2.putText(img, label, (self.s.width - tw - int(14 * k), int(self.title_h * 0.66)), self.font, fs, _TITLE_FG,
+                    max(1, int(round(1.4 * k))), cv2.LINE_AA)
+        return img
+
+    def _draw_character(self, img, t: float) -> None:
+        if not self.shapes:
+            return
+        cam = self.sim_cam
+        SR, St = self._shape_world(t)
+        depth = cam.cam(St)[:, 2]
+        order = np.argsort(-depth)
+        for i in order:
+            if not depth[i] > _NEAR:  # also NaN (a diverged run)
+                continue
+            sh = self.shapes[i]
+            if sh.kind in ("capsule", "cylinder"):
+                r, length = sh.size[0], sh.size[1]
+                a = SR[i][:, 2]
+                self._tube(img, St[i] - a * length / 2, St[i] + a * length / 2, r, sh.bgr)
+            elif sh.kind == "sphere":
+                self._tube(img, St[i], St[i], sh.size[0], sh.bgr)
+            elif sh.kind == "ellipsoid":
+                self._tube(img, St[i], St[i], float(np.mean(sh.size)) / 2, sh.bgr)
+            elif sh.kind == "box":
+                self._box(img, SR[i], St[i], np.asarray(sh.size) / 2, sh.bgr)
+
+    def _stroke(self, img, u1, u2, r1, r2, colour) -> None:
+        """A filled stroke between two discs (radii in pixels): a projected capsule's silhouette."""
+        cv2 = self.cv2
+        cv2.circle(img, _pt(u1), int(r1 * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
+        d = np.asarray(u2, float) - np.asarray(u1, float)
+        n = float(np.hypot(*d))
+        if n > 1e-6:
+            cv2.circle(img, _pt(u2), int(r2 * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
+            perp = np.array([-d[1], d[0]]) / n
+            quad = np.array([u1 + perp * r1, u2 + perp * r2, u2 - perp * r2, u1 - perp * r1])
+            cv2.fillConvexPoly(img, _fix(quad), colour, cv2.LINE_AA, _SHIFT)
+
+    def _tube(self, img, p1: np.ndarray, p2: np.ndarray, r: float, bgr) -> None:
+        """A capsule (or, with p1 == p2, a sphere) of radius ``r``, shaded across its width by a
+        Lambert light: three nested strokes from the dark rim to the lit side."""
+        cam, L = self.sim_cam, self.light
+        uv, d = cam.project(np.array([p1, p2]))
+        if not np.all(d > _NEAR):
+            return
+        r1, r2 = cam.f * r / d[0], cam.f * r / d[1]
+        centre = (p1 + p2) / 2
+        view = cam.eye - centre
+        view /= np.linalg.norm(view)
+        axis = p2 - p1
+        la = float(np.linalg.norm(axis))
+        if la > 1e-9:
+            axis = axis / la
+            n = view - (view @ axis) * axis
+            nn = float(np.linalg.norm(n))
+            n = n / nn if nn > 1e-6 else view
+            b = np.cross(axis, n)
+        else:
+            n = view
+            b = L - (L @ n) * n
+            if np.linalg.norm(b) < 1e-9:
+                b = cam.basis[0]
+        bn = float(np.linalg.norm(b))
+        b = b / bn if bn > 1e-9 else cam.basis[0]
+        if L @ b < 0:
+            b = -b
+        ln, lb = float(L @ n), float(L @ b)
+        # the across-tube direction b, on screen
+        sd = np.array([b @ cam.basis[0], -(b @ cam.basis[1])])
+        sn = float(np.hypot(*sd))
+        sd = sd / sn if sn > 1e-9 else np.array([-1.0, 0.0])
+        h = math.hypot(ln, lb)
+        peak = min(0.85, lb / h) if h > 1e-9 else 0.0
+
+        def shade(sv: float) -> float:
+            sv = max(-1.0, min(1.0, sv))
+            return 0.36 + 0.72 * max(0.0, math.sqrt(1 - sv * sv) * ln + sv * lb)
+
+        if max(r1, r2) < 2.0:
+            self._stroke(img, uv[0], uv[1], r1, r2, _scale(bgr, shade(peak * 0.5)))
+            return
+        levels = ((1.0, -0.8), (0.68, -0.2), (0.34, None))
+        for w, rep in levels:
+            c = peak * (1 - w)
+            k = shade(peak) + 0.05 if rep is None else shade(c + rep * w)
+            off = sd * c
+            self._stroke(img, uv[0] + off * r1, uv[1] + off * r2, r1 * w, r2 * w, _scale(bgr, k))
+
+    def _box(self, img, R: np.ndarray, c: np.ndarray, hs: np.ndarray, bgr) -> None:
+        cv2, cam, L = self.cv2, self.sim_cam, self.light
+        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+        wc = (corners * hs) @ R.T + c
+        uv, d = cam.project(wc)
+        if not np.all(d > _NEAR):
+            return
+        fuv = _fix(uv)
+        # faces as corner indices (x, y, z bits) in a consistent winding, with their outward normal
+        faces = (
+            ((0, 1, 3, 2), -R[:, 0]), ((4, 6, 7, 5), R[:, 0]),
+            ((0, 4, 5, 1), -R[:, 1]), ((2, 3, 7, 6), R[:, 1]),
+            ((0, 2, 6, 4), -R[:, 2]), ((1, 5, 7, 3), R[:, 2]),
+        )
+        for idx, nrm in faces:
+            fc = wc[list(idx)].mean(axis=0)
+            if nrm @ (cam.eye - fc) <= 0:
+                continue
+            k = 0.36 + 0.72 * max(0.0, float(nrm @ L))
+            poly = fuv[list(idx)]
+            cv2.fillConvexPoly(img, poly, _scale(bgr, k), cv2.LINE_AA, _SHIFT)
+            cv2.polylines(img, [poly], True, _scale(bgr, 0.55), 1, cv2.LINE_AA, _SHIFT)
+
+    def _draw_sim_overlays(self, img, t: float) -> None:
+        cv2, k = self.cv2, self.k
+        # the captured path and the targets within t +- 1.5 s (the past darker)
+        thin = max(1, int(round(1.3 * k)))
+        for tt, uv in self.cap_paths:
+            for lo, hi, col in ((t - _TRAIL_S, t, _CAPTURED), (t, t + _TRAIL_S, _CAPTURED_NEXT)):
+                i0, i1 = np.searchsorted(tt, lo), np.searchsorted(tt, hi, side="right")
+                i0, i1 = max(0, i0 - 1), min(len(tt), i1 + 1)
+                self._polyline(img, uv[i0:i1], col, thin)
+        rb = max(2.0, 3.2 * k)
+        for tt, uv in self.target_uv:
+            i0, i1 = np.searchsorted(tt, t - _TRAIL_S), np.searchsorted(tt, t + _TRAIL_S, side="right")
+            for j in range(i0, i1):
+                if np.isfinite(uv[j, 0]):
+                    cv2.circle(img, _pt(uv[j]), int(rb * _ONE), _TARGET if tt[j] >= t else _TARGET_PAST, -1,
+                               cv2.LINE_AA, _SHIFT)
+        # other methods first (thin), then the drawn method
+        for name in [*self.others, self.s.method]:
+            times, ends = self.trails[name]
+            main = name == self.s.method
+            colour = _TRAIL if main else _TRAIL_OTHER
+            thick = max(1, int(round((2.6 if main else 1.2) * k)))
+            for uv in ends.values():
+                self._trail(img, times, uv, t, colour, thick, dot=main)
+        # the capture's hand now, in the character's frame
+        for segs in self.data.captured.values():
+            for tt, p in segs:
+                if len(tt) and tt[0] <= t <= tt[-1]:
+                    q = np.array([np.interp(t, tt, p[:, i]) for i in range(3)])
+                    uv, d = self.sim_cam.project(q)
+                    if d > _NEAR:
+                        cv2.circle(img, _pt(uv), int(max(4.0, 8 * k) * _ONE), _RING, max(1, int(round(2 * k))),
+                                   cv2.LINE_AA, _SHIFT)
+
+    def _polyline(self, img, uv: np.ndarray, colour, thick: int) -> None:
+        """A polyline, broken where points are missing (NaN)."""
+        ok = np.isfinite(uv[:, 0])
+        if len(uv) < 2 or not ok.any():
+            return
+        runs = np.split(np.arange(len(uv)), np.flatnonzero(np.diff(ok.astype(np.int8))) + 1)
+        parts = [_fix(uv[r]) for r in runs if ok[r[0]] and len(r) >= 2]
+        if parts:
+            self.cv2.polylines(img, parts, False, colour, thick, self.cv2.LINE_AA, _SHIFT)
+
+    def _trail(self, img, times: np.ndarray, uv: np.ndarray, t: float, colour, thick: int, dot: bool) -> None:
+        cv2 = self.cv2
+        if len(times) == 0 or t < times[0]:
+            return
+        i1 = int(np.searchsorted(times, t, side="right"))
+        i0 = int(np.searchsorted(times, t - _TRAIL_S, side="left"))
+        step = self._stride(times[: min(len(times), 50)])
+        idx = np.arange(i0, i1, step)
+        if len(idx) == 0 or idx[-1] != i1 - 1:
+            idx = np.append(idx, i1 - 1)
+        pts = uv[idx]
+        ok = np.isfinite(pts[:, 0])
+        pts, tt = pts[ok], times[idx][ok]
+        if len(pts) >= 2:
+            chunks = 6
+            edges = np.linspace(t - _TRAIL_S, t, chunks + 1)
+            fpts = _fix(pts)
+            for c in range(chunks):
+                sel = np.flatnonzero((tt >= edges[c]) & (tt <= edges[c + 1]))
+                if len(sel) == 0:
+                    continue
+                lo, hi = max(0, sel[0] - 1), sel[-1] + 1
+                if hi - lo < 2:
+                    continue
+                fade = (c + 1) / chunks
+                col = _mix(_SKY, colour, 0.25 + 0.75 * fade)
+                cv2.polylines(img, [fpts[lo:hi]], False, col, thick, cv2.LINE_AA, _SHIFT)
+        if dot and len(pts):
+            cv2.circle(img, _pt(pts[-1]), int(max(2.5, 4.5 * self.k) * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
+
+    def _draw_capture(self, img, t: float) -> None:
+        cv2, k, d = self.cv2, self.k, self.data
+        ct = d.capture_time
+        if len(ct) == 0:
+            return
+        i = int(np.clip(np.searchsorted(ct, t), 0, len(ct) - 1))
+        if i > 0 and abs(ct[i - 1] - t) <= abs(ct[i] - t):
+            i -= 1
+        cam = self.cap_cam
+        # hand trails (last 1.5 s)
+        j0 = int(np.searchsorted(ct, ct[i] - _TRAIL_S))
+        step = self._stride(ct[: min(len(ct), 50)])
+        for li in self.cap_hands.values():
+            pts = cam.project(d.capture_landmarks[j0:i + 1:step, li])[0]
+            self._polyline(img, pts, _mix(_SKY, _RING, 0.55), max(1, int(round(1.5 * k))))
+        rm = int(max(1.5, 2.6 * k) * _ONE)
+        for uv in cam.project(d.capture_points[i])[0]:
+            if np.isfinite(uv[0]):
+                cv2.circle(img, _pt(uv), rm, _MARKER, -1, cv2.LINE_AA, _SHIFT)
+        lm = cam.project(d.capture_landmarks[i])[0]
+        th = max(1, int(round(3 * k)))
+        for a, b in self.cap_bones:
+            if np.isfinite(lm[a, 0]) and np.isfinite(lm[b, 0]):
+                cv2.line(img, _pt(lm[a]), _pt(lm[b]), _BONE, th, cv2.LINE_AA, _SHIFT)
+        if self.cap_neck is not None:
+            ls, rs, top = self.cap_neck
+            w = d.capture_landmarks[i]
+            if np.all(np.isfinite(w[[ls, rs, top]])):
+                mid, _ = cam.project((w[ls] + w[rs]) / 2)
+                if np.all(np.isfinite(mid)):
+                    cv2.line(img, _pt(mid), _pt(lm[top]), _BONE, th, cv2.LINE_AA, _SHIFT)
+        rj = int(max(2.0, 3.5 * k) * _ONE)
+        for uv in lm:
+            if np.isfinite(uv[0]):
+                cv2.circle(img, _pt(uv), rj, _BONE, -1, cv2.LINE_AA, _SHIFT)
+        for li in self.cap_hands.values():
+            if np.isfinite(lm[li, 0]):
+                cv2.circle(img, _pt(lm[li]), int(max(4.0, 8 * k) * _ONE), _RING, max(1, int(round(2 * k))),
+                           cv2.LINE_AA, _SHIFT)
+
+
+# OpenCV prints (with fprintf, past its log level) that WebM has no tag for fourcc VP90, then writes
+# VP9 untagged, as WebM wants: harmless, and noise beside a progress bar.
+_KNOWN_NOISE = ("is not supported with codec id", "fallback to use tag")
+
+
+@contextmanager
+def _stderr_without(noise: tuple[str, ...]):
+    """Run the body with file descriptor 2 captured; pass on every line but those naming ``noise``."""
+    import sys
+    import tempfile
+
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError, AttributeError):
+        yield
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            lines = tmp.read().decode("utf-8", "replace").splitlines()
+            keep = [ln for ln in lines if not any(n in ln for n in noise)]
+            if keep:
+                sys.stderr.write("\n".join(keep) + "\n")
+
+
+def _open_writer(cv2, path: Path, fmt: str, fps: float, size: tuple[int, int], folder: Path):
+    """An open cv2.VideoWriter (FFmpeg backend) for ``fmt``, or RuntimeError naming the codec.
+
+    VP9 is asked for a constant quality (CRF :data:`_VP9_CRF`) where this OpenCV supports it: about
+    a quarter faster than OpenCV's default bit rate and less than half the size, with no visible
+    loss on these drawings."""
+    fourcc, codec = _CODECS[fmt]
+    tries: list[list[int]] = [[]]
+    crf = getattr(cv2, "VIDEOWRITER_PROP_CRF", None)
+    if fmt == "webm" and crf is not None:
+        tries.insert(0, [crf, _VP9_CRF])
+    for params in tries:
+        with _stderr_without(_KNOWN_NOISE):
+            w = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fourcc), float(fps), size, params)
+        if w.isOpened():
+            return w
+        w.release()
+    raise RuntimeError(f"{folder}: OpenCV cannot open a {codec} encoder (fourcc {fourcc!r}) for video.{fmt}; "
+                       f"this cv2 build lacks it")
+
+
+def _renderer(data: TrackData, settings: VideoSettings) -> _Renderer:
+    r = data._renderers.get(settings)
+    if r is None:
+        r = data._renderers[settings] = _Renderer(data, settings)
+    return r
+
+
+def render_frame(data: TrackData, settings: VideoSettings, t: float) -> np.ndarray:
+    """The video's frame at capture time ``t``: ``(height, width, 3)`` uint8, BGR."""
+    return _renderer(data, settings).frame(float(t))
+
+
+def render_video(folder: str | Path, settings: VideoSettings = VideoSettings(),
+                 progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
+    """Render ``folder/video.<fmt>`` for each of ``settings.formats`` (webm: VP9, mp4: mp4v) from
+    ``folder/track.npz``, atomically (a temporary name in the same folder, then a rename).
+
+    Returns ``{fmt: path}``. Raises InputError(folder, reason) for a missing or bad ``track.npz``,
+    RuntimeError naming the codec where OpenCV cannot open its encoder. ``progress(done, total)``
+    is called every few frames and at the end.
+    """
+    import cv2
+
+    folder = Path(folder)
+    data = load_track(folder)
+    times = data.frame_times(settings)
+    renderer = _renderer(data, settings)
+    size = (settings.width, settings.height)
+    if not os.access(folder, os.W_OK):
+        raise PermissionError(f"{folder}: cannot write the video here")
+    tmps = {fmt: folder / f".video.{os.getpid()}.tmp.{fmt}" for fmt in settings.formats}
+    finals = {fmt: folder / f"video.{fmt}" for fmt in settings.formats}
+    writers: dict[str, Any] = {}
+    try:
+        for fmt in settings.formats:
+            writers[fmt] = _open_writer(cv2, tmps[fmt], fmt, settings.fps, size, folder)
+        total = len(times)
+        for k, t in enumerate(times):
+            frame = renderer.frame(float(t))
+            for w in writers.values():
+                w.write(frame)
+            if progress is not None and ((k + 1) % 10 == 0 or k + 1 == total):
+                progress(k + 1, total)
+        for w in writers.values():
+            w.release()
+        writers.clear()
+        for fmt in settings.formats:
+            if not tmps[fmt].is_file() or tmps[fmt].stat().st_size == 0:
+                raise RuntimeError(f"{folder}: the {_CODECS[fmt][1]} encoder wrote nothing for video.{fmt}")
+        for fmt in settings.formats:
+            os.replace(tmps[fmt], finals[fmt])
+        return dict(finals)
+    finally:
+        for w in writers.values():
+            w.release()
+        for p in tmps.values():
+            try:
+                p.unlink()
+            except FileNotFoundError:
+                pass

@@ -1,0 +1,124 @@
+"""pipeline.viz.video: the per-capture video, drawn from a real track.npz (a real run of the pipeline)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from dsmc_testutil import ROOT, SAMPLES
+
+from pipeline.errors import InputError
+from pipeline.types import load_npz_safe
+from pipeline.viz.video import VideoSettings, load_track, render_frame, render_video
+
+SMALL = VideoSettings(width=640, height=360)
+
+
+@pytest.fixture(scope="module")
+def capture_folder(tmp_path_factory) -> Path:
+    """``dsmc run`` on the short pyomeca TRC capture (0.92 s), without its own video."""
+    tmp = tmp_path_factory.mktemp("video_run")
+    cmd = [sys.executable, "-m", "pipeline", "run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(tmp),
+           "--models", str(tmp / "models"), "--set", "learn.samples=1500", "--set", "video.enabled=false",
+           "--no-progress"]
+    res = subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    folder = tmp / "pyomeca_markers"
+    assert (folder / "track.npz").is_file()
+    return folder
+
+
+def _expected_frames(folder: Path, s: VideoSettings) -> int:
+    bt = load_npz_safe(folder / "track.npz")[f"{s.method}/body_times"]
+    return int(np.floor((bt[-1] - bt[0]) * s.fps + 1e-6)) + 1
+
+
+def _read_all(path: Path) -> tuple[list[np.ndarray], cv2.VideoCapture]:
+    cap = cv2.VideoCapture(str(path))
+    assert cap.isOpened(), path
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(frame)
+    return frames, cap
+
+
+def test_render_video_writes_both_readable_files(capture_folder):
+    calls: list[tuple[int, int]] = []
+    out = render_video(capture_folder, SMALL, progress=lambda done, total: calls.append((done, total)))
+    assert set(out) == {"webm", "mp4"}
+    assert out["webm"] == capture_folder / "video.webm" and out["mp4"] == capture_folder / "video.mp4"
+    n = _expected_frames(capture_folder, SMALL)
+    assert n > 20
+    assert calls and calls[-1] == (n, n)
+    for fmt, path in out.items():
+        assert path.is_file() and path.stat().st_size > 10_000, (fmt, path.stat().st_size)
+        frames, cap = _read_all(path)
+        assert abs(len(frames) - n) <= 1, (fmt, len(frames), n)
+        assert int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == SMALL.width
+        assert int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == SMALL.height
+        assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(SMALL.fps, abs=0.5)
+        cap.release()
+        first, last = frames[0], frames[-1]
+        assert first.shape == (SMALL.height, SMALL.width, 3)
+        assert float(first.std()) > 15.0, fmt  # not a blank frame
+        assert float(np.abs(first.astype(int) - last.astype(int)).mean()) > 0.5, fmt  # it moves
+    assert not [p.name for p in capture_folder.iterdir() if p.name.startswith(".video")]
+
+
+def test_render_frame_shows_motion_in_the_simulated_panel(capture_folder):
+    data = load_track(capture_folder)
+    s = VideoSettings()
+    times = data.frame_times(s)
+    a = render_frame(data, s, float(times[0]))
+    b = render_frame(data, s, float(times[len(times) // 2]))
+    assert a.shape == (720, 1280, 3) and a.dtype == np.uint8
+    sim = slice(40, 720), slice(0, int(0.6 * 1280))
+    diff = np.abs(a[sim].astype(int) - b[sim].astype(int))
+    assert (diff.max(axis=2) > 30).sum() > 200  # the arm moved, the trail grew
+    # the same time renders the same frame (the drawing is deterministic)
+    assert np.array_equal(a, render_frame(data, s, float(times[0])))
+
+
+def test_missing_or_bad_track_is_an_input_error(tmp_path):
+    with pytest.raises(InputError) as exc:
+        render_video(tmp_path, SMALL)
+    assert str(tmp_path) in str(exc.value)
+    (tmp_path / "track.npz").write_bytes(b"not a zip archive")
+    with pytest.raises(InputError) as exc:
+        load_track(tmp_path)
+    assert str(tmp_path) in str(exc.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["track.npz"]
+
+
+def test_unknown_method_is_an_input_error(capture_folder):
+    with pytest.raises(InputError, match="no method 'nope'"):
+        render_video(capture_folder, VideoSettings(width=320, height=180, method="nope"))
+
+
+def test_a_failed_render_leaves_no_temporary_file(tmp_path, capture_folder):
+    folder = tmp_path / "cap"
+    folder.mkdir()
+    (folder / "track.npz").write_bytes((capture_folder / "track.npz").read_bytes())
+
+    def stop(done, total):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        render_video(folder, VideoSettings(width=320, height=180), progress=stop)
+    assert sorted(p.name for p in folder.iterdir()) == ["track.npz"]
+
+
+def test_settings_are_checked():
+    with pytest.raises(ValueError):
+        VideoSettings(fps=0)
+    with pytest.raises(ValueError):
+        VideoSettings(formats=("avi",))
