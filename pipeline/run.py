@@ -57,6 +57,10 @@ def check_run_config(cfg: Config) -> None:
             raise ConfigError(f"run.{key}", f"must be in (0, {1.0 / cfg.track.dt:g}] Hz, got {v}")
     if cfg.run.max_duration_s is not None and not cfg.run.max_duration_s > 0:
         raise ConfigError("run.max_duration_s", f"must be > 0 or null, got {cfg.run.max_duration_s}")
+    if cfg.video.enabled:
+        from pipeline.viz.video import check_settings
+
+        check_settings(cfg.video)
 
 
 def _folder_names(files: Sequence[tuple[Path, Path]]) -> list[str]:
@@ -75,6 +79,7 @@ class _Stages:
 
         self.cfg = cfg
         self.models = models
+        self.show_progress = False
         self.character = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
         self._model = None
         self.learn_info: dict[str, Any] = {}
@@ -212,7 +217,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
     timings["plots_s"] = time.perf_counter() - t
     if cfg.video.enabled:
         t = time.perf_counter()
-        render_capture_video(folder, cfg)
+        render_capture_video(folder, cfg, show_progress=st.show_progress)
         timings["video_s"] = time.perf_counter() - t
     out = {
         "capture": name,
@@ -322,19 +327,26 @@ def _write_track(folder: Path, name: str, tracks: dict, captured: dict, plans: d
     write_track_mcap(folder / "track.mcap", doc)
 
 
-def video_settings(cfg: Config):
-    from pipeline.viz.video import VideoSettings
-
-    v = cfg.video
-    return VideoSettings(fps=v.fps, width=v.width, height=v.height, azimuth_deg=v.azimuth_deg,
-                         elevation_deg=v.elevation_deg, fov_deg=v.fov_deg, method=v.method, formats=tuple(v.formats))
-
-
-def render_capture_video(folder: Path, cfg: Config, progress=None) -> dict[str, Path]:
-    """The capture's video(s) from its ``track.npz`` (``video`` section)."""
+def render_capture_video(folder: Path, cfg: Config, show_progress: bool = False) -> dict[str, Path]:
+    """The capture's video(s) from its ``track.npz`` (``video`` section), with a progress bar of frames."""
     from pipeline.viz.video import render_video
 
-    return render_video(folder, video_settings(cfg), progress=progress)
+    if not show_progress:
+        return render_video(folder, cfg.video)
+    import sys
+
+    from tqdm import tqdm
+
+    bar = tqdm(desc=f"video {folder.name}", unit="frame", file=sys.stderr, leave=False, dynamic_ncols=True)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        return render_video(folder, cfg.video, progress=progress)
+    finally:
+        bar.close()
 
 
 def rebuild_report(run_dir: str | Path, cfg: Config, *, videos: bool = True,
@@ -351,7 +363,7 @@ def rebuild_report(run_dir: str | Path, cfg: Config, *, videos: bool = True,
     for folder in progress(folders) if progress else folders:
         plot_capture(folder)
         if videos and cfg.video.enabled:
-            render_capture_video(folder, cfg)
+            render_capture_video(folder, cfg, show_progress=progress is not None)
     return build_report(run_dir)
 
 
@@ -399,6 +411,7 @@ def run_batch(
     out_dir.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
     st = _Stages(cfg, models)
+    st.show_progress = progress is not None
     rows: list[dict[str, Any]] = []
     items = list(zip(files, names, strict=True))
     for (path, _), name in progress(items) if progress else items:

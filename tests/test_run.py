@@ -116,3 +116,21 @@ def test_subsample_command(tmp_path):
 def test_run_rejects_bad_run_config(tmp_path):
     proc = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(tmp_path), "--set", "run.methods=[dsmc, ik]")
     assert proc.returncode == 2 and "run.methods" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_report_and_compare_commands(batch):
+    _, out = batch
+    assert (out / "report.html").is_file() and (out / "cmu_12_01_walk" / "index.html").is_file()
+    assert (out / "cmu_12_01_walk" / "video.webm").stat().st_size > 1000  # dsmc run rendered it
+    before = (out / "cmu_12_01_walk" / "video.webm").stat().st_mtime_ns
+    proc = dsmc("report", str(out), "--no-video", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert f"report: {out / 'report.html'}" in proc.stdout
+    assert (out / "cmu_12_01_walk" / "video.webm").stat().st_mtime_ns == before  # --no-video kept it
+    proc = dsmc("compare", str(out), str(out), "--json", str(out / "cmp.json"), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    cmp = json.loads((out / "cmp.json").read_text())
+    diffs = cmp["captures"]["cmu_12_01_walk"]["results"]["dsmc"]["right"]
+    assert diffs["rmse_lag_m"]["diff"] == 0.0 and (out / "compare.html").is_file()
+    proc = dsmc("report", str(out / "nowhere"), "--no-progress")
+    assert proc.returncode == 2 and "nowhere" in proc.stderr and "Traceback" not in proc.stderr

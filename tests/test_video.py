@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 from dsmc_testutil import ROOT, SAMPLES
 
-from pipeline.errors import InputError
+from pipeline.errors import ConfigError, InputError
 from pipeline.types import load_npz_safe
-from pipeline.viz.video import VideoSettings, load_track, render_frame, render_video
+from pipeline.viz.video import VideoSettings, check_settings, load_track, render_frame, render_video
 
 SMALL = VideoSettings(width=640, height=360)
 
@@ -118,7 +118,9 @@ def test_a_failed_render_leaves_no_temporary_file(tmp_path, capture_folder):
 
 
 def test_settings_are_checked():
-    with pytest.raises(ValueError):
-        VideoSettings(fps=0)
-    with pytest.raises(ValueError):
-        VideoSettings(formats=("avi",))
+    with pytest.raises(ConfigError, match="video.fps"):
+        check_settings(VideoSettings(fps=0))
+    with pytest.raises(ConfigError, match="video.formats"):
+        check_settings(VideoSettings(formats=("avi",)))
+    with pytest.raises(ConfigError, match="video.width"):
+        check_settings(VideoSettings(width=641))

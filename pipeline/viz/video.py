@@ -40,7 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.errors import InputError
+from pipeline.config import VideoConfig as VideoSettings
+from pipeline.errors import ConfigError, InputError
 
 TRACK_SCHEMA = "dsmc.track"
 TRACK_SCHEMA_VERSION = 1
@@ -74,36 +75,22 @@ _MARKER = (175, 140, 105)
 _BONE = (70, 62, 56)
 
 
-@dataclass(frozen=True)
-class VideoSettings:
-    """How a capture's video is drawn (plain defaults; ``dsmc`` fills them from the ``video`` config)."""
-
-    fps: float = 30.0
-    width: int = 1280
-    height: int = 720
-    azimuth_deg: float = 35.0
-    """Camera yaw about the world Z axis; 0 looks along -X at the character's front (it faces +X)."""
-    elevation_deg: float = 12.0
-    fov_deg: float = 35.0
-    """Vertical field of view."""
-    method: str = "dsmc"
-    """The simulated character drawn; every other method's end-point path is drawn too, thinner."""
-    formats: tuple[str, ...] = ("webm", "mp4")
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.fps) and 0 < self.fps <= 240):
-            raise ValueError(f"video fps must be in (0, 240], got {self.fps}")
-        if not (160 <= self.width <= 7680 and 120 <= self.height <= 4320) or self.width % 2 or self.height % 2:
-            raise ValueError(f"video size must be even, 160..7680 x 120..4320 (4:2:0 video), got {self.width}x{self.height}")
-        if not (math.isfinite(self.fov_deg) and 5 <= self.fov_deg <= 120):
-            raise ValueError(f"video fov_deg must be in [5, 120], got {self.fov_deg}")
-        if not (math.isfinite(self.elevation_deg) and -80 <= self.elevation_deg <= 80):
-            raise ValueError(f"video elevation_deg must be in [-80, 80], got {self.elevation_deg}")
-        if not math.isfinite(self.azimuth_deg):
-            raise ValueError(f"video azimuth_deg must be finite, got {self.azimuth_deg}")
-        bad = [f for f in self.formats if f not in _CODECS]
-        if bad or len(set(self.formats)) != len(self.formats):
-            raise ValueError(f"video formats must be distinct names from {', '.join(_CODECS)}; got {list(self.formats)}")
+def check_settings(s: VideoSettings) -> None:
+    """Raise ConfigError (one line naming the ``video`` key) for settings no video can be made with."""
+    rules = [
+        ("fps", math.isfinite(s.fps) and 0 < s.fps <= 240, f"must be in (0, 240], got {s.fps}"),
+        ("width", 160 <= s.width <= 7680 and s.width % 2 == 0, f"must be even, 160..7680 (4:2:0 video), got {s.width}"),
+        ("height", 120 <= s.height <= 4320 and s.height % 2 == 0, f"must be even, 120..4320, got {s.height}"),
+        ("fov_deg", math.isfinite(s.fov_deg) and 5 <= s.fov_deg <= 120, f"must be in [5, 120], got {s.fov_deg}"),
+        ("elevation_deg", math.isfinite(s.elevation_deg) and -80 <= s.elevation_deg <= 80,
+         f"must be in [-80, 80], got {s.elevation_deg}"),
+        ("azimuth_deg", math.isfinite(s.azimuth_deg), f"must be finite, got {s.azimuth_deg}"),
+        ("formats", all(f in _CODECS for f in s.formats) and len(set(s.formats)) == len(s.formats) > 0,
+         f"must be distinct names from {', '.join(_CODECS)}; got {list(s.formats)}"),
+    ]
+    for key, ok, why in rules:
+        if not ok:
+            raise ConfigError(f"video.{key}", why)
 
 
 @dataclass(frozen=True, eq=False)
@@ -874,6 +861,7 @@ def _open_writer(cv2, path: Path, fmt: str, fps: float, size: tuple[int, int], f
 def _renderer(data: TrackData, settings: VideoSettings) -> _Renderer:
     r = data._renderers.get(settings)
     if r is None:
+        check_settings(settings)
         r = data._renderers[settings] = _Renderer(data, settings)
     return r
 
@@ -883,7 +871,7 @@ def render_frame(data: TrackData, settings: VideoSettings, t: float) -> np.ndarr
     return _renderer(data, settings).frame(float(t))
 
 
-def render_video(folder: str | Path, settings: VideoSettings = VideoSettings(),
+def render_video(folder: str | Path, settings: VideoSettings | None = None,
                  progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
     """Render ``folder/video.<fmt>`` for each of ``settings.formats`` (webm: VP9, mp4: mp4v) from
     ``folder/track.npz``, atomically (a temporary name in the same folder, then a rename).
@@ -892,6 +880,7 @@ def render_video(folder: str | Path, settings: VideoSettings = VideoSettings(),
     RuntimeError naming the codec where OpenCV cannot open its encoder. ``progress(done, total)``
     is called every few frames and at the end.
     """
+    settings = VideoSettings() if settings is None else settings
     import cv2
 
     folder = Path(folder)
