@@ -88,6 +88,8 @@ run:                     # dsmc run: the whole pipeline per capture
   record_hz: 200.0       # joint states, torques and end points recorded at this rate
   body_hz: 30.0          # body transforms recorded at this rate (Foxglove, videos)
   max_duration_s: null   # track at most this much of each capture (null: all of it)
+  time_limit_factor: 10.0  # a capture running longer than factor x its duration + base is stopped, failed
+  time_limit_base_s: 60.0
 
 video:                   # stage 6: a video per capture, drawn from the recorded body transforms
   enabled: true          # false: plots and report pages only

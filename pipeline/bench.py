@@ -492,3 +492,33 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
             }
         results.append(entry)
     return {"benchmark": "track", "character": ch.name, "results": results, "machine": _machine()}
+
+
+def bench_batch(
+    cfg: Config, inputs: Sequence[str], *, workers: Sequence[int] = (1, 2), executor: str = "local",
+    models: str | None = None,
+) -> dict[str, Any]:
+    """Batch throughput: capture-seconds processed per wall-second with each worker count, on fresh
+    output folders (``--force``), and the scaling efficiency against one worker (its speed-up over one
+    worker, divided by the count). The map is learned before the first timing."""
+    import tempfile
+
+    from pipeline.batch import run_batch, scaling
+
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="dsmc-bench-batch-") as tmp:
+        for n in workers:
+            t0 = time.perf_counter()
+            res = run_batch(inputs, Path(tmp) / f"w{n}", cfg, jobs=n, executor=executor, force=True, models=models,
+                            progress=False)
+            wall = time.perf_counter() - t0
+            cap_s = sum(float(r.get("duration_s") or 0.0) for r in res.rows if r["status"] == "ok")
+            runs.append({
+                "workers": n, "wall_s": wall, "captures": len(res.rows),
+                "ok": sum(r["status"] == "ok" for r in res.rows), "capture_seconds": cap_s,
+                "capture_seconds_per_wall_second": cap_s / wall if wall > 0 else None,
+            })
+    one = next((r for r in runs if r["workers"] == 1), None)
+    for r in runs:
+        r["scaling_efficiency"] = scaling(one["wall_s"], r["wall_s"], r["workers"]) if one else None
+    return {"benchmark": "batch", "executor": executor, "video": cfg.video.enabled, "runs": runs, "machine": _machine()}

@@ -82,6 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="capture files, folders or globs")
     p.add_argument("--out", required=True, metavar="DIR", help="results folder (DIR/<capture>/, summary.csv, run.json)")
     p.add_argument("--models", metavar="DIR", help="model cache folder (default: data/models in a checkout)")
+    p.add_argument("--jobs", "-j", type=int, metavar="N", help="captures in parallel (default: all cores)")
+    p.add_argument("--executor", choices=("local", "dask"), default="local",
+                   help="local processes, or a Dask cluster (a LocalCluster on 127.0.0.1 unless --scheduler)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="with --executor dask: an existing scheduler, e.g. tcp://host:8786")
+    p.add_argument("--force", action="store_true", help="redo every capture, even those whose outputs are up to date")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar and no per-capture table")
+    p.add_argument("--log-json", metavar="FILE", help="append one JSON line per capture event to FILE")
 
     p = sub.add_parser("report", parents=[common], help="rebuild plots, videos and the HTML report of a dsmc run folder")
     p.add_argument("dir", metavar="DIR", help="a dsmc run --out folder")
@@ -124,6 +131,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("track", parents=[common], help="wall time of tracking whole captures, per method")
     b.add_argument("inputs", nargs="+", metavar="INPUT")
+    b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
+    b.add_argument("--json", metavar="FILE", help="write the results here")
+    b = bsub.add_parser("batch", parents=[common], help="dsmc run throughput with 1 and 2 workers, scaling efficiency")
+    b.add_argument("inputs", nargs="*", metavar="INPUT", help="files or folders (default: data/samples)")
+    b.add_argument("--workers", default="1,2", metavar="N[,N...]")
+    b.add_argument("--executor", choices=("local", "dask"), default="local")
     b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("map", parents=[common], help="learned map: query latency, learning throughput, memory")
@@ -264,8 +277,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from pipeline import bench
 
     cfg = _config(args)
+    samples_dir = str(Path(__file__).resolve().parent.parent / "data" / "samples")
     if args.bench == "ingest":
-        inputs = args.inputs or [str(Path(__file__).resolve().parent.parent / "data" / "samples")]
+        inputs = args.inputs or [samples_dir]
         result = bench.bench_ingest(inputs, cfg, repeat=args.repeat, progress=_progress(not args.no_progress, "bench ingest"))
         print(bench.format_ingest_table(result))
     elif args.bench == "reach":
@@ -329,6 +343,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 f"(+{100 * result[f'{k}_overhead']:.0f}%; its {result['kin_hz']:.0f} Hz kinematic loop "
                 f"+{100 * result[f'{k}_kinematic_share']:.0f}% of bare stepping)"
             )
+    elif args.bench == "batch":
+        try:
+            workers = [int(x) for x in args.workers.split(",") if x.strip()]
+        except ValueError:
+            raise UsageError("--workers", f"{args.workers!r}: expected N[,N...]") from None
+        if not workers or min(workers) < 1:
+            raise UsageError("--workers", "worker counts must be positive")
+        result = bench.bench_batch(cfg, args.inputs or [samples_dir], workers=workers,
+                                   executor=args.executor, models=args.models)
+        for r in result["runs"]:
+            eff = r["scaling_efficiency"]
+            print(f"{r['workers']} worker(s): {r['capture_seconds']:.1f} capture-s in {r['wall_s']:.1f} s = "
+                  f"{r['capture_seconds_per_wall_second']:.2f} capture-s per s"
+                  + (f", scaling efficiency {100 * eff:.0f}%" if eff is not None and r["workers"] > 1 else ""))
     elif args.bench == "track":
         result = bench.bench_track(cfg, args.inputs, models=args.models)
         for r in result["results"]:
@@ -352,7 +380,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for learner, r in result["learn"].items():
             print(f"learning ({learner}): {r['samples_per_s']:.0f} samples/s, {r['candidates_per_s']:.0f} candidates/s")
     else:
-        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track")
+        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track, batch")
     if args.json:
         from pipeline.types import write_bytes_atomic
 
@@ -394,30 +422,40 @@ def _batch_exit(rows) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from pipeline.run import run_batch
+    from pipeline.batch import run_batch
 
     cfg = _config(args)
     out = Path(args.out)
-    rows = run_batch(
-        args.inputs, out, cfg, models=args.models, debug=args.debug,
-        progress=_progress(not args.no_progress, "run"),
+    res = run_batch(
+        args.inputs, out, cfg, jobs=args.jobs, executor=args.executor, scheduler=args.scheduler,
+        force=args.force, models=args.models, debug=args.debug,
+        progress=not (args.no_progress or args.quiet), log_json=args.log_json,
     )
+    rows = res.rows
     for r in rows:
         if r["status"] != "ok":
             print(f"error: {r['error']}", file=sys.stderr)
-    width = max(len(r["capture"]) for r in rows)
-    for r in rows:
-        line = f"{r['capture']:<{width}}  {r['status']:<6}"
-        for m, arms in r.get("results", {}).items():
-            for side, v in arms.items():
-                rel = v.get("rmse_lag_rel")
-                line += (
-                    f"  {m}/{side}: rmse_lag {100 * rel:.1f}% L, {v['targets_reached']}/{v['targets']} targets"
-                    if rel is not None and rel == rel else f"  {m}/{side}: -"
-                )
-        print(line)
+    if not args.quiet:
+        width = max(len(r["capture"]) for r in rows)
+        for r in rows:
+            line = f"{r['capture']:<{width}}  {'skipped' if r.get('skipped') else r['status']:<7}"
+            for m, arms in r.get("results", {}).items():
+                for side, v in arms.items():
+                    rel = v.get("rmse_lag_rel")
+                    line += (
+                        f"  {m}/{side}: rmse_lag {100 * rel:.1f}% L, {v['targets_reached']}/{v['targets']} targets"
+                        if rel is not None and rel == rel else f"  {m}/{side}: -"
+                    )
+            print(line)
+        total = sum(res.stage_seconds.values())
+        if total > 0:
+            parts = ", ".join(f"{k} {v:.1f} s ({100 * v / total:.0f}%)" for k, v in
+                              sorted(res.stage_seconds.items(), key=lambda kv: -kv[1]))
+            print(f"time by stage (all captures): {parts}")
     ok = sum(r["status"] == "ok" for r in rows)
-    print(f"{ok} of {len(rows)} captures ok; results in {out} (summary: {out / 'summary.csv'}, manifest: {out / 'run.json'})")
+    skipped = f", {res.skipped} up to date and skipped" if res.skipped else ""
+    print(f"{ok} of {len(rows)} captures ok{skipped} in {res.seconds:.1f} s; results in {out} "
+          f"(summary: {out / 'summary.csv'}, manifest: {out / 'run.json'})")
     print(f"report: {out / 'report.html'}")
     return _batch_exit(rows)
 

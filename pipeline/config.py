@@ -179,6 +179,10 @@ class RunConfig:
     """Rate at which body transforms are recorded (for Foxglove and the videos), Hz."""
     max_duration_s: float | None = None
     """Track at most this much of each capture (from its start), s; null tracks all of it."""
+    time_limit_factor: float = 10.0
+    """A capture still running after this many times its duration, plus time_limit_base_s, is stopped and recorded as failed."""
+    time_limit_base_s: float = 60.0
+    """The fixed part of each capture's time limit, s (start-up, learning the map is done before)."""
 
 
 @dataclass(frozen=True)

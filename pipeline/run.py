@@ -80,6 +80,7 @@ class _Stages:
         self.cfg = cfg
         self.models = models
         self.show_progress = False
+        self.progress_file: str | None = None
         self.character = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
         self._model = None
         self.learn_info: dict[str, Any] = {}
@@ -173,6 +174,9 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
     pr = prepare(path, cfg, ch)
     capture, lm, rt, plans, captured, sub_stats, targets_json, timings = (
         pr.capture, pr.lm, pr.retargeted, pr.plans, pr.captured, pr.subsample, pr.targets_json, pr.timings)
+    if st.progress_file:
+        # The batch sets this capture's time limit from its duration, known only now.
+        write_bytes_atomic(Path(st.progress_file), json.dumps({"duration_s": capture.duration_s}).encode())
 
     folder = out_dir / name
     folder.mkdir(parents=True, exist_ok=True)
@@ -393,53 +397,47 @@ def _finite(v: Any) -> Any:
     return v
 
 
-def run_batch(
-    inputs: Sequence[str],
-    out_dir: str | Path,
-    cfg: Config,
-    *,
-    models: str | Path | None = None,
-    debug: bool = False,
-    progress: Callable[[Iterable], Iterable] | None = None,
-    note: Callable[[str], None] | None = None,
-) -> list[dict[str, Any]]:
-    """Run every input; returns one summary dict per input (``capture``, ``file``, ``status``, ``error``...)."""
-    check_run_config(cfg)
-    files = expand_inputs(inputs)
-    names = _folder_names(files)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    t_all = time.perf_counter()
-    st = _Stages(cfg, models)
-    st.show_progress = progress is not None
-    rows: list[dict[str, Any]] = []
-    items = list(zip(files, names, strict=True))
-    for (path, _), name in progress(items) if progress else items:
-        t = time.perf_counter()
-        try:
-            m = run_one(path, name, out_dir, st, note)
-        except PipelineError as exc:
-            m = {"capture": name, "file": str(path), "status": "failed", "error": str(exc)}
-        except Exception as exc:  # one capture's bug must not cost the batch its other results
-            if debug:
-                raise
-            m = {"capture": name, "file": str(path), "status": "failed",
-                 "error": f"{path}: internal error: {type(exc).__name__}: {exc}",
-                 "internal": True, "traceback": traceback.format_exc()}
-        m["seconds"] = time.perf_counter() - t
-        m.setdefault("sha256", _sha256(path))
-        rows.append(m)
-        if m["status"] == "failed" and "results" not in m:
-            folder = out_dir / name
-            folder.mkdir(parents=True, exist_ok=True)
-            write_bytes_atomic(folder / "metrics.json", (json.dumps(_finite(m), indent=2) + "\n").encode())
-        # Rewritten after every capture, so an interrupted batch still says what it did.
-        _write_summary(out_dir, rows)
-        _write_manifest(out_dir, cfg, rows, st, time.perf_counter() - t_all)
-    from pipeline.report import build_report
+def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool = False) -> dict[str, Any]:
+    """One capture, isolated from the rest of the batch: the ``metrics.json`` dict (written, also for a
+    failure: ``status: "failed"`` with its ``error``); an unexpected exception becomes an internal error."""
+    t = time.perf_counter()
+    try:
+        m = run_one(path, name, out_dir, st)
+    except PipelineError as exc:
+        m = {"capture": name, "file": str(path), "status": "failed", "error": str(exc)}
+    except Exception as exc:  # one capture's bug must not cost the batch its other results
+        if debug:
+            raise
+        m = {"capture": name, "file": str(path), "status": "failed",
+             "error": f"{path}: internal error: {type(exc).__name__}: {exc}",
+             "internal": True, "traceback": traceback.format_exc()}
+    m["seconds"] = time.perf_counter() - t
+    m.setdefault("sha256", _sha256(path))
+    m["provenance"] = provenance(path, st.cfg, m["sha256"])
+    if "results" not in m:
+        write_failed(out_dir / name, m)
+    else:
+        # Rewritten with the provenance, which says the capture's outputs are complete (written last).
+        write_bytes_atomic(out_dir / name / "metrics.json", (json.dumps(_finite(m), indent=2) + "\n").encode())
+    return m
 
-    build_report(out_dir)
-    return rows
+
+def clean_temporaries(folder: Path) -> None:
+    """Remove what an interrupted run left half-written in a capture folder (atomic writes leave only
+    hidden ``.<name>.*.tmp*`` files behind, never a damaged result)."""
+    if folder.is_dir():
+        for p in list(folder.glob(".*.tmp*")) + list(folder.glob("plots/.*.tmp*")):
+            p.unlink(missing_ok=True)
+
+
+def provenance(path: Path, cfg: Config, sha256: str | None = None) -> dict[str, Any]:
+    """What a capture's results depend on: the input's bytes, the resolved config, the code version."""
+    return {"input_sha256": sha256 or _sha256(path), "config_sha256": cfg.digest(), "code_version": __version__}
+
+
+def write_failed(folder: Path, m: dict[str, Any]) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    write_bytes_atomic(folder / "metrics.json", (json.dumps(_finite(m), indent=2) + "\n").encode())
 
 
 def subsample_batch(
@@ -475,7 +473,7 @@ def subsample_batch(
     return rows
 
 
-def _write_summary(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+def write_summary(out_dir: Path, rows: list[dict[str, Any]]) -> None:
     cfg_methods = sorted({m for r in rows for m in r.get("results", {})}, key=lambda m: METHODS.index(m))
     fields = ["capture", "file", "status", "error", "frames", "duration_s"]
     for m in cfg_methods or list(METHODS):
@@ -500,7 +498,7 @@ def _write_summary(out_dir: Path, rows: list[dict[str, Any]]) -> None:
     write_bytes_atomic(out_dir / "summary.csv", buf.getvalue().encode())
 
 
-def _write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: _Stages, seconds: float) -> None:
+def write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: _Stages, seconds: float) -> None:
     doc = {
         "schema": "dsmc.run",
         "schema_version": 1,
@@ -511,7 +509,8 @@ def _write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: 
         "model": {k: st.learn_info.get(k) for k in ("path", "key", "cached", "original_learn_seconds")} if st.learn_info else None,
         "inputs": [{"file": r["file"], "sha256": r.get("sha256")} for r in rows],
         "captures": [
-            {k: r.get(k) for k in ("capture", "file", "status", "error", "seconds", "timings")} for r in rows
+            {k: r.get(k) for k in ("capture", "file", "status", "error", "seconds", "timings", "provenance", "skipped")}
+            for r in rows
         ],
         "seconds": seconds,
     }

@@ -1,0 +1,363 @@
+"""`dsmc run` over many captures: local processes or a Dask cluster, resumable, each capture isolated.
+
+The only module that imports dask. Every capture runs in a child process (``pipeline.worker``) that
+carries paths and the frozen config, and loads the learned map from the cache the parent filled
+before the fan-out. A child that crashes, or runs past its time limit (``run.time_limit_factor`` x
+the capture's duration + ``run.time_limit_base_s``), is killed and its capture recorded as failed;
+the others go on. Each capture's ``metrics.json`` is written last and records the input's sha256,
+the resolved config's sha256 and the code version, so a rerun skips the captures whose outputs are
+up to date (``--force`` redoes them) and redoes the rest; every file is written atomically, so a run
+killed at any moment leaves no damaged output. The children run single-threaded numerics, so the
+results do not depend on the executor.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import Config
+from pipeline.errors import ConfigError, UsageError
+
+EXECUTORS = ("local", "dask")
+_POLL_S = 0.1
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+@dataclass
+class Job:
+    """One capture to run: where it comes from and goes, and how its child process is told."""
+
+    input: str
+    name: str
+    out_dir: str
+    config: str
+    models: str | None
+    debug: bool
+    time_limit_factor: float
+    time_limit_base_s: float
+    workdir: str
+
+    def files(self) -> tuple[Path, Path]:
+        base = Path(self.workdir) / self.name
+        return base.with_suffix(".job.json"), base.with_suffix(".progress.json")
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """Run one capture in a child process and return its ``metrics.json`` dict (a failure dict when the
+    child crashed or ran out of time). Runs in the parent (local executor) or on a Dask worker."""
+    job_file, progress = job.files()
+    progress.unlink(missing_ok=True)
+    job_file.write_text(json.dumps({
+        "input": job.input, "name": job.name, "out_dir": job.out_dir, "config": job.config, "models": job.models,
+        "debug": job.debug, "progress": str(progress),
+    }))
+    env = dict(os.environ)
+    for k in _THREAD_ENV:
+        env[k] = "1"  # the same numerics wherever the capture runs
+    t0 = time.monotonic()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.worker", str(job_file)], env=env, stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE if not job.debug else None, start_new_session=True, preexec_fn=_die_with_parent,
+    )
+    limit = job.time_limit_base_s + job.time_limit_factor * 60.0  # until the duration is known
+    known = False
+    reason = ""
+    while True:
+        try:
+            proc.wait(timeout=_POLL_S)
+            break
+        except subprocess.TimeoutExpired:
+            pass
+        if not known and progress.exists():
+            try:
+                duration = float(json.loads(progress.read_text())["duration_s"])
+                limit, known = job.time_limit_base_s + job.time_limit_factor * duration, True
+            except (OSError, ValueError, KeyError):
+                pass
+        if time.monotonic() - t0 > limit:
+            _kill(proc)
+            reason = f"over its time limit of {limit:.0f} s ({job.time_limit_factor:g} x its duration + {job.time_limit_base_s:g} s)"
+            break
+    stderr = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+    seconds = time.monotonic() - t0
+    metrics_path = Path(job.out_dir) / job.name / "metrics.json"
+    if not reason and proc.returncode == 0 and metrics_path.exists():
+        m = json.loads(metrics_path.read_text())
+        m["seconds"] = seconds
+        return m
+    if not reason:
+        code = proc.returncode
+        reason = f"crashed ({signal.Signals(-code).name})" if code < 0 else f"worker exited with status {code}"
+        tail = [ln for ln in stderr.strip().splitlines() if ln.strip()][-1:]
+        if tail:
+            reason += f": {tail[0][:300]}"
+    from pipeline.run import _sha256, write_failed
+
+    m = {"capture": job.name, "file": job.input, "status": "failed", "error": f"{job.input}: {reason}",
+         "seconds": seconds, "sha256": _sha256(Path(job.input))}
+    write_failed(Path(job.out_dir) / job.name, m)
+    return m
+
+
+def _die_with_parent() -> None:
+    """Linux: a child dies with the process that started it, so a killed batch leaves no orphans."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+    proc.wait()
+
+
+# ---------------------------------------------------------------------------------------------
+# Planning: what is up to date
+# ---------------------------------------------------------------------------------------------
+
+
+def up_to_date(folder: Path, input_path: Path, cfg: Config) -> dict[str, Any] | None:
+    """The capture's stored ``metrics.json`` when its outputs are complete and were made from these
+    input bytes, this config and this code version; else None."""
+    from pipeline.run import provenance
+
+    try:
+        m = json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(m, dict) or m.get("status") != "ok" or "provenance" not in m:
+        return None
+    if m["provenance"] != provenance(input_path, cfg):
+        return None
+    needed = ["track.npz", "track.mcap", "targets.json", "plots/thumbnail.png"]
+    if cfg.video.enabled:
+        needed += [f"video.{f}" for f in cfg.video.formats]
+    return m if all((folder / n).is_file() for n in needed) else None
+
+
+# ---------------------------------------------------------------------------------------------
+# The batch
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class BatchResult:
+    rows: list[dict[str, Any]]
+    seconds: float
+    skipped: int = 0
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+
+
+def run_batch(
+    inputs: Sequence[str],
+    out_dir: str | Path,
+    cfg: Config,
+    *,
+    jobs: int | None = None,
+    executor: str = "local",
+    scheduler: str | None = None,
+    force: bool = False,
+    models: str | Path | None = None,
+    debug: bool = False,
+    progress: bool = True,
+    log_json: str | Path | None = None,
+) -> BatchResult:
+    """Run every input (see the module docstring); returns the per-capture rows in input order."""
+    from pipeline.ingest import expand_inputs
+    from pipeline.run import _folder_names, _Stages, check_run_config, write_manifest, write_summary
+
+    check_run_config(cfg)
+    if executor not in EXECUTORS:
+        raise UsageError("--executor", f"must be one of {', '.join(EXECUTORS)}, got {executor!r}")
+    if scheduler and executor != "dask":
+        raise UsageError("--scheduler", "applies to --executor dask")
+    n_jobs = jobs if jobs is not None else (os.cpu_count() or 1)
+    if n_jobs < 1:
+        raise UsageError("--jobs", f"must be at least 1, got {n_jobs}")
+    if not (cfg.run.time_limit_factor > 0 and cfg.run.time_limit_base_s > 0):
+        raise ConfigError("run.time_limit_factor", "the time limit's factor and base must be > 0")
+    files = expand_inputs(inputs)
+    names = _folder_names(files)
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    t_all = time.perf_counter()
+    log = _Log(log_json)
+
+    # The map is learned (or found in the cache) once, here, before the fan-out.
+    st = _Stages(cfg, models)
+    if "dsmc" in cfg.run.methods:
+        st.model()
+    models_dir = str(Path(st.learn_info["path"]).parent) if st.learn_info else (str(models) if models else None)
+
+    work = out / ".dsmc"
+    work.mkdir(exist_ok=True)
+    cfg_file = work / "config.json"
+    from pipeline.types import write_bytes_atomic
+
+    write_bytes_atomic(cfg_file, json.dumps(cfg.to_json(), indent=1).encode())
+
+    rows: dict[int, dict[str, Any]] = {}
+    todo: list[tuple[int, Job]] = []
+    for i, ((path, _), name) in enumerate(zip(files, names, strict=True)):
+        done = None if force else up_to_date(out / name, path, cfg)
+        if done is not None:
+            done["skipped"] = True
+            rows[i] = done
+            log.event("skipped", done)
+            continue
+        todo.append((i, Job(str(path.resolve()), name, str(out), str(cfg_file), models_dir, debug,
+                            cfg.run.time_limit_factor, cfg.run.time_limit_base_s, str(work))))
+
+    bar = _Bar(len(files), len(rows), progress)
+
+    def finished(i: int, m: dict[str, Any]) -> None:
+        rows[i] = m
+        bar.done(m["status"] != "ok")
+        log.event("done" if m["status"] == "ok" else "failed", m)
+        ordered = [rows[k] for k in sorted(rows)]
+        # Rewritten after every capture, so an interrupted batch still says what it did.
+        write_summary(out, ordered)
+        write_manifest(out, cfg, ordered, st, time.perf_counter() - t_all)
+
+    for _, job in todo:
+        log.event("queued", {"capture": job.name, "file": job.input})
+    if todo:
+        if executor == "local":
+            _run_local(todo, n_jobs, finished, bar)
+        else:
+            _run_dask(todo, n_jobs, scheduler, finished, bar)
+    bar.close()
+    ordered = [rows[k] for k in sorted(rows)]
+    write_summary(out, ordered)
+    write_manifest(out, cfg, ordered, st, time.perf_counter() - t_all)
+    from pipeline.report import build_report
+
+    build_report(out)
+    stages: dict[str, float] = {}
+    for r in ordered:
+        if r.get("skipped"):
+            continue
+        for k, v in (r.get("timings") or {}).items():
+            stages[k.removesuffix("_s")] = stages.get(k.removesuffix("_s"), 0.0) + float(v)
+    log.close()
+    return BatchResult(ordered, time.perf_counter() - t_all, sum(bool(r.get("skipped")) for r in ordered), stages)
+
+
+def _run_local(todo: list[tuple[int, Job]], n_jobs: int, finished: Callable, bar: _Bar) -> None:
+    from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+
+    # Threads only wait on the children; each capture's work is in its own process.
+    with ThreadPoolExecutor(max_workers=n_jobs) as pool:
+        pending = {}
+        queue = list(todo)
+        while queue or pending:
+            while queue and len(pending) < n_jobs:
+                i, job = queue.pop(0)
+                pending[pool.submit(run_job, job)] = i
+                bar.running(len(pending))
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for f in done:
+                i = pending.pop(f)
+                finished(i, f.result())
+            bar.running(len(pending))
+
+
+def _run_dask(todo: list[tuple[int, Job]], n_jobs: int, scheduler: str | None, finished: Callable, bar: _Bar) -> None:
+    import logging
+
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise UsageError("--executor", "dask is not installed: pip install 'dsmc-pipeline[dask]'") from None
+
+    cluster = None
+    if scheduler:
+        client = Client(scheduler)
+    else:
+        cluster = LocalCluster(n_workers=n_jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, silence_logs=logging.ERROR)
+        client = Client(cluster)
+    try:
+        futures = {client.submit(run_job, job, pure=False, key=f"dsmc-{job.name}-{i}"): i for i, job in todo}
+        bar.running(min(len(futures), n_jobs))
+        left = len(futures)
+        for f in as_completed(futures):
+            finished(futures[f], f.result())
+            left -= 1
+            bar.running(min(left, n_jobs))
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+class _Bar:
+    """One overall progress bar: done, failed, running, ETA."""
+
+    def __init__(self, total: int, already: int, enabled: bool):
+        self.failed = 0
+        self.n_running = 0
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=already, desc="run", unit="capture", file=sys.stderr,
+                            dynamic_ncols=True, disable=None)
+            self._post()
+
+    def _post(self) -> None:
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"failed {self.failed}, running {self.n_running}")
+
+    def running(self, n: int) -> None:
+        self.n_running = n
+        self._post()
+
+    def done(self, failed: bool) -> None:
+        self.failed += int(failed)
+        if self.bar is not None:
+            self.bar.update(1)
+        self._post()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class _Log:
+    """``--log-json FILE``: one JSON object per line and event (queued, skipped, done, failed)."""
+
+    def __init__(self, path: str | Path | None):
+        self.fh = open(path, "a", buffering=1) if path else None  # noqa: SIM115 - open for the batch's life
+
+    def event(self, kind: str, m: dict[str, Any]) -> None:
+        if self.fh is None:
+            return
+        rec = {"time": time.time(), "event": kind, "capture": m.get("capture"), "file": m.get("file"),
+               "status": m.get("status"), "error": m.get("error") or None, "seconds": m.get("seconds")}
+        self.fh.write(json.dumps({k: v for k, v in rec.items() if v is not None or k == "error"}) + "\n")
+
+    def close(self) -> None:
+        if self.fh is not None:
+            self.fh.close()
+
+
+def scaling(seconds_1: float, seconds_n: float, n: int) -> float:
+    """Scaling efficiency of ``n`` workers: the speed-up over one worker, divided by ``n``."""
+    return (seconds_1 / seconds_n) / n if seconds_n > 0 else math.nan
