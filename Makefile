@@ -10,7 +10,7 @@ OUT    ?= out
 SAMPLES := data/samples
 DSMC   := $(BIN)/dsmc
 
-.PHONY: help setup demo test bench bench-fig3 lint ingest subsample inspect report learn clean
+.PHONY: help setup demo test bench bench-fig3 fuzz lint ingest subsample inspect report learn clean
 
 help:  ## Show this help
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  \033[1m%-11s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -51,6 +51,9 @@ bench-fig3: $(STAMP)  ## Figure 3: DSMC reach failures against map size, both le
 	$(DSMC) bench reach --controller dsmc --learner naive --character paper6dof --protocol full --samples 20000,80000 --targets 1000 --json $(OUT)/bench/fig3_naive_full.json
 	$(DSMC) bench reach --controller dsmc --learner active --character paper6dof --protocol full --samples 20000,80000 --targets 1000 --json $(OUT)/bench/fig3_active_full.json
 	$(DSMC) bench plot $(OUT)/bench/fig3_naive_central.json $(OUT)/bench/fig3_active_central.json --out $(OUT)/bench/fig3.png
+
+fuzz: $(STAMP)  ## Fuzz every reader with mutated sample files for FUZZ_SECONDS (default 180); bug inputs kept in out/fuzz
+	$(BIN)/python -m pipeline.fuzz --seconds $(or $(FUZZ_SECONDS),180) --json $(OUT)/fuzz/fuzz.json --keep $(OUT)/fuzz
 
 lint: $(STAMP)  ## Lint with ruff
 	$(BIN)/ruff check pipeline tests

@@ -76,6 +76,8 @@ retarget:                # stage 2: hand paths in the character's shoulder frame
   reach_fraction: 0.97   # targets beyond this fraction of the arm length from the shoulder are pulled back (counted)
   max_gap_s: 0.1         # gaps up to this long are interpolated; longer ones split the path into segments
   min_segment_s: 0.25    # shorter segments are dropped (with a warning)
+  spike_speed_mps: 10.0  # a one-frame spike leaving both neighbours faster than this (m/s) becomes a gap (counted, warned)
+  freeze_s: 1.0          # a landmark point exactly still for longer than this while the others move is reported (warning)
 
 subsample:               # stage 3: adaptive sub-sampling into via-point targets (DPPLA-style)
   tolerance_rel: 0.01    # max synchronous error of the piecewise-linear reconstruction, fraction of arm length

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import Config
-from pipeline.errors import ConfigError, UsageError
+from pipeline.errors import UsageError
 
 EXECUTORS = ("local", "dask")
 _POLL_S = 0.1
@@ -180,7 +180,14 @@ def run_batch(
 ) -> BatchResult:
     """Run every input (see the module docstring); returns the per-capture rows in input order."""
     from pipeline.ingest import expand_inputs
-    from pipeline.run import _folder_names, _Stages, check_run_config, write_manifest, write_summary
+    from pipeline.run import (
+        _folder_names,
+        _Stages,
+        check_out_dir,
+        check_run_config,
+        write_manifest,
+        write_summary,
+    )
 
     check_run_config(cfg)
     if executor not in EXECUTORS:
@@ -190,12 +197,11 @@ def run_batch(
     n_jobs = jobs if jobs is not None else (os.cpu_count() or 1)
     if n_jobs < 1:
         raise UsageError("--jobs", f"must be at least 1, got {n_jobs}")
-    if not (cfg.run.time_limit_factor > 0 and cfg.run.time_limit_base_s > 0):
-        raise ConfigError("run.time_limit_factor", "the time limit's factor and base must be > 0")
+    if Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise UsageError("--out", f"{out_dir} exists and is not a folder")
     files = expand_inputs(inputs)
     names = _folder_names(files)
-    out = Path(out_dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_out_dir(Path(out_dir).resolve())
     t_all = time.perf_counter()
     log = _Log(log_json)
 

@@ -251,7 +251,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
         for bar in bars:
             bar.close()
     st = info["stats"]
-    for w in st["warnings"]:
+    for w in list(info.get("warnings", [])) + list(st["warnings"]):
         print(f"warning: {character.name}: {w}", file=sys.stderr)
     what = (
         f"reused the cached map (learned in {info['original_learn_seconds']:.1f} s)"

@@ -13,6 +13,7 @@ import dataclasses
 import hashlib
 import inspect
 import json
+import math
 import textwrap
 import types
 import typing
@@ -151,6 +152,10 @@ class RetargetConfig:
     """Gaps up to this long are interpolated linearly; longer ones split the path into separately tracked segments."""
     min_segment_s: float = 0.25
     """Segments shorter than this (after splitting at long gaps) are dropped, with a warning."""
+    spike_speed_mps: float = 10.0
+    """A one-frame spike (teleporting marker): a sample that leaves both neighbours faster than this, m/s, while they stay close to each other, is made a gap (counted, with a warning)."""
+    freeze_s: float = 1.0
+    """A landmark point that stays exactly still for longer than this, s, while the others move, is reported as frozen (a warning; the data are kept)."""
 
 
 @dataclass(frozen=True)
@@ -459,7 +464,9 @@ def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -
             build_section(cls, {key: values[key]}, where, name)
         sections[name] = build_section(cls, values, "config", name)
     _check_landmarks(sections["landmarks"], origin)
-    return Config(**sections)
+    cfg = Config(**sections)
+    _check_ranges(cfg, origin)
+    return cfg
 
 
 def _check_landmarks(lm: LandmarksConfig, origin: Mapping[tuple[str, str], str]) -> None:
@@ -474,6 +481,155 @@ def _check_landmarks(lm: LandmarksConfig, origin: Mapping[tuple[str, str], str])
             where = origin.get(("landmarks", "mapping"), "config")
             raise ConfigError(where, f"landmarks.mapping: unknown landmark {key!r}; valid: {', '.join(LANDMARKS)}")
 
+
+# ---------------------------------------------------------------------------------------------
+# Range checks: every value a stage cannot use is a one-line ConfigError naming its key, at load
+# ---------------------------------------------------------------------------------------------
+
+RUN_METHODS = ("dsmc", "jacobian")
+"""The controllers ``run.methods`` may name."""
+
+_Rule = tuple[str, Any, bool, str]  # (key, value, ok, why)
+
+
+def _fin(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _gt(v: Any, lo: float, hi: float = math.inf) -> bool:
+    """``lo < v <= hi``, finite."""
+    return _fin(v) and lo < v <= hi
+
+
+def _ge(v: Any, lo: float, hi: float = math.inf) -> bool:
+    """``lo <= v <= hi``, finite."""
+    return _fin(v) and lo <= v <= hi
+
+
+def _opt(v: Any, ok: bool) -> bool:
+    return v is None or ok
+
+
+def learn_rules(c: LearnConfig) -> list[_Rule]:
+    """The ``learn`` range rules (also used by ``pipeline.learn.check_config``)."""
+    return [
+        ("samples", c.samples, 1 <= c.samples <= 10_000_000, "must be in [1, 10000000]"),
+        ("seed", c.seed, 0 <= c.seed < 2**63, "must be in [0, 2^63)"),
+        ("step_rad", c.step_rad, _gt(c.step_rad, 0.0, 0.5), "must be in (0, 0.5] rad"),
+        ("eps_start", c.eps_start, _gt(c.eps_start, 0.0), "must be > 0"),
+        ("eps_min", c.eps_min, _ge(c.eps_min, 0.0, 2.0), "must be in [0, 2] (a chord between unit vectors)"),
+        ("eps_sensory_deg", c.eps_sensory_deg, _fin(c.eps_sensory_deg) and 0.0 < c.eps_sensory_deg < 180.0,
+         "must be in (0, 180) degrees"),
+        ("n_neighbors", c.n_neighbors, 1 <= c.n_neighbors <= 10_000, "must be in [1, 10000]"),
+        ("taper", c.taper, _ge(c.taper, 0.0), "must be a finite number >= 0"),
+        ("state_scale", c.state_scale, _gt(c.state_scale, 0.0), "must be > 0"),
+        ("sensory_scale", c.sensory_scale, _gt(c.sensory_scale, 0.0), "must be > 0"),
+        ("min_acceptance", c.min_acceptance, _fin(c.min_acceptance) and 0.0 <= c.min_acceptance < 1.0,
+         "must be in [0, 1)"),
+        ("max_candidates_factor", c.max_candidates_factor, c.max_candidates_factor >= 1, "must be at least 1"),
+        ("batch", c.batch, 1 <= c.batch <= 1_000_000, "must be in [1, 1000000]"),
+    ]
+
+
+def retarget_rules(r: RetargetConfig) -> list[_Rule]:
+    """The ``retarget`` range rules (also used by ``pipeline.retarget``)."""
+    return [
+        ("reach_fraction", r.reach_fraction, _gt(r.reach_fraction, 0.0, 1.0), "must be in (0, 1]"),
+        ("max_gap_s", r.max_gap_s, _ge(r.max_gap_s, 0.0), "must be a finite number >= 0 s"),
+        ("min_segment_s", r.min_segment_s, _ge(r.min_segment_s, 0.0), "must be a finite number >= 0 s"),
+        ("spike_speed_mps", r.spike_speed_mps, _gt(r.spike_speed_mps, 0.0), "must be > 0 m/s"),
+        ("freeze_s", r.freeze_s, _gt(r.freeze_s, 0.0), "must be > 0 s"),
+    ]
+
+
+def _rules(cfg: Config) -> dict[str, list[_Rule]]:
+    i, ch, t, s, ru = cfg.ingest, cfg.character, cfg.track, cfg.subsample, cfg.run
+    dt = t.dt
+    nyq = 0.5 / dt if _gt(dt, 0.0) else math.inf
+    top = 1.0 / dt if _gt(dt, 0.0) else math.inf
+    bad_methods = (not ru.methods or len(set(ru.methods)) != len(ru.methods)
+                   or any(m not in RUN_METHODS for m in ru.methods))
+    return {
+        "ingest": [
+            ("rate_hz", i.rate_hz, _opt(i.rate_hz, _gt(i.rate_hz, 0.0, 100_000.0)), "must be in (0, 100000] Hz or null"),
+            ("c3d_timeout_s", i.c3d_timeout_s, _gt(i.c3d_timeout_s, 0.0, 86_400.0), "must be in (0, 86400] s"),
+            ("max_memory_mb", i.max_memory_mb, 64 <= i.max_memory_mb <= 1 << 22, "must be in [64, 4194304] MiB"),
+        ],
+        "character": [
+            ("height_m", ch.height_m, _opt(ch.height_m, _ge(ch.height_m, 0.5, 2.5)), "must be in [0.5, 2.5] m or null"),
+        ],
+        "track": [
+            ("dt", dt, _gt(dt, 0.0, 0.01), "must be in (0, 0.01] s (at least 100 Hz physics)"),
+            ("kin_every", t.kin_every, 1 <= t.kin_every <= 1000, "must be in [1, 1000] physics steps"),
+            ("bandwidth_hz", t.bandwidth_hz, _fin(t.bandwidth_hz) and 0.0 < t.bandwidth_hz < nyq,
+             f"must be in (0, {nyq:g}) Hz (below half the physics rate)"),
+            ("inertia_floor", t.inertia_floor, _gt(t.inertia_floor, 0.0), "must be > 0 kg m^2"),
+            ("reference_weight", t.reference_weight, _ge(t.reference_weight, 0.0, 1.0), "must be in [0, 1]"),
+            ("v_max", t.v_max, _gt(t.v_max, 0.0, 100.0), "must be in (0, 100] m/s"),
+            ("k_e", t.k_e, _gt(t.k_e, 0.0), "must be > 0 (1/s)"),
+            ("eta_max", t.eta_max, _gt(t.eta_max, 0.0, math.pi), "must be in (0, pi] rad"),
+            ("leash", t.leash, _gt(t.leash, 0.0, 2 * math.pi), "must be in (0, 2 pi] rad"),
+            ("gain_floor", t.gain_floor, _gt(t.gain_floor, 0.0), "must be > 0"),
+            ("dls_lambda", t.dls_lambda, _ge(t.dls_lambda, 0.0), "must be a finite number >= 0 m"),
+            ("nullspace_k", t.nullspace_k, _ge(t.nullspace_k, 0.0), "must be a finite number >= 0"),
+            ("success_tol", t.success_tol, _fin(t.success_tol) and 0.0 < t.success_tol < 1.0, "must be in (0, 1)"),
+            ("time_limit_s", t.time_limit_s, _gt(t.time_limit_s, 0.0, 3600.0), "must be in (0, 3600] s"),
+            ("stagnation_s", t.stagnation_s, _gt(t.stagnation_s, 0.0), "must be > 0 s"),
+            ("stagnation_frac", t.stagnation_frac, _ge(t.stagnation_frac, 0.0, 1.0), "must be in [0, 1]"),
+            ("dsmc_search_eps", t.dsmc_search_eps, _ge(t.dsmc_search_eps, 0.0), "must be a finite number >= 0"),
+            ("tracking_bandwidth_hz", t.tracking_bandwidth_hz,
+             _fin(t.tracking_bandwidth_hz) and 0.0 < t.tracking_bandwidth_hz < nyq,
+             f"must be in (0, {nyq:g}) Hz (below half the physics rate)"),
+            ("tracking_v_max", t.tracking_v_max, _gt(t.tracking_v_max, 0.0, 100.0), "must be in (0, 100] m/s"),
+            ("tracking_eta_max", t.tracking_eta_max, _gt(t.tracking_eta_max, 0.0, math.pi), "must be in (0, pi] rad"),
+            ("tracking_leash", t.tracking_leash, _gt(t.tracking_leash, 0.0, 2 * math.pi), "must be in (0, 2 pi] rad"),
+            ("tracking_lead_s", t.tracking_lead_s, _ge(t.tracking_lead_s, 0.0, 1.0), "must be in [0, 1] s"),
+            ("via_radius_rel", t.via_radius_rel, _fin(t.via_radius_rel) and 0.0 < t.via_radius_rel < 1.0,
+             "must be in (0, 1) (fraction of the arm length)"),
+            ("late_s", t.late_s, _ge(t.late_s, 0.0, 60.0), "must be in [0, 60] s"),
+            ("min_time_to_go_s", t.min_time_to_go_s, _gt(t.min_time_to_go_s, 0.0, 60.0), "must be in (0, 60] s"),
+            ("max_joint_velocity", t.max_joint_velocity, _gt(t.max_joint_velocity, 0.0), "must be > 0 rad/s"),
+        ],
+        "learn": learn_rules(cfg.learn),
+        "retarget": retarget_rules(cfg.retarget),
+        "subsample": [
+            ("tolerance_rel", s.tolerance_rel, _fin(s.tolerance_rel) and 0.0 < s.tolerance_rel < 1.0,
+             "must be in (0, 1) (fraction of the arm length)"),
+            ("lowpass_hz", s.lowpass_hz, _ge(s.lowpass_hz, 0.0), "must be a finite number >= 0 Hz (0 disables it)"),
+            ("lowpass_order", s.lowpass_order, 1 <= s.lowpass_order <= 10, "must be in [1, 10]"),
+            ("max_segment_s", s.max_segment_s, _gt(s.max_segment_s, 0.0, 60.0), "must be in (0, 60] s"),
+        ],
+        "run": [
+            ("methods", list(ru.methods), not bad_methods, f"must be distinct names from {', '.join(RUN_METHODS)}"),
+            ("record_hz", ru.record_hz, _gt(ru.record_hz, 0.0, top), f"must be in (0, {top:g}] Hz (the physics rate)"),
+            ("body_hz", ru.body_hz, _gt(ru.body_hz, 0.0, top), f"must be in (0, {top:g}] Hz (the physics rate)"),
+            ("max_duration_s", ru.max_duration_s, _opt(ru.max_duration_s, _gt(ru.max_duration_s, 0.0)),
+             "must be > 0 s or null"),
+            ("time_limit_factor", ru.time_limit_factor, _gt(ru.time_limit_factor, 0.0), "must be > 0"),
+            ("time_limit_base_s", ru.time_limit_base_s, _gt(ru.time_limit_base_s, 0.0), "must be > 0 s"),
+        ],
+    }
+
+
+def check_config(cfg: Config) -> None:
+    """Raise ConfigError, one line naming the key, for any value that no stage can use (a negative
+    tolerance, zero samples, a rate beyond the physics rate, a NaN ...). ``load_config`` calls it, so
+    every command checks its config before it does any work."""
+    _check_ranges(cfg, {})
+
+
+def _check_ranges(cfg: Config, origin: Mapping[tuple[str, str], str]) -> None:
+    for section, rules in _rules(cfg).items():
+        for key, value, ok, why in rules:
+            if not ok:
+                raise ConfigError(origin.get((section, key), "config"), f"{section}.{key}: {why}, got {value!r}")
+    # The video section keeps its checks beside the renderer, which knows its codecs.
+    from pipeline.viz.video import check_settings
+
+    try:
+        check_settings(cfg.video)
+    except ConfigError as exc:
+        raise ConfigError(origin.get(tuple(exc.where.split(".", 1)), "config"), f"{exc.where}: {exc.reason}") from None
 
 def default_config_path() -> Path | None:
     """``configs/default.yaml`` of the source tree, where the package runs from one."""

@@ -157,6 +157,9 @@ def ingest_batch(
     Each capture is written atomically (temporary file, then rename), and ``out_dir/summary.csv``
     is rewritten atomically at the end, so nothing already written is lost or half-written.
     """
+    out_dir = Path(out_dir)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UsageError("--out", f"{out_dir} exists and is not a folder")
     items = list(files)
     results: list[IngestResult] = []
     taken: set[Path] = set()

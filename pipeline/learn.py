@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 import pipeline
-from pipeline.config import LearnConfig
+from pipeline.config import LearnConfig, learn_rules
 from pipeline.errors import ConfigError, InputError, SchemaError
 from pipeline.grnn import GRNNRegressor
 from pipeline.sim.character import SIDES, Character
@@ -58,23 +58,9 @@ _EPS_SENSORY_FLOOR_DEG = 2.0  # active: ...but never below this angle
 
 def check_config(character: Character, cfg: LearnConfig) -> None:
     """Raise ConfigError (one line naming the key) for learner settings no map can be learned with."""
-    rules: list[tuple[str, bool, str]] = [
-        ("samples", cfg.samples >= 1, "must be at least 1"),
-        ("step_rad", 0.0 < cfg.step_rad <= 0.5, "must be in (0, 0.5] rad"),
-        ("eps_start", cfg.eps_start > 0.0, "must be > 0"),
-        ("eps_min", 0.0 <= cfg.eps_min <= 2.0, "must be in [0, 2] (a chord between unit vectors)"),
-        ("eps_sensory_deg", 0.0 < cfg.eps_sensory_deg < 180.0, "must be in (0, 180) degrees"),
-        ("n_neighbors", cfg.n_neighbors >= 1, "must be at least 1"),
-        ("taper", math.isfinite(cfg.taper) and cfg.taper >= 0.0, "must be a finite number >= 0"),
-        ("state_scale", math.isfinite(cfg.state_scale) and cfg.state_scale > 0.0, "must be > 0"),
-        ("sensory_scale", math.isfinite(cfg.sensory_scale) and cfg.sensory_scale > 0.0, "must be > 0"),
-        ("min_acceptance", 0.0 <= cfg.min_acceptance < 1.0, "must be in [0, 1)"),
-        ("max_candidates_factor", cfg.max_candidates_factor >= 1, "must be at least 1"),
-        ("batch", cfg.batch >= 1, "must be at least 1"),
-    ]
-    for key, ok, why in rules:
+    for key, value, ok, why in learn_rules(cfg):
         if not ok:
-            raise ConfigError("config", f"learn.{key}: {why}, got {getattr(cfg, key)!r}")
+            raise ConfigError("config", f"learn.{key}: {why}, got {value!r}")
     if cfg.side not in character.sides:
         raise ConfigError(
             "config", f"learn.side: {character.name} has no {cfg.side!r} arm; sides: {', '.join(character.sides)}"
@@ -553,21 +539,24 @@ def load_or_learn(
     path = model_path(character, cfg, models_dir)
     key = path.stem.rsplit("-", 1)[1]
     sidecar = path.with_suffix(".json")
-    if path.is_file() and not force:
+    warnings: list[str] = []
+    if path.exists() and not force:
         try:
-            model = GRNNRegressor.load(path, expect={"key": key, "character": character.name})
+            model = load_cached_map(path, character, cfg, key)
         except SchemaError as exc:
-            raise SchemaError(path, f"{exc.reason}; delete it or relearn with force (dsmc learn --force)") from None
-        meta = model.meta_
-        if not isinstance(meta.get("stats"), dict):
-            raise SchemaError(path, "the model carries no learning stats; relearn it with force (dsmc learn --force)")
-        if not sidecar.is_file():
-            _write_sidecar(sidecar, meta)
-        stats = meta["stats"]
-        return model, {
-            "path": str(path), "sidecar": str(sidecar), "key": key, "cached": True, "learn_seconds": 0.0,
-            "original_learn_seconds": float(stats["seconds"]), "side": meta["side"], "stats": stats,
-        }
+            # A cache entry, never a user's file: refused, never used, and relearned into place.
+            warnings.append(f"{path.name}: refused the cached map ({exc.reason}); relearning it")
+        else:
+            meta = model.meta_
+            if _sidecar_differs(sidecar, meta):
+                warnings.append(f"{sidecar.name}: missing or not the map's own stats; rewritten from the map")
+                _write_sidecar(sidecar, meta)
+            stats = meta["stats"]
+            return model, {
+                "path": str(path), "sidecar": str(sidecar), "key": key, "cached": True, "learn_seconds": 0.0,
+                "original_learn_seconds": float(stats["seconds"]), "side": meta["side"], "stats": stats,
+                "warnings": warnings,
+            }
     model, stats = learn_map(character, cfg, progress)
     meta = {
         "key": key,
@@ -588,8 +577,40 @@ def load_or_learn(
     return model, {
         "path": str(path), "sidecar": str(sidecar), "key": key, "cached": False,
         "learn_seconds": float(stats["seconds"]), "original_learn_seconds": float(stats["seconds"]),
-        "side": cfg.side, "stats": stats,
+        "side": cfg.side, "stats": stats, "warnings": warnings,
     }
+
+
+def load_cached_map(path: Path, character: Character, cfg: LearnConfig, key: str | None = None) -> GRNNRegressor:
+    """Read a learned map and check that it is this character's and these settings' (SchemaError if not).
+
+    Beyond :meth:`GRNNRegressor.load` (zip CRCs, no pickle, schema and version, array shapes and
+    finiteness against the header), the caller metadata must carry this cache key and character name,
+    the learned side and its DoF names, and stats with a number of seconds; the map's joint-state width
+    must be the arm's DoF count.
+    """
+    key = key if key is not None else model_key(character, cfg)
+    if path.is_dir() or not path.exists():
+        raise SchemaError(path, "not a file")
+    model = GRNNRegressor.load(path, expect={"key": key, "character": character.name, "side": cfg.side})
+    meta = model.meta_
+    arm = character.arm(cfg.side)
+    stats = meta.get("stats")
+    if not isinstance(stats, dict) or not isinstance(stats.get("seconds"), (int, float)):
+        raise SchemaError(path, "the model carries no learning stats")
+    if meta.get("dof_names") != list(arm.dof_names) or model.n_state_ != arm.n:
+        raise SchemaError(path, f"made for another arm (DoFs {meta.get('dof_names')!r}, {model.n_state_} joint angles; "
+                                f"this {cfg.side} arm has {list(arm.dof_names)})")
+    return model
+
+
+def _sidecar_differs(sidecar: Path, meta: dict[str, Any]) -> bool:
+    """The JSON sidecar is informative only (the map's own header is what counts): True where it is
+    missing, unreadable or says something else, so that it is rewritten."""
+    try:
+        return json.loads(sidecar.read_text(encoding="utf-8")) != json.loads(json.dumps(meta, allow_nan=False))
+    except (OSError, ValueError):
+        return True
 
 
 def _write_sidecar(path: Path, meta: dict[str, Any]) -> None:

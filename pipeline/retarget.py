@@ -17,6 +17,8 @@ character's world frame (right-handed, Z up), as everywhere in the pipeline (see
 
 from __future__ import annotations
 
+import dataclasses
+import warnings as _pywarnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -78,6 +80,10 @@ class Retargeted:
 
     arms: dict[str, ArmPath]
     warnings: list[str] = field(default_factory=list)
+    spikes: dict[str, int] = field(default_factory=dict)
+    """Point name -> one-frame spikes (teleporting samples) made gaps."""
+    frozen: dict[str, float] = field(default_factory=dict)
+    """Point name -> seconds of its longest exactly-still stretch beyond ``freeze_s`` (others moving)."""
 
 
 def retarget(
@@ -96,34 +102,129 @@ def retarget(
         shoulders: side -> ``(3,)`` m, the character's shoulder joint centre (world).
         arm_lengths: side -> the character's arm length, m (shoulder to end point, extended).
 
+    Before anything else, one-frame spikes of the landmark points (a sample that leaves both its
+    neighbours faster than ``cfg.spike_speed_mps`` while they stay close: a teleporting marker) become
+    gaps, counted, with a warning; a landmark point that stays exactly still for longer than
+    ``cfg.freeze_s`` while other points move is reported (a warning; its data are kept).
+
     Raises:
-        InputError: no arm in common, or no usable frame on any arm.
+        InputError: fewer than 2 frames, no arm in common, or no usable frame on any arm.
     """
     _check_config(cfg)
+    if capture.n_frames < 2:
+        raise InputError(capture.source.file, f"the capture has {capture.n_frames} frame(s); a path needs at least 2")
     sides = [s for s in lm.sides if s in shoulders]
     if not sides:
         raise InputError(capture.source.file, f"no arm in common: the capture has {list(lm.sides)}, the character {list(shoulders)}")
     warnings: list[str] = []
+    capture, spikes = _despike(capture, lm, cfg.spike_speed_mps, warnings)
+    frozen = _frozen(capture, lm, cfg.freeze_s, warnings)
     arms = {}
     for side in sides:
         arms[side] = _retarget_arm(capture, lm, cfg, side, np.asarray(shoulders[side], float), float(arm_lengths[side]), warnings)
+        own = {n for lmk in ("shoulder", "elbow", "wrist", "hand") for n in lm.points.get(f"{side}_{lmk}", ())}
+        arms[side].stats["spikes"] = int(sum(spikes.get(n, 0) for n in own))
     if not any(a.segments for a in arms.values()):
         raise InputError(
             capture.source.file,
             f"no path segment of at least {cfg.min_segment_s:g} s on any arm (gaps longer than {cfg.max_gap_s:g} s split it)",
         )
-    return Retargeted(arms, warnings)
+    return Retargeted(arms, warnings, spikes, frozen)
+
+
+def _landmark_columns(capture: Capture, lm: LandmarkMap) -> list[int]:
+    names = sorted({n for names in lm.points.values() for n in names})
+    return [capture.index(n) for n in names]
+
+
+def _despike(capture: Capture, lm: LandmarkMap, speed: float, warnings: list[str]) -> tuple[Capture, dict[str, int]]:
+    """The capture with the one-frame spikes of its landmark points made gaps, and their count per point.
+
+    Sample ``i`` of a point is a spike where it and both neighbours are seen, it is reached from
+    ``i - 1`` and left to ``i + 1`` faster than ``speed`` (m/s), and the neighbours are closer to each
+    other than half the way out and back (a jump and return, not a fast straight movement). The first
+    (last) sample is a spike where it leaves its neighbour faster than ``speed`` and the next step is
+    slower than it.
+    """
+    cols = _landmark_columns(capture, lm)
+    n = capture.n_frames
+    if n < 3 or not cols:
+        return capture, {}
+    P = capture.points[:, cols]  # (T, k, 3)
+    V = capture.valid[:, cols]
+    t = capture.time
+    with np.errstate(invalid="ignore"):
+        step = np.linalg.norm(np.diff(P, axis=0), axis=2)  # (T-1, k): frame i -> i+1
+        fast = (step / np.diff(t)[:, None] > speed) & V[1:] & V[:-1]  # NaN compares False
+        d_nb = np.linalg.norm(P[2:] - P[:-2], axis=2)
+        spike = np.zeros((n, len(cols)), dtype=bool)
+        spike[1:-1] = fast[:-1] & fast[1:] & V[2:] & V[:-2] & (d_nb < 0.5 * (step[:-1] + step[1:]))
+        slow = ~fast & V[1:] & V[:-1]
+        spike[0] = fast[0] & slow[1]
+        spike[-1] = fast[-1] & slow[-2]
+    counts = spike.sum(axis=0)
+    if not counts.any():
+        return capture, {}
+    valid = capture.valid.copy()
+    valid[:, cols] &= ~spike
+    found = {capture.point_names[c]: int(k) for c, k in zip(cols, counts, strict=True) if k}
+    listed = ", ".join(f"{name} {k}" for name, k in sorted(found.items(), key=lambda kv: -kv[1])[:8])
+    more = f" and {len(found) - 8} more point(s)" if len(found) > 8 else ""
+    warnings.append(
+        f"{int(counts.sum())} one-frame spike(s) (a sample leaving both neighbours faster than {speed:g} m/s: a "
+        f"teleporting marker) made gaps: {listed}{more}"
+    )
+    return dataclasses.replace(capture, valid=valid), found
+
+
+_STILL_M = 1e-9  # m: "exactly still", allowing for the rounding of a unit conversion
+_MOVING_M = 0.01  # m: another point that spans more than this meanwhile is moving
+
+
+def _frozen(capture: Capture, lm: LandmarkMap, freeze_s: float, warnings: list[str]) -> dict[str, float]:
+    """Landmark points that stay exactly still for longer than ``freeze_s`` while another landmark
+    point moves (more than 1 cm) meanwhile: point name -> seconds of its longest such stretch."""
+    cols = _landmark_columns(capture, lm)
+    if capture.n_frames < 2 or len(cols) < 2:
+        return {}
+    P = capture.points[:, cols]
+    V = capture.valid[:, cols]
+    t = capture.time
+    with np.errstate(invalid="ignore"):
+        still = (np.abs(np.diff(P, axis=0)).max(axis=2) <= _STILL_M) & V[1:] & V[:-1]  # (T-1, k)
+    found: dict[str, tuple[float, int, int]] = {}
+    for j in np.flatnonzero(still.any(axis=0)):
+        s = np.concatenate(([False], still[:, j], [False]))
+        edges = np.flatnonzero(np.diff(s.astype(np.int8)))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):  # steps a..b-1: frames a..b
+            dur = float(t[b] - t[a])
+            if dur <= freeze_s or (capture.point_names[cols[j]] in found and found[capture.point_names[cols[j]]][0] >= dur):
+                continue
+            others = np.delete(P[a : b + 1], j, axis=1)
+            with np.errstate(invalid="ignore"), _pywarnings.catch_warnings():
+                _pywarnings.simplefilter("ignore", RuntimeWarning)  # an unseen point spans nothing
+                span = np.nanmax(others, axis=0) - np.nanmin(others, axis=0)
+            if np.nanmax(np.nan_to_num(span, nan=0.0)) > _MOVING_M:
+                found[capture.point_names[cols[j]]] = (dur, int(a), int(b))
+    if found:
+        listed = ", ".join(f"{name} {d:.2f} s (frames {a}-{b})" for name, (d, a, b) in
+                           sorted(found.items(), key=lambda kv: -kv[1][0])[:8])
+        more = f" and {len(found) - 8} more" if len(found) > 8 else ""
+        warnings.append(
+            f"{len(found)} landmark point(s) stay exactly still for more than {freeze_s:g} s while others move "
+            f"(frozen markers? their data are kept): {listed}{more}"
+        )
+    return {name: d for name, (d, _, _) in found.items()}
 
 
 def _check_config(cfg: RetargetConfig) -> None:
+    """The ``retarget`` range rules of :func:`pipeline.config.check_config`, for a config made in code."""
+    from pipeline.config import retarget_rules
     from pipeline.errors import ConfigError
 
-    if not 0.0 < cfg.reach_fraction <= 1.0:
-        raise ConfigError("retarget.reach_fraction", f"must be in (0, 1], got {cfg.reach_fraction}")
-    if not cfg.max_gap_s >= 0.0:
-        raise ConfigError("retarget.max_gap_s", f"must be >= 0, got {cfg.max_gap_s}")
-    if not cfg.min_segment_s >= 0.0:
-        raise ConfigError("retarget.min_segment_s", f"must be >= 0, got {cfg.min_segment_s}")
+    for key, value, ok, why in retarget_rules(cfg):
+        if not ok:
+            raise ConfigError(f"retarget.{key}", f"{why}, got {value!r}")
 
 
 def _path(capture: Capture, lm: LandmarkMap, name: str) -> tuple[np.ndarray, np.ndarray] | None:

@@ -22,6 +22,7 @@ import csv
 import io
 import json
 import math
+import re
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
@@ -32,14 +33,14 @@ from typing import Any
 import numpy as np
 
 from pipeline import __version__, metrics
-from pipeline.config import Config
-from pipeline.errors import ConfigError, PipelineError
+from pipeline.config import RUN_METHODS as METHODS
+from pipeline.config import Config, check_config
+from pipeline.errors import ConfigError, InputError, PipelineError, UsageError
 from pipeline.ingest import expand_inputs, ingest_one
 from pipeline.types import save_npz_atomic, write_bytes_atomic
 
 TRACK_SCHEMA = "dsmc.track"
 TRACK_SCHEMA_VERSION = 1
-METHODS = ("dsmc", "jacobian")
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
     "speed_corr", "peak_speed_ratio", "sim_sparc", "sim_power_law_beta", "torque_rms_nm",
@@ -47,28 +48,56 @@ SUMMARY_METRICS = (
 
 
 def check_run_config(cfg: Config) -> None:
-    """Raise ConfigError (one line naming the key) for ``run`` settings no run can use."""
-    bad = [m for m in cfg.run.methods if m not in METHODS]
-    if bad or not cfg.run.methods or len(set(cfg.run.methods)) != len(cfg.run.methods):
-        raise ConfigError("run.methods", f"must be distinct names from {', '.join(METHODS)}; got {list(cfg.run.methods)}")
-    for key in ("record_hz", "body_hz"):
-        v = getattr(cfg.run, key)
-        if not (math.isfinite(v) and 0 < v <= 1.0 / cfg.track.dt):
-            raise ConfigError(f"run.{key}", f"must be in (0, {1.0 / cfg.track.dt:g}] Hz, got {v}")
-    if cfg.run.max_duration_s is not None and not cfg.run.max_duration_s > 0:
-        raise ConfigError("run.max_duration_s", f"must be > 0 or null, got {cfg.run.max_duration_s}")
-    if cfg.video.enabled:
-        from pipeline.viz.video import check_settings
+    """Raise ConfigError (one line naming the key) for settings no run can use: the whole range check of
+    :func:`pipeline.config.check_config` (``load_config`` already ran it; this covers a Config built in code)."""
+    check_config(cfg)
 
-        check_settings(cfg.video)
+
+# Names a capture folder must not take: the run's own files and folders in OUT.
+_RESERVED = {"summary.csv", "run.json", "report.html", "compare.html", "index.html", "assets", "plots"}
+_MAX_NAME = 120
+
+
+def safe_name(stem: str) -> str:
+    """A capture folder name from a file stem that cannot leave OUT or clash with the run's own files:
+    path separators and control characters become ``_``, a leading ``.`` (``..``, hidden names, ``.dsmc``)
+    becomes ``_``, an empty name is ``capture``, the run's own file names get a ``_`` appended, and it is
+    at most 120 characters (200 bytes). Anything else is kept (the report escapes it: ``a&b<i>`` stays)."""
+    name = re.sub(r"[/\\\x00-\x1f\x7f]", "_", stem)
+    if name.startswith("."):
+        name = "_" + name[1:]
+    # At most 120 characters and 200 UTF-8 bytes (a file name may hold 255 bytes; ``_2`` and ``.tmp`` suffixes follow).
+    name = name[:_MAX_NAME].encode("utf-8")[:200].decode("utf-8", "ignore") or "capture"
+    return name + "_" if name.lower() in _RESERVED else name
 
 
 def _folder_names(files: Sequence[tuple[Path, Path]]) -> list[str]:
-    """One output folder per input: the file's stem, or stem_ext where two inputs share a stem."""
+    """One output folder per input: the file's stem, or stem_ext where two inputs share a stem; made safe
+    (:func:`safe_name`) and unique (``_2``, ``_3`` ... where two still clash, case-insensitively)."""
     stems = [f.stem for f, _ in files]
-    return [
-        f"{f.stem}_{f.suffix.lstrip('.').lower()}" if stems.count(f.stem) > 1 else f.stem for f, _ in files
-    ]
+    raw = [f"{f.stem}_{f.suffix.lstrip('.').lower()}" if stems.count(f.stem) > 1 else f.stem for f, _ in files]
+    names: list[str] = []
+    taken: set[str] = set()
+    for r in raw:
+        base = safe_name(r)
+        name, k = base, 2
+        while name.lower() in taken:
+            name, k = f"{base}_{k}", k + 1
+        taken.add(name.lower())
+        names.append(name)
+    return names
+
+
+def check_out_dir(out: str | Path, flag: str = "--out") -> Path:
+    """``out`` as a folder, made if absent; a one-line UsageError where it is a file or cannot be made."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(flag, f"{out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UsageError(flag, f"cannot make the output folder {out} ({exc.strerror or exc})") from None
+    return out
 
 
 class _Stages:
@@ -364,11 +393,19 @@ def rebuild_report(run_dir: str | Path, cfg: Config, *, videos: bool = True,
     if not run_dir.is_dir():
         raise ConfigError(str(run_dir), "no such results folder")
     folders = sorted(p.parent for p in run_dir.glob("*/track.npz"))
+    bad: list[InputError] = []
     for folder in progress(folders) if progress else folders:
-        plot_capture(folder)
-        if videos and cfg.video.enabled:
-            render_capture_video(folder, cfg, show_progress=progress is not None)
-    return build_report(run_dir)
+        try:
+            plot_capture(folder)
+            if videos and cfg.video.enabled:
+                render_capture_video(folder, cfg, show_progress=progress is not None)
+        except InputError as exc:  # a damaged or tampered track.npz: that capture alone
+            bad.append(exc)
+    path = build_report(run_dir)
+    if bad:
+        raise InputError(bad[0].where, f"{bad[0].reason} ({len(bad)} of {len(folders)} capture(s) could not be "
+                                       f"redrawn; {path.name} was rebuilt with the others)")
+    return path
 
 
 def _sha256(path: Path) -> str | None:
@@ -451,9 +488,12 @@ def subsample_batch(
     """
     from pipeline.sim.character import Character
 
+    check_config(cfg)
+    if Path(out_dir).exists() and not Path(out_dir).is_dir():
+        raise UsageError("--out", f"{out_dir} exists and is not a folder")
     files = expand_inputs(inputs)
     names = _folder_names(files)
-    out_dir = Path(out_dir)
+    out_dir = check_out_dir(out_dir)
     ch = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
     rows = []
     items = list(zip(files, names, strict=True))
@@ -506,7 +546,7 @@ def write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: _
         "config": cfg.to_json(),
         "config_sha256": cfg.digest(),
         "character": st.character.name,
-        "model": {k: st.learn_info.get(k) for k in ("path", "key", "cached", "original_learn_seconds")} if st.learn_info else None,
+        "model": {k: st.learn_info.get(k) for k in ("path", "key", "cached", "original_learn_seconds", "warnings")} if st.learn_info else None,
         "inputs": [{"file": r["file"], "sha256": r.get("sha256")} for r in rows],
         "captures": [
             {k: r.get(k) for k in ("capture", "file", "status", "error", "seconds", "timings", "provenance", "skipped")}

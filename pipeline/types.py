@@ -178,7 +178,7 @@ class Capture:
             raise ValueError(f"time must be ({pts.shape[0]},), got {t.shape}")
         if len(set(names)) != len(names):
             raise ValueError("point names must be unique")
-        if t.size and (t[0] != 0.0 or np.any(np.diff(t) <= 0)):
+        if t.size and (not np.isfinite(t).all() or t[0] != 0.0 or np.any(np.diff(t) <= 0)):
             raise ValueError("time must start at 0 and increase")
         if not (np.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"rate_hz must be positive, got {self.rate_hz}")
@@ -249,8 +249,8 @@ class Capture:
         return (
             a.joint_names == b.joint_names
             and np.array_equal(a.parents, b.parents)
-            and np.array_equal(a.offsets, b.offsets)
-            and np.array_equal(a.rotations, b.rotations)
+            and np.array_equal(a.offsets, b.offsets, equal_nan=True)
+            and np.array_equal(a.rotations, b.rotations, equal_nan=True)
         )
 
     # -- persistence -------------------------------------------------------------------------

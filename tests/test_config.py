@@ -12,6 +12,7 @@ from pipeline.config import (
     SECTIONS,
     Config,
     IngestConfig,
+    check_config,
     describe,
     field_docs,
     load_config,
@@ -109,3 +110,54 @@ def test_digest_is_stable_and_sensitive():
     assert a.digest() == b.digest()
     assert load_config(None, ["ingest.units=cm"]).digest() != a.digest()
     assert IngestConfig() == a.ingest
+
+
+BAD_VALUES = [
+    "ingest.rate_hz=0", "ingest.rate_hz=-5", "ingest.c3d_timeout_s=0", "ingest.max_memory_mb=1",
+    "character.height_m=0.1", "track.dt=0", "track.dt=-0.001", "track.dt=0.02", "track.dt=.nan",
+    "track.kin_every=0", "track.bandwidth_hz=0", "track.bandwidth_hz=600", "track.v_max=0", "track.v_max=.inf",
+    "track.tracking_bandwidth_hz=-1", "track.tracking_v_max=0", "track.tracking_eta_max=0",
+    "track.tracking_leash=-1", "track.tracking_lead_s=-0.1", "track.via_radius_rel=0", "track.via_radius_rel=1",
+    "track.success_tol=0", "track.reference_weight=2", "track.min_time_to_go_s=0", "track.max_joint_velocity=0",
+    "track.time_limit_s=0", "track.eta_max=0", "track.leash=0",
+    "learn.samples=0", "learn.seed=-1", "learn.step_rad=0", "learn.n_neighbors=0", "learn.batch=0",
+    "learn.eps_sensory_deg=180", "learn.taper=-1",
+    "retarget.reach_fraction=0", "retarget.reach_fraction=1.01", "retarget.max_gap_s=-0.1",
+    "retarget.min_segment_s=-1", "retarget.spike_speed_mps=0", "retarget.freeze_s=0",
+    "subsample.tolerance_rel=0", "subsample.tolerance_rel=1", "subsample.tolerance_rel=-0.01",
+    "subsample.lowpass_hz=-1", "subsample.lowpass_order=0", "subsample.max_segment_s=0",
+    "subsample.max_segment_s=1e9",
+    "run.record_hz=0", "run.record_hz=5000", "run.body_hz=-1", "run.max_duration_s=0", "run.methods=[]",
+    "run.methods=[dsmc, dsmc]", "run.methods=[pid]", "run.time_limit_factor=0", "run.time_limit_base_s=-1",
+    "video.fps=0", "video.width=161", "video.height=10", "video.fov_deg=500", "video.formats=[avi]",
+]
+
+
+@pytest.mark.parametrize("override", BAD_VALUES)
+def test_out_of_range_values_are_one_line_errors_naming_the_key(override):
+    with pytest.raises(ConfigError) as e:
+        load_config(None, [override])
+    key = override.split("=")[0]
+    msg = str(e.value)
+    assert msg.startswith(f"--set {override}: {key}: ") and "\n" not in msg and "got" in msg
+
+
+def test_range_errors_name_the_config_file(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("subsample:\n  tolerance_rel: -0.5\n")
+    with pytest.raises(ConfigError, match=rf"^{p}: subsample.tolerance_rel: must be in \(0, 1\)"):
+        load_config(p)
+
+
+def test_check_config_accepts_the_defaults_and_edge_values():
+    check_config(Config())
+    cfg = load_config(None, ["retarget.reach_fraction=1", "retarget.max_gap_s=0", "subsample.lowpass_hz=0",
+                             "track.dt=0.01", "run.record_hz=100", "track.kin_every=1", "run.max_duration_s=null",
+                             "ingest.rate_hz=null", "track.tracking_lead_s=0"])
+    check_config(cfg)
+
+
+def test_check_config_catches_a_config_built_in_code():
+    bad = dataclasses.replace(Config(), track=dataclasses.replace(Config().track, dt=0.0))
+    with pytest.raises(ConfigError, match=r"^config: track.dt: must be in \(0, 0.01\]"):
+        check_config(bad)

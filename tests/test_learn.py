@@ -286,8 +286,13 @@ def test_a_map_made_for_another_character_is_refused(paper, default, tmp_path):
     _, info = load_or_learn(paper, cfg, tmp_path)
     other = model_path(default, cfg, tmp_path)
     shutil.copy(info["path"], other)
+    # Refused (never used) with a warning naming the mismatch, and relearned into place.
+    model, info2 = load_or_learn(default, cfg, tmp_path)
+    assert not info2["cached"] and "key" in info2["warnings"][0] and "refused" in info2["warnings"][0]
+    reused, info3 = load_or_learn(default, cfg, tmp_path)
+    assert info3["cached"] and reused.meta_["character"] == "default" and np.array_equal(reused.X_, model.X_)
     with pytest.raises(SchemaError, match="key"):
-        load_or_learn(default, cfg, tmp_path)
+        learn.load_cached_map(Path(info["path"]), default, cfg)
 
 
 def test_a_byo_models_bytes_are_in_the_key(tmp_path):

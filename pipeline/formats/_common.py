@@ -96,11 +96,15 @@ def resolve_up(file_up: str, cfg: IngestConfig) -> str:
 def to_canonical(raw: np.ndarray, scale: float, up: str) -> np.ndarray:
     """``(..., 3)`` file coordinates -> metres, Z up; non-finite values (gaps) become NaN."""
     raw = np.asarray(raw, dtype=np.float64)
-    raw = np.where(np.isfinite(raw), raw, np.nan)
+    # In place on one copy: a long take's points are the largest array a reader holds.
+    out = np.where(np.isfinite(raw), raw, np.nan)
     # A NaN in one coordinate must not leak into the others through the matrix product's zeros.
-    gap = np.isnan(raw).any(axis=-1, keepdims=True)
-    out = (np.where(gap, 0.0, raw) * scale) @ up_axis_matrix(up).T
-    return np.where(gap, np.nan, out)
+    gap = np.isnan(out).any(axis=-1)
+    out[gap] = 0.0
+    out *= scale
+    out = out @ up_axis_matrix(up).T
+    out[gap] = np.nan
+    return out
 
 
 def file_sha256(path: Path) -> str:

@@ -33,6 +33,9 @@ _AXIS = {"x": 0, "y": 1, "z": 2}
 
 #: Longest Frame Time taken as meant (seconds); a larger one is a broken header.
 MAX_FRAME_TIME_S = 3600.0
+#: Forward kinematics runs on pieces of about this many joint-frames (at least _FK_MIN_FRAMES frames).
+_FK_CELLS = 1 << 18
+_FK_MIN_FRAMES = 256
 
 # A leading T-pose (drop_tpose=auto) needs all of these. On the staged files the CMU conversions
 # show a jump of 62-144x the median step, 0.19 body sizes, with 92-96% of frame 0's rotations at 0;
@@ -396,19 +399,25 @@ def _forward_kinematics(
         ``(T, J + E, 3)`` positions, same frame and units as ``trans``.
     """
     n_frames, n_joints = trans.shape[:2]
-    local = _quat_to_matrix(quats)
-    world_r = np.empty_like(local)
     out = np.empty((n_frames, n_joints + len(end_parents), 3))
-    for j in range(n_joints):
-        p = parents[j]
-        if p < 0:
-            world_r[:, j] = local[:, j]
-            out[:, j] = trans[:, j]
-        else:
-            world_r[:, j] = world_r[:, p] @ local[:, j]
-            out[:, j] = out[:, p] + np.einsum("tab,tb->ta", world_r[:, p], trans[:, j])
-    for e, (p, off) in enumerate(zip(end_parents, end_offsets, strict=True)):
-        out[:, n_joints + e] = out[:, p] + world_r[:, p] @ off
+    # In pieces of frames: the rotation matrices take 144 bytes per joint and frame, far more than
+    # the file's few bytes per channel value.
+    step = max(_FK_MIN_FRAMES, _FK_CELLS // max(n_joints, 1))
+    for a in range(0, n_frames, step):
+        t = slice(a, a + step)
+        local = _quat_to_matrix(quats[t])
+        world_r = np.empty_like(local)
+        pos = out[t]
+        for j in range(n_joints):
+            p = parents[j]
+            if p < 0:
+                world_r[:, j] = local[:, j]
+                pos[:, j] = trans[t, j]
+            else:
+                world_r[:, j] = world_r[:, p] @ local[:, j]
+                pos[:, j] = pos[:, p] + np.einsum("tab,tb->ta", world_r[:, p], trans[t, j])
+        for e, (p, off) in enumerate(zip(end_parents, end_offsets, strict=True)):
+            pos[:, n_joints + e] = pos[:, p] + world_r[:, p] @ off
     return out
 
 
@@ -458,7 +467,7 @@ def _tpose_evidence(
     n_frames = positions.shape[0]
     if n_frames < TPOSE_MIN_FRAMES or not size or rot_cols.size == 0:
         return False, "too few frames or no rotation channels to tell"
-    pts = positions[:, body, :]
+    pts = positions[: 2 + 240, body, :]  # frame 0's jump and the median of the 240 steps after it
     rel = pts - np.nanmean(pts, axis=1, keepdims=True)
     step = np.linalg.norm(np.diff(rel, axis=0), axis=2)
     step = np.nanmean(step, axis=1) / size  # (T-1,) mean joint displacement per frame, in body sizes
@@ -551,6 +560,7 @@ def read(path: Path, cfg: IngestConfig) -> Capture:
         raw = _forward_kinematics(parents, trans, quats, h.end_parents, h.end_offsets)
         size, extent = _pose_extent(raw, body)
         is_tpose, why = _tpose_evidence(raw, body, data, rot_cols, size)
+    del data, trans  # a long take's arrays are what the reader's memory peaks on: keep only what is used
     units, scale, unit_warning = resolve_units(None, cfg, size)
     if unit_warning:
         warn.append(unit_warning)
@@ -574,13 +584,14 @@ def read(path: Path, cfg: IngestConfig) -> Capture:
         drop = True
         warn.append(f"dropped frame 0: a leading T-pose ({why})")
     if drop:
-        raw, quats, trans = raw[1:], quats[1:], trans[1:]
+        raw, quats = raw[1:], quats[1:]
 
     c = up_axis_matrix(up)
     with np.errstate(all="ignore"):
         points = to_canonical(raw, scale, up)
         # R' = C R C^T for a proper rotation C: the quaternion's vector part turns with C, w stays.
         rot = np.concatenate([quats[..., :3] @ c.T, quats[..., 3:]], axis=-1)
+    del raw, quats
     offsets = to_canonical(np.stack([j.offset for j in h.joints]), scale, up)
 
     uniq, _ = unique_names(names)  # the same renaming that make_capture applies (and reports)

@@ -76,11 +76,66 @@ _AXES = "xyz"
 
 
 def _load(folder: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``track.npz``'s arrays and header, checked for everything the plots read; InputError(folder, ...)
+    for a missing, truncated or tampered file (never pickle: :func:`pipeline.types.load_npz_safe`)."""
+    from pipeline.errors import InputError
     from pipeline.types import load_npz_safe, read_meta
 
-    path = Path(folder) / "track.npz"
-    arrays = load_npz_safe(path)
-    return arrays, read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
+    folder = Path(folder)
+    path = folder / "track.npz"
+    try:
+        arrays = load_npz_safe(path)
+        meta = read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
+    except InputError as exc:
+        raise InputError(folder, f"track.npz: {exc.reason}") from None
+    try:
+        _check_track(arrays, meta)
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
+        raise InputError(folder, f"track.npz: malformed ({type(exc).__name__}: {exc})") from None
+    return arrays, meta
+
+
+def _check_track(arrays: Mapping[str, Any], meta: Mapping[str, Any]) -> None:
+    """Raise ValueError/KeyError/TypeError where the arrays or header are not what the plots need."""
+    import numpy as np
+
+    def arr(key: str, ndim: int, last: int | None = None, rows: int | None = None) -> Any:
+        a = arrays[key]
+        if a.dtype.kind not in "fiu" or a.ndim != ndim or (last is not None and a.shape[-1] != last) or (
+                rows is not None and a.shape[0] != rows):
+            raise ValueError(f"{key} has dtype {a.dtype} and shape {a.shape}")
+        return a
+
+    segments = meta["segments"]
+    if not isinstance(segments, dict) or not segments:
+        raise ValueError("no arm segments")
+    for s, n in segments.items():
+        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 100_000:
+            raise ValueError(f"segments[{s!r}] = {n!r}")
+        for j in range(n):
+            for kind in ("captured", "targets"):
+                t = arr(f"{kind}/{s}/{j}/times", 1)
+                p = arr(f"{kind}/{s}/{j}/points", 2, 3, len(t))
+                if len(t) == 0 or not (np.isfinite(t).all() and np.isfinite(p).all()):
+                    raise ValueError(f"{kind}/{s}/{j} is empty or not finite")
+    methods = meta["methods"]
+    if not isinstance(methods, dict):
+        raise TypeError("methods is not a mapping")
+    dofs_of = meta["arm_dofs"]
+    for m, info in methods.items():
+        if f"{m}/times" not in arrays:
+            continue
+        t = arr(f"{m}/times", 1)
+        tau = arr(f"{m}/tau", 2, rows=len(t))
+        names = info["dof_names"]
+        if not isinstance(names, list):
+            raise TypeError(f"methods.{m}.dof_names is not a list")
+        for s in segments:
+            arr(f"{m}/end_{s}", 2, 3, len(t))
+            dofs = dofs_of[s]
+            if not isinstance(dofs, list) or not all(isinstance(d, int) and 0 <= d < min(tau.shape[1], len(names))
+                                                     for d in dofs):
+                raise ValueError(f"arm_dofs[{s!r}] does not index the {tau.shape[1]} recorded joints")
 
 
 def _segments(arrays: Mapping[str, Any], kind: str, side: str, n: int) -> list[tuple[Any, Any]]:
@@ -122,8 +177,18 @@ def plot_capture(folder: Path) -> list[Path]:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from pipeline.errors import InputError
+
     folder = Path(folder)
     arrays, meta = _load(folder)
+    try:
+        return _plot_capture(folder, arrays, meta, plt, np)
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
+        plt.close("all")
+        raise InputError(folder, f"track.npz: cannot be drawn ({type(exc).__name__}: {exc})") from None
+
+
+def _plot_capture(folder: Path, arrays: Mapping[str, Any], meta: Mapping[str, Any], plt: Any, np: Any) -> list[Path]:
     out_dir = folder / "plots"
     sides = sorted(meta.get("segments", {}))
     methods = [m for m in meta["methods"] if f"{m}/times" in arrays]

@@ -153,6 +153,8 @@ def load_track(folder: str | Path) -> TrackData:
     def arr(key: str, ndim: int, last: int | None = None) -> np.ndarray:
         if key not in arrays:
             raise InputError(folder, f"track.npz lacks {key}")
+        if arrays[key].dtype.kind not in "fiu":
+            raise InputError(folder, f"track.npz: {key} holds {arrays[key].dtype} values, not numbers")
         a = np.asarray(arrays[key], dtype=np.float64)
         if a.ndim != ndim or (last is not None and a.shape[-1] != last):
             raise InputError(folder, f"track.npz: {key} has shape {a.shape}")
@@ -195,7 +197,7 @@ def load_track(folder: str | Path) -> TrackData:
             capture_points=cpoints, capture_landmarks=clm, landmark_names=list(fig.get("landmark_names", [])),
             landmark_bones=bones,
         )
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
         raise InputError(folder, f"track.npz: malformed ({type(exc).__name__}: {exc})") from None
 
 
