@@ -37,10 +37,8 @@ from pipeline.config import RUN_METHODS as METHODS
 from pipeline.config import Config, check_config
 from pipeline.errors import ConfigError, InputError, PipelineError, UsageError
 from pipeline.ingest import expand_inputs, ingest_one
-from pipeline.types import save_npz_atomic, write_bytes_atomic
+from pipeline.types import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, save_npz_atomic, write_bytes_atomic
 
-TRACK_SCHEMA = "dsmc.track"
-TRACK_SCHEMA_VERSION = 1
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
     "speed_corr", "peak_speed_ratio", "sim_sparc", "sim_power_law_beta", "torque_rms_nm",

@@ -419,3 +419,22 @@ def unique_names(names: Sequence[str], blank: str = "unnamed") -> tuple[tuple[st
         seen.add(cand)
         out.append(cand)
     return tuple(out), notes
+
+
+TRACK_SCHEMA = "dsmc.track"
+"""Schema of a capture's ``track.npz`` (what ``dsmc run`` recorded; plots, videos and reports read it)."""
+TRACK_SCHEMA_VERSION = 1
+
+
+def read_track_npz(folder: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """``folder/track.npz``'s arrays and JSON header, the schema and version checked; a missing,
+    truncated, tampered or other-schema file is InputError(folder, "track.npz: ...")."""
+    from pipeline.errors import InputError
+
+    folder = Path(folder)
+    path = folder / "track.npz"
+    try:
+        arrays = load_npz_safe(path)
+        return arrays, read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
+    except InputError as exc:
+        raise InputError(folder, f"track.npz: {exc.reason}") from None

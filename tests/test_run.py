@@ -14,8 +14,7 @@ import pytest
 from dsmc_testutil import ROOT, SAMPLES
 
 from pipeline.formats.mcap import read_track_mcap_summary
-from pipeline.run import TRACK_SCHEMA, TRACK_SCHEMA_VERSION
-from pipeline.types import load_npz_safe, read_meta
+from pipeline.types import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, load_npz_safe, read_meta
 from pipeline.viz.plots import PLOT_FILES
 
 SMALL = ["--set", "learn.samples=1500", "--no-progress"]

@@ -66,8 +66,6 @@ def plot_reach(results: Mapping[str, Any] | Sequence[Mapping[str, Any]], path: P
 # Per-capture figures (the paper's Figure 4a and its companions), drawn from track.npz
 # ---------------------------------------------------------------------------------------------
 
-TRACK_SCHEMA = "dsmc.track"
-TRACK_SCHEMA_VERSION = 1
 PLOT_FILES = ("path3d.png", "projections.png", "speed.png", "error.png", "torques.png", "thumbnail.png")
 """What :func:`plot_capture` writes into ``<capture>/plots/``."""
 
@@ -79,15 +77,10 @@ def _load(folder: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """``track.npz``'s arrays and header, checked for everything the plots read; InputError(folder, ...)
     for a missing, truncated or tampered file (never pickle: :func:`pipeline.types.load_npz_safe`)."""
     from pipeline.errors import InputError
-    from pipeline.types import load_npz_safe, read_meta
+    from pipeline.types import read_track_npz
 
     folder = Path(folder)
-    path = folder / "track.npz"
-    try:
-        arrays = load_npz_safe(path)
-        meta = read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
-    except InputError as exc:
-        raise InputError(folder, f"track.npz: {exc.reason}") from None
+    arrays, meta = read_track_npz(folder)
     try:
         _check_track(arrays, meta)
     except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:

@@ -43,9 +43,6 @@ import numpy as np
 from pipeline.config import VideoConfig as VideoSettings
 from pipeline.errors import ConfigError, InputError
 
-TRACK_SCHEMA = "dsmc.track"
-TRACK_SCHEMA_VERSION = 1
-
 # Container -> (fourcc, codec name for messages).
 _CODECS = {"webm": ("VP90", "VP9"), "mp4": ("mp4v", "MPEG-4 part 2 (mp4v)")}
 
@@ -140,15 +137,10 @@ class TrackData:
 
 def load_track(folder: str | Path) -> TrackData:
     """Read ``folder/track.npz`` (schema ``dsmc.track`` v1). Raises InputError(folder, reason)."""
-    from pipeline.types import load_npz_safe, read_meta
+    from pipeline.types import read_track_npz
 
     folder = Path(folder)
-    path = folder / "track.npz"
-    try:
-        arrays = load_npz_safe(path)
-        meta = read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
-    except InputError as exc:
-        raise InputError(folder, f"track.npz: {exc.reason}") from None
+    arrays, meta = read_track_npz(folder)
 
     def arr(key: str, ndim: int, last: int | None = None) -> np.ndarray:
         if key not in arrays:
