@@ -101,11 +101,11 @@ def run_job(job: Job) -> dict[str, Any]:
         tail = [ln for ln in stderr.strip().splitlines() if ln.strip()][-1:]
         if tail:
             reason += f": {tail[0][:300]}"
-    from pipeline.run import _sha256, write_failed
+    from pipeline.run import _sha256, write_metrics
 
     m = {"capture": job.name, "file": job.input, "status": "failed", "error": f"{job.input}: {reason}",
          "seconds": seconds, "sha256": _sha256(Path(job.input))}
-    write_failed(Path(job.out_dir) / job.name, m)
+    write_metrics(Path(job.out_dir) / job.name, m)
     return m
 
 

@@ -193,7 +193,7 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
 
 
 def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """The whole pipeline for one capture; returns its ``metrics.json`` dict (also written)."""
+    """The whole pipeline for one capture; returns its ``metrics.json`` dict (:func:`run_capture` writes it)."""
     from pipeline.track import track
 
     cfg, ch = st.cfg, st.character
@@ -274,7 +274,6 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
         "timings": timings,
         "sha256": capture.source.sha256,
     }
-    write_bytes_atomic(folder / "metrics.json", (json.dumps(_finite(out), indent=2) + "\n").encode())
     return out
 
 
@@ -449,11 +448,8 @@ def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool =
     m["seconds"] = time.perf_counter() - t
     m.setdefault("sha256", _sha256(path))
     m["provenance"] = provenance(path, st.cfg, m["sha256"])
-    if "results" not in m:
-        write_failed(out_dir / name, m)
-    else:
-        # Rewritten with the provenance, which says the capture's outputs are complete (written last).
-        write_bytes_atomic(out_dir / name / "metrics.json", (json.dumps(_finite(m), indent=2) + "\n").encode())
+    # Written last, with the provenance: its presence says the capture's outputs are complete.
+    write_metrics(out_dir / name, m)
     return m
 
 
@@ -470,7 +466,7 @@ def provenance(path: Path, cfg: Config, sha256: str | None = None) -> dict[str, 
     return {"input_sha256": sha256 or _sha256(path), "config_sha256": cfg.digest(), "code_version": __version__}
 
 
-def write_failed(folder: Path, m: dict[str, Any]) -> None:
+def write_metrics(folder: Path, m: dict[str, Any]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     write_bytes_atomic(folder / "metrics.json", (json.dumps(_finite(m), indent=2) + "\n").encode())
 
