@@ -65,9 +65,12 @@ def run_job(job: Job) -> dict[str, Any]:
     for k in _THREAD_ENV:
         env[k] = "1"  # the same numerics wherever the capture runs
     t0 = time.monotonic()
+    # The child's stderr goes to a file, not a pipe: a chatty child must never block on a full pipe.
+    err_file = job_file.with_suffix(".stderr")
+    err = None if job.debug else open(err_file, "wb")  # noqa: SIM115 - closed once the child is done
     proc = subprocess.Popen(
         [sys.executable, "-m", "pipeline.worker", str(job_file)], env=env, stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE if not job.debug else None, start_new_session=True, preexec_fn=_die_with_parent,
+        stderr=err, start_new_session=True, preexec_fn=_die_with_parent,
     )
     limit = job.time_limit_base_s + job.time_limit_factor * 60.0  # until the duration is known
     known = False
@@ -88,7 +91,10 @@ def run_job(job: Job) -> dict[str, Any]:
             _kill(proc)
             reason = f"over its time limit of {limit:.0f} s ({job.time_limit_factor:g} x its duration + {job.time_limit_base_s:g} s)"
             break
-    stderr = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+    stderr = ""
+    if err is not None:
+        err.close()
+        stderr = err_file.read_bytes()[-4096:].decode(errors="replace")
     seconds = time.monotonic() - t0
     metrics_path = Path(job.out_dir) / job.name / "metrics.json"
     if not reason and proc.returncode == 0 and metrics_path.exists():
@@ -110,7 +116,10 @@ def run_job(job: Job) -> dict[str, Any]:
 
 
 def _die_with_parent() -> None:
-    """Linux: a child dies with the process that started it, so a killed batch leaves no orphans."""
+    """Linux: a child dies with the process that started it, so a killed batch leaves no orphans.
+
+    The signal fires when the *thread* that started the child ends; :func:`run_job` waits for its
+    child in that thread, so this never cuts a capture short."""
     try:
         import ctypes
 

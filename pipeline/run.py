@@ -106,7 +106,6 @@ class _Stages:
 
         self.cfg = cfg
         self.models = models
-        self.show_progress = False
         self.progress_file: str | None = None
         self.character = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
         self._model = None
@@ -192,7 +191,7 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
     return Prepared(capture, lm, rt, plans, captured, sub_stats, targets_json, timings)
 
 
-def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[str], None] | None = None) -> dict[str, Any]:
+def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]:
     """The whole pipeline for one capture; returns its ``metrics.json`` dict (:func:`run_capture` writes it)."""
     from pipeline.track import track
 
@@ -218,8 +217,6 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
         if method == "dsmc":
             timings["learn_s"] = time.perf_counter() - t
             t = time.perf_counter()
-        if note:
-            note(f"{name}: tracking with {method}")
         res = track(ch, provider, plans, replace(cfg, track=tc), method)
         timings[f"track_{method}_s"] = time.perf_counter() - t
         tracks[method] = res
@@ -248,7 +245,8 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, note: Callable[[s
     timings["plots_s"] = time.perf_counter() - t
     if cfg.video.enabled:
         t = time.perf_counter()
-        render_capture_video(folder, cfg, show_progress=st.show_progress)
+        # A batch child has no terminal; the batch's own bar shows its progress.
+        render_capture_video(folder, cfg)
         timings["video_s"] = time.perf_counter() - t
     out = {
         "capture": name,
