@@ -288,9 +288,15 @@ def bench_step(
     holding the arms, ticks included but no target), ``jacobian`` and ``dsmc`` (the right hand tracking
     a target that moves on a 0.1 m circle at 0.5 Hz, a new via-point every 0.1 s). They run in
     interleaved blocks of process CPU time, so that other processes and slow drifts weigh on every
-    loop alike. Each ``<loop>_overhead`` is the median over blocks of (its time / bare time) - 1; each
-    ``<controller>_kinematic_share`` is the median of (its time - pid time) / bare time: what the
-    kinematic loop (the map query or Jacobian and the step law, at ``kin_hz``) adds to bare stepping.
+    loop alike. Each ``<loop>_overhead`` is the median over blocks of (its time / bare time) - 1.
+
+    Each ``<controller>_kinematic_share`` is the median over blocks of (time in its kinematic ticks - time
+    in the PID loop's ticks) / bare time, the ticks timed where they run (``Controller.tick_seconds``):
+    what the kinematic loop (end-point reads, the map query or Jacobian, the step law, at ``kin_hz``)
+    costs, with its caches as cold as the physics leaves them. ``<controller>_run_share`` is the median
+    of (its whole time - pid time) / bare time: that cost, plus everything else that differs between the
+    two runs; the physics itself costs more when an arm moves towards its joint limits (their constraints
+    enter DART's solver), so this one also depends on how the controller moves the arm.
     The DSMC uses the map of the ``learn`` section (learned once and cached).
     """
     import dataclasses
@@ -332,8 +338,9 @@ def bench_step(
         ctl.reset(ch.positions().copy())
         k = 0
 
-        def run() -> float:
+        def run() -> tuple[float, float]:
             nonlocal k
+            ticks0 = ctl.tick_seconds
             t0 = time.process_time()
             for _ in range(block):
                 if kind is not None and k % (10 * kin_every) == 0:
@@ -341,17 +348,20 @@ def bench_step(
                     ctl.set_target(side, centre + 0.1 * np.array([0.0, math.cos(a), math.sin(a)]))
                 ctl.step()
                 k += 1
-            return time.process_time() - t0
+            return time.process_time() - t0, ctl.tick_seconds - ticks0
 
         return run
 
     runs = {"pid": controlled(None), "jacobian": controlled("jacobian"), "dsmc": controlled("dsmc")}
     t_bare: list[float] = []
     t_run: dict[str, list[float]] = {k: [] for k in runs}
+    t_tick: dict[str, list[float]] = {k: [] for k in runs}
     for _ in range(10):
         t_bare.append(bare())
         for k, run in runs.items():
-            t_run[k].append(run())
+            whole, ticks = run()
+            t_run[k].append(whole)
+            t_tick[k].append(ticks)
     out: dict[str, Any] = {
         "benchmark": "step",
         "character": name,
@@ -365,6 +375,9 @@ def bench_step(
         out[f"{k}_overhead"] = statistics.median(c / b for b, c in zip(t_bare, ts, strict=True)) - 1.0
     for k in ("jacobian", "dsmc"):
         out[f"{k}_kinematic_share"] = statistics.median(
+            (c - p) / b for b, c, p in zip(t_bare, t_tick[k], t_tick["pid"], strict=True)
+        )
+        out[f"{k}_run_share"] = statistics.median(
             (c - p) / b for b, c, p in zip(t_bare, t_run[k], t_run["pid"], strict=True)
         )
     out["learn"] = {"learner": cfg.learn.learner, "samples": cfg.learn.samples, "side": cfg.learn.side}

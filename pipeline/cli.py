@@ -341,7 +341,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print(
                 f"  PID + {k} tracking: {result[f'{k}_steps_per_s']:.0f} steps/s "
                 f"(+{100 * result[f'{k}_overhead']:.0f}%; its {result['kin_hz']:.0f} Hz kinematic loop "
-                f"+{100 * result[f'{k}_kinematic_share']:.0f}% of bare stepping)"
+                f"+{100 * result[f'{k}_kinematic_share']:.0f}% of bare stepping, timed in its ticks; "
+                f"the whole run +{100 * result[f'{k}_run_share']:.0f}% over PID holding)"
             )
     elif args.bench == "batch":
         try:

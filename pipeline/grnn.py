@@ -113,6 +113,16 @@ class _Resolved:
     normalize_output: bool
 
 
+@dataclass(frozen=True)
+class _LeafOutputs:
+    """Per-sample arrays reordered as the tree's points (row p is tree point p), for :meth:`GRNNRegressor.predict_direction`."""
+
+    index: IncrementalKNN  # the index they were taken from (held, so that identity cannot be reused)
+    n_rebuilds: int  # ... at this rebuild of it
+    #: ``(n_tree, n_out + 2 [+ 1])``: ``[pi y, pi, pi |y|]`` and, with gains, ``pi g``
+    table: np.ndarray
+
+
 class _Rows:
     """A capacity-doubling array of rows (or scalars): amortised O(1) appends, read-only views."""
 
@@ -312,6 +322,10 @@ class IncrementalKNN:
             d2 = self._sq[None, :] - 2.0 * (q @ B.T)  # + |q|^2, which does not change the ranking
             out[s : s + rows] = np.argpartition(d2, kb - 1, axis=1)[:, :kb]
         return out
+
+    def leaf_ids(self) -> np.ndarray:
+        """``(n_tree,)`` int64: the insertion index of each tree point, in the tree's (leaf) order."""
+        return self._ids
 
     def nbytes(self) -> int:
         """Bytes held: the points, their insertion indices, the tree's permutation and its nodes."""
@@ -598,6 +612,103 @@ class GRNNRegressor:
             return self._predict_block(Zq, r, eps)
         blocks = [self._predict_block(Zq[s : s + _QUERY_CHUNK], r, eps) for s in range(0, m, _QUERY_CHUNK)]
         return Prediction(*(np.concatenate(parts) for parts in zip(*blocks, strict=True)))
+
+    def predict_direction(
+        self, Xq: np.ndarray, eps: float = 0.0, *, gain: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The controller's query: :meth:`predict_full`'s ``y``, ``fallback`` and (if asked) ``gain``, cheaply.
+
+        A kinematic tick asks one or two rows between physics steps, when the index and the numpy code have
+        fallen out of the caches; there every array operation costs several microseconds, and
+        :meth:`predict_full` spends more on checks, exact re-ranking and outputs the controller never reads
+        than on the search. Here the inputs are trusted (the controller builds them: finite joint angles
+        and a unit direction), the tree is searched once, and the outputs are read from copies stored in
+        the tree's leaf order. The answer is :meth:`predict_full`'s (up to which of several samples tied at
+        the same distance is kept).
+
+        Args:
+            Xq: ``(M, n_features)`` float64 queries ξ = [joint state (rad), unit direction]; M = 1 or 2.
+            eps: the kd-tree's approximate search, as in :meth:`predict_full`.
+            gain: also return the weighted task-space gain (m/rad).
+
+        Returns:
+            ``(y (M, n_out), fallback (M,) bool, gain (M,) or None)``.
+        """
+        index = self._index
+        r = self._resolved()
+        if index.n_tree != index.n or index.n < r.k or Xq.ndim != 2 or Xq.shape[1] != self.n_features_in_:
+            # Not the one-tree state a loaded or compacted map is in (or an odd query): the general path.
+            p = self.predict_full(Xq, eps)
+            return p.y, p.fallback, (p.gain if gain else None)
+        leaf = self._leaf_outputs()
+        Z = Xq if r.identity else Xq * r.scale
+        n_out = self.n_outputs_
+        if Z.shape[0] == 1:
+            return self._direction_one(Z[0], r, leaf, eps, gain)
+        d, pos = index.tree.query(Z, k=r.k, eps=eps)  # type: ignore[union-attr]
+        d2 = d * d
+        h = np.maximum(d2[:, -1:], r.sigma_floor)
+        w = np.exp((d2[:, :1] - d2) * (r.taper / h))
+        sums = np.matmul(w[:, None, :], leaf.table[pos])[:, 0]
+        num = sums[:, :n_out]
+        norm = np.sqrt(np.einsum("mn,mn->m", num, num))
+        # conf = norm / den_abs < confidence_min, without dividing (den_abs > 0: the nearest weighs its pi)
+        fallback = norm < r.confidence_min * sums[:, n_out + 1]
+        if r.normalize_output:
+            y = num / np.where(norm > 0, norm, 1.0)[:, None]
+        else:
+            y = num / sums[:, n_out, None]
+        for i in np.flatnonzero(fallback):
+            y[i] = self._nearest_output(int(pos[i, 0]), r)
+        g = None
+        if gain:
+            g = sums[:, n_out + 2] / sums[:, n_out] if self._g is not None else np.full(Z.shape[0], np.nan)
+        return y, fallback, g
+
+    def _direction_one(
+        self, z: np.ndarray, r: _Resolved, leaf: _LeafOutputs, eps: float, gain: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`predict_direction` for one row ``z`` (scaled): the fewest array operations, the rest in floats."""
+        n_out = self.n_outputs_
+        d, pos = self._index.tree.query(z, k=r.k, eps=eps)  # type: ignore[union-attr]
+        d2 = d * d
+        t = d2[0] - d2
+        t *= r.taper / max(float(d2[-1]), r.sigma_floor)
+        sums = np.exp(t, out=t) @ leaf.table[pos]
+        s = sums.tolist()
+        norm = math.sqrt(math.fsum(v * v for v in s[:n_out]))
+        fallback = norm < r.confidence_min * s[n_out + 1]
+        if fallback:
+            y = self._nearest_output(int(pos[0]), r)[None]
+        else:
+            y = sums[None, :n_out] / (norm if r.normalize_output else s[n_out])
+        g = None
+        if gain:
+            g = np.array([s[n_out + 2] / s[n_out] if self._g is not None else math.nan])
+        return y, np.array([fallback]), g
+
+    def _nearest_output(self, p: int, r: _Resolved) -> np.ndarray:
+        """The output of tree point ``p`` (unit length if ``normalize_output``): a fallback row's answer."""
+        y = self._y.buf[self._index.leaf_ids()[p]][None]
+        return (_unit_rows(y) if r.normalize_output else y.copy())[0]
+
+    def _leaf_outputs(self) -> _LeafOutputs:
+        """Outputs, weights and gains in the tree's leaf order (rebuilt after the tree is)."""
+        index = self._index
+        cached = getattr(self, "_leaf_cache", None)
+        if cached is not None and cached.index is index and cached.n_rebuilds == index.n_rebuilds:
+            return cached
+        ids = index.leaf_ids()
+        # One weighted row per sample, [pi y, pi, pi |y|, pi g], so that one product with the kernel
+        # weights gives every sum the estimate needs: sum w pi y, sum w pi, sum w pi |y|, sum w pi g.
+        Y = self._y.buf[ids]
+        pi = self._w.buf[ids]
+        cols = [Y * pi[:, None], pi[:, None], (np.sqrt(np.einsum("ij,ij->i", Y, Y)) * pi)[:, None]]
+        if self._g is not None:
+            cols.append((self._g.buf[ids] * pi)[:, None])
+        cached = _LeafOutputs(index=index, n_rebuilds=index.n_rebuilds, table=np.ascontiguousarray(np.hstack(cols)))
+        self._leaf_cache = cached
+        return cached
 
     def _predict_block(self, Zq: np.ndarray, r: _Resolved, eps: float = 0.0) -> Prediction:
         k = min(r.k, self.n_samples_)

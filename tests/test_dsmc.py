@@ -83,6 +83,9 @@ def test_bench_step_and_map_json(tmp_path):
         assert d[f"{kind}_steps_per_s"] > 0
     # Control costs time: a controlled step can't be much cheaper than a bare one.
     assert d["jacobian_overhead"] > -0.5 and d["dsmc_overhead"] > -0.5
+    # The ticks are timed where they run: a tracking controller's ticks cost more than holding's.
+    assert d["jacobian_kinematic_share"] > 0 and d["dsmc_kinematic_share"] > 0
+    assert "jacobian_run_share" in d and "dsmc_run_share" in d
     mp = tmp_path / "map.json"
     proc = subprocess.run(
         [sys.executable, "-m", "pipeline", "bench", "map", "--samples", "500", "--queries", "50",

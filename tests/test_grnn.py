@@ -288,6 +288,44 @@ def test_opposite_outputs_give_no_confidence_and_the_fallback():
     assert_allclose(np.linalg.norm(p.y_raw, axis=1), 0.0, atol=1e-12)
 
 
+@pytest.mark.parametrize("normalize", [True, False])
+@pytest.mark.parametrize("eps", [0.0, 0.5])
+def test_the_controllers_query_gives_predict_fulls_answer(normalize, eps):
+    X, Y, G = synthetic_samples(3000, 7, seed=71)
+    Y = Y * np.random.default_rng(72).uniform(0.5, 2.0, size=(len(Y), 1))  # outputs not of unit length
+    w = np.random.default_rng(73).uniform(0.5, 3.0, size=len(X))
+    est = GRNNRegressor(n_neighbors=40, state_scale=[1, 2, 1, 1, 0.5, 1, 1], sensory_scale=1.5, normalize_output=normalize)
+    est.fit(X, Y, G, sample_weight=w)
+    Q, _, _ = synthetic_samples(60, 7, seed=74)
+    for rows in (Q[:1], Q[1:2], Q[2:4], Q):
+        full = est.predict_full(rows, eps=eps)
+        y, fallback, gain = est.predict_direction(rows, eps=eps, gain=True)
+        assert y.shape == full.y.shape and fallback.shape == gain.shape == (len(rows),)
+        assert_allclose(y, full.y, rtol=1e-12, atol=1e-14)
+        assert_array_equal(fallback, full.fallback)
+        assert_allclose(gain, full.gain, rtol=1e-12)
+        assert est.predict_direction(rows, eps=eps)[2] is None
+    # A model still growing (points in the insertion buffer) takes the general path, with the same answer.
+    est.partial_fit(X[:50] + np.r_[np.full(7, 1e-3), np.zeros(3)], Y[:50], G[:50])
+    assert est.tree_.n_tree < est.n_samples_
+    y, fallback, _ = est.predict_direction(Q[:2], eps=eps)
+    assert_allclose(y, est.predict_full(Q[:2], eps=eps).y, rtol=1e-12)
+    # ... and once the tree is rebuilt, the leaf-ordered copies follow it.
+    est.compact()
+    assert_allclose(est.predict_direction(Q[:1], eps=eps)[0], est.predict_full(Q[:1], eps=eps).y, rtol=1e-12)
+
+
+def test_the_controllers_query_falls_back_to_the_nearest_output():
+    X, _, _ = synthetic_samples(100, 3, seed=51)
+    U = _unit(np.random.default_rng(52).normal(size=(100, 3)))
+    est = GRNNRegressor(n_neighbors=20).fit(np.vstack([X, X]), np.vstack([U, -U]))
+    for rows in (X[:1] + np.array([0.01, 0, 0, 0, 0, 0]), X[:3] + np.array([0.01, 0, 0, 0, 0, 0])):
+        y, fallback, _ = est.predict_direction(rows)
+        assert fallback.all()
+        # one of the two samples tied nearest (which one is not specified), as a unit vector
+        assert_allclose(np.abs(y), np.abs(U[: len(rows)]), atol=1e-15)
+
+
 def test_confidence_is_a_resultant_length():
     X, Y, G = synthetic_samples(2000, 4, seed=53)
     Q, _, _ = synthetic_samples(200, 4, seed=54)

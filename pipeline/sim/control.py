@@ -14,6 +14,7 @@ are ``(3,)`` metres in the world frame (Z up).
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -340,6 +341,9 @@ class Controller:
             z.flags.writeable = False
         self.k = 0
         self.ticks = 0
+        #: process CPU time (s) spent in kinematic ticks since :meth:`reset`: end-point reads, the direction
+        #: provider (map query or Jacobian), the step law and the gravity update (``dsmc bench step``)
+        self.tick_seconds = 0.0
         #: the joint torques of the last step, ``(n_dofs,)`` N·m (generalized forces)
         self.tau = np.zeros(n)
         self.reset()
@@ -376,6 +380,7 @@ class Controller:
         self._z = (self._alpha * q_all, np.zeros(ch.n_dofs))  # at rest on the posture
         self.k = 0
         self.ticks = 0
+        self.tick_seconds = 0.0
         if hasattr(self.provider, "reset"):
             self.provider.reset()
         self._update_gravity()
@@ -412,6 +417,7 @@ class Controller:
 
     # -- the loop ----------------------------------------------------------------------------------
     def _tick(self, q_all: np.ndarray) -> None:
+        t0 = time.process_time()
         cfg, ch = self.cfg, self.ch
         dt_k = cfg.kin_every * ch.dt
         active: list[tuple[_ArmLoop, np.ndarray, np.ndarray, float]] = []
@@ -441,6 +447,7 @@ class Controller:
                 self._advance(loop, q_arm, u, gain, r, dt_k)
         self._update_gravity()
         self.ticks += 1
+        self.tick_seconds += time.process_time() - t0
 
     def _advance(self, loop: _ArmLoop, q_arm: np.ndarray, u: np.ndarray, gain: float | None, r: float, dt_k: float) -> None:
         """Steps 5-6 of dsmc.md 2.2: the step size from the task-space law, the reference on its leash."""

@@ -68,15 +68,16 @@ class DSMCDirection:
             np.concatenate((q, d if arm.side == self.side else d * MIRROR))
             for arm, q, d in zip(arms, q_arms, dss, strict=True)
         ]
-        pred = self.model.predict_full(np.vstack(rows), eps=self.search_eps)
+        X = rows[0][None] if len(rows) == 1 else np.vstack(rows)
+        y, fallback, gain = self.model.predict_direction(X, eps=self.search_eps, gain=self.use_map_gain)
         self.queries += 1
         out = []
         for i, arm in enumerate(arms):
-            u = np.asarray(pred.y[i], dtype=np.float64)
-            if pred.fallback[i]:
+            u = y[i]
+            if fallback[i]:
                 self.low_confidence += 1
                 u = self._previous.get(arm.side, u)
             self._previous[arm.side] = u
-            g = float(pred.gain[i])
-            out.append((u, g if self.use_map_gain and np.isfinite(g) and g > 0 else None))
+            g = None if gain is None else float(gain[i])
+            out.append((u, g if g is not None and np.isfinite(g) and g > 0 else None))
         return out
