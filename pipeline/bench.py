@@ -398,6 +398,9 @@ def bench_map(
       search alone, and the same with the controller's approximate search (``track.dsmc_search_eps``).
     * ``learn``: samples stored per second for each learner, learning ``learn_samples`` samples afresh
       (not cached); candidates per second too.
+    * ``direction``: per search ``eps``, the controller's one-row query (its latency) and the alignment of
+      its answer with the direction asked (see :func:`_direction_quality`): how much a faster, approximate
+      search costs in pointing.
     * ``memory``: bytes per stored sample held in memory (arrays and index) and on disk (the ``.npz``).
     """
     import dataclasses
@@ -447,6 +450,7 @@ def bench_map(
             "eps_p99_us": float(np.percentile(lat_eps, 99)),
         },
         "learn": {},
+        "direction": _direction_quality(model, ch, lc.side, X[:, 0], sorted({0.0, 0.5, 1.0, 2.0, eps})),
     }
     for learner in ("naive", "active"):
         c = dataclasses.replace(cfg.learn, learner=learner, samples=int(learn_samples))
@@ -462,6 +466,41 @@ def bench_map(
         "file_bytes_per_sample": Path(info["path"]).stat().st_size / model.n_samples_,
     }
     out["machine"] = _machine()
+    return out
+
+
+def _direction_quality(model, ch, side: str, X, eps_values: Sequence[float]) -> list[dict[str, Any]]:
+    """The controller's query (:meth:`GRNNRegressor.predict_direction`, one row) for each search ``eps``:
+    its latency, and how well the answer points: the cosine between the end point's motion along the
+    answer (the arm's Jacobian times it, a diagnostic only) and the direction asked, over the rows of
+    ``X`` ``(Q, n_arm + 3)`` (random postures within the limits and random unit directions)."""
+    import numpy as np
+
+    arm = ch.arms[side]
+    idx = arm.dofs.tolist()
+    saved = np.asarray(ch.skeleton.getPositions(idx))
+    J = []
+    for x in X:
+        ch.skeleton.setPositions(idx, x[: arm.n])
+        J.append(ch.jacobian(side))
+    ch.skeleton.setPositions(idx, saved)
+    out = []
+    for eps in eps_values:
+        t = np.empty(len(X))
+        cos = np.empty(len(X))
+        for i, x in enumerate(X):
+            t0 = time.perf_counter()
+            y, _, _ = model.predict_direction(x[None], eps=eps)
+            t[i] = time.perf_counter() - t0
+            v = J[i] @ y[0]
+            cos[i] = float(v @ x[arm.n :]) / max(float(np.linalg.norm(v)), 1e-12)
+        out.append({
+            "eps": float(eps),
+            "median_us": float(np.median(t) * 1e6),
+            "p99_us": float(np.percentile(t, 99) * 1e6),
+            "alignment_mean": float(cos.mean()),
+            "alignment_p05": float(np.percentile(cos, 5)),
+        })
     return out
 
 

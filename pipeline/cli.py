@@ -378,6 +378,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"{qr['median_us']:.0f} us, p99 {qr['p99_us']:.0f} us (eps {qr['search_eps']:g}: median "
             f"{qr['eps_median_us']:.0f} us, p99 {qr['eps_p99_us']:.0f} us); memory {mem['bytes_per_sample']:.0f} B/sample"
         )
+        for r in result["direction"]:
+            print(
+                f"controller query, one arm, eps {r['eps']:g}: median {r['median_us']:.0f} us, p99 {r['p99_us']:.0f} us; "
+                f"alignment with the direction asked: mean {r['alignment_mean']:.4f}, 5th percentile {r['alignment_p05']:.3f}"
+            )
         for learner, r in result["learn"].items():
             print(f"learning ({learner}): {r['samples_per_s']:.0f} samples/s, {r['candidates_per_s']:.0f} candidates/s")
     else:

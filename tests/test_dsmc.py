@@ -100,3 +100,10 @@ def test_bench_step_and_map_json(tmp_path):
     # 6 joint angles + 3 direction in, 6 out, gain and weight, plus the index: some hundreds of bytes.
     assert 100 < d["memory"]["bytes_per_sample"] < 1000
     assert d["memory"]["file_bytes_per_sample"] > 0
+    # The controller's query at each search eps: even a 500-sample map points far better than chance
+    # (mean cosine 0), and the approximate searches point about as well as the exact one.
+    by_eps = {r["eps"]: r for r in d["direction"]}
+    assert {0.0, 0.5, 1.0, 2.0} <= set(by_eps)
+    assert by_eps[0.0]["alignment_mean"] > 0.5
+    for r in by_eps.values():
+        assert r["median_us"] > 0 and abs(r["alignment_mean"] - by_eps[0.0]["alignment_mean"]) < 0.05
