@@ -51,6 +51,11 @@ track:                   # the control loop shared by the DSMC and the analytic 
   late_s: 0.1            # tracking: ...or when the current target's time is this many seconds past
   min_time_to_go_s: 0.05 # tracking: speed = distance / max(time left, this), capped at v_max
   max_joint_velocity: 100.0  # rad/s: faster counts as diverged
+  loop: planned          # tracking: planned (outer loop ahead on the kinematics, body follows by computed torque) | sensory (the paper's loop through the dynamics)
+  plan_iters: 10         # planned: most outer-loop steps per sample of the target path
+  plan_tol_rel: 0.001    # planned: a sample is reached within this fraction of the arm length
+  plan_posture_k: 0.1    # planned: pull towards mid-range before each sample, rad (0 disables)
+  plan_cutoff_hz: 8.0    # planned: zero-phase low-pass of the joint path, Hz (0 disables)
 
 learn:                   # the sensory-motor map, learned by exploring the arm (dsmc.md section 4); cached under data/models
   learner: active        # active (sensory-space novelty test, section 4.2 A) | naive (the paper: joint-space novelty test)

@@ -136,6 +136,16 @@ class TrackConfig:
     """Tracking: speed towards a target = distance / max(time left, this), capped at v_max, so the captured timing is kept."""
     max_joint_velocity: float = 100.0
     """Joint speed (rad/s) beyond which the simulation counts as diverged."""
+    loop: Literal["planned", "sensory"] = "planned"
+    """Tracking a capture: ``planned`` runs the outer loop ahead on the character's kinematics (an internal model: the end point of the commanded posture) and the body follows the smoothed joint path by computed torque; ``sensory`` is the paper's loop, the map queried at the measured posture through the dynamics (see pipeline/sim/plan.py)."""
+    plan_iters: int = 10
+    """Planned loop: most outer-loop steps per sample of the target path."""
+    plan_tol_rel: float = 0.001
+    """Planned loop: a sample is reached within this fraction of the arm length."""
+    plan_posture_k: float = 0.1
+    """Planned loop: pull towards the middle of the joint ranges before each sample, as a fraction of a radian (0 disables it)."""
+    plan_cutoff_hz: float = 8.0
+    """Planned loop: zero-phase low-pass cutoff of the joint path, Hz (0 disables it)."""
 
 
 @dataclass(frozen=True)
@@ -589,6 +599,10 @@ def _rules(cfg: Config) -> dict[str, list[_Rule]]:
             ("late_s", t.late_s, _ge(t.late_s, 0.0, 60.0), "must be in [0, 60] s"),
             ("min_time_to_go_s", t.min_time_to_go_s, _gt(t.min_time_to_go_s, 0.0, 60.0), "must be in (0, 60] s"),
             ("max_joint_velocity", t.max_joint_velocity, _gt(t.max_joint_velocity, 0.0), "must be > 0 rad/s"),
+            ("plan_iters", t.plan_iters, 1 <= t.plan_iters <= 1000, "must be in [1, 1000]"),
+            ("plan_tol_rel", t.plan_tol_rel, _gt(t.plan_tol_rel, 0.0, 0.5), "must be in (0, 0.5] (fraction of the arm length)"),
+            ("plan_posture_k", t.plan_posture_k, _ge(t.plan_posture_k, 0.0, 1.0), "must be in [0, 1] rad"),
+            ("plan_cutoff_hz", t.plan_cutoff_hz, _ge(t.plan_cutoff_hz, 0.0), "must be a finite number >= 0 Hz (0 disables it)"),
         ],
         "learn": learn_rules(cfg.learn),
         "retarget": retarget_rules(cfg.retarget),

@@ -7,6 +7,11 @@ target's time is ``track.late_s`` past, at a speed that keeps the captured timin
 segments of a path (a long gap) the arm moves to the next segment's first target, unscored; before
 its first target, each arm is placed there kinematically (inverse kinematics) at rest.
 
+With ``track.loop = "planned"`` (the default) that outer loop runs first on the character's kinematics
+and the body follows the joint path it makes by computed torque (pipeline/sim/plan.py); with
+``"sensory"`` it runs through the dynamics, on the measured posture, as in the paper. Either way each
+target is scored the same: the end point's closest approach while the target is active.
+
 Arrays: times ``(N,)`` s on the capture's clock (the first target of the capture is simulated time
 0 plus its capture time); points ``(N, 3)`` m, world frame of the character (right-handed, Z up);
 joint arrays ``(S, n_dofs)`` rad, rad/s and N·m in DART's DoF order.
@@ -26,6 +31,7 @@ from pipeline.config import Config, TrackConfig
 from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Character
 from pipeline.sim.control import Controller, DirectionProvider
+from pipeline.sim.plan import JointPath, PathFollower, plan_arm
 
 
 def tracking_config(tc: TrackConfig) -> TrackConfig:
@@ -71,7 +77,10 @@ class TrackResult:
         body_times: ``(F,)`` s at ``run.body_hz``; body_poses ``(F, B, 7)`` world [x, y, z, qx, qy, qz, qw].
         bodies: the B body names; dof_names: the n_dofs DoF names.
         arms: side -> :class:`ArmRecord`.
-        seconds: wall time of the simulation; steps: physics steps taken.
+        seconds: wall time of planning and simulation; steps: physics steps taken.
+        loop: ``track.loop``, ``planned`` or ``sensory``.
+        plan_seconds: wall time of the planning (0 for the sensory loop).
+        plan_error_m: side -> ``(T,)`` m, the planned path's end point from the target path (planned loop).
     """
 
     method: str
@@ -89,6 +98,9 @@ class TrackResult:
     arms: dict[str, ArmRecord]
     seconds: float
     steps: int
+    loop: str = "sensory"
+    plan_seconds: float = 0.0
+    plan_error_m: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -139,10 +151,26 @@ def track(
     for side, vias in schedules.items():
         arm = ch.arms[side]
         q[arm.dofs] = ch.ik(side, vias[0].point)
-    ctl = Controller(ch, tc, provider)
-    ctl.reset(q)
-
     n_steps = int(math.ceil((t_end - t0) / dt))
+    planned = tc.loop == "planned"
+    paths: dict[str, JointPath] = {}
+    wall = time.perf_counter()
+    if planned:
+        # The outer loop runs first, on a kinematic copy in the starting posture (pipeline/sim/plan.py).
+        kin = ch.clone()
+        kin.set_positions(q)
+        for side, vias in schedules.items():
+            vt = np.array([v.time for v in vias])
+            vp = np.array([v.point for v in vias])
+            paths[side] = plan_arm(kin, provider, side, vt, vp, q[ch.arms[side].dofs], tc)
+        ch.set_positions(q)
+        ch.set_velocities(np.zeros(ch.n_dofs))
+        ctl: Controller | PathFollower = PathFollower(ch, tc, paths, t0, n_steps)
+    else:
+        ctl = Controller(ch, tc, provider)
+        ctl.reset(q)
+    plan_seconds = time.perf_counter() - wall
+
     rec_every = max(1, int(round(1.0 / (rc.record_hz * dt))))
     body_every = max(1, int(round(1.0 / (rc.body_hz * dt))))
     n_rec = n_steps // rec_every + 1
@@ -163,18 +191,20 @@ def track(
                 "min_distance_m": math.inf, "closest_time_s": None, "reached": False,
             }
             arms[side].targets.append(v.record)
-        _aim(ctl, side, vias[0], t0, keep=False)
+        if not planned:
+            _aim(ctl, side, vias[0], t0, keep=False)
 
     status, error = "ok", ""
     i_rec = i_body = 0
-    wall = time.perf_counter()
     k = 0
+    lead = tc.tracking_lead_s
+    aim = None if planned else ctl
     try:
         for k in range(n_steps + 1):
             t = t0 + k * dt
-            if k % tc.kin_every == 0:
+            if not planned and k % tc.kin_every == 0:
                 for side, vias in schedules.items():
-                    _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tc.late_s, tc.tracking_lead_s)
+                    _via_tick(aim, ch, side, vias, active, r_via[side], t, t0, tc.late_s, lead)
             if k % rec_every == 0:
                 times[i_rec] = t
                 Q[i_rec] = ch.skeleton.getPositions()
@@ -194,6 +224,9 @@ def track(
                 progress(k / n_steps)
     except SimulationDiverged as exc:
         status, error = "failed", f"{method}: simulation diverged at t = {t0 + k * dt:.3f} s: {exc}"
+    if planned:
+        for side, vias in schedules.items():
+            _score_windows(times[:i_rec], ends[side][:i_rec], vias, r_via[side], tc.late_s)
     if progress is not None:
         progress(1.0)
     return TrackResult(
@@ -202,6 +235,8 @@ def track(
         end_points={s: e[:i_rec] for s, e in ends.items()},
         body_times=body_times[:i_body], body_poses=poses[:i_body], bodies=list(ch.body_names),
         dof_names=list(ch.dof_names), arms=arms, seconds=time.perf_counter() - wall, steps=k,
+        loop=tc.loop, plan_seconds=plan_seconds,
+        plan_error_m={s: p.error_m for s, p in paths.items()},
     )
 
 
@@ -211,10 +246,11 @@ def _aim(ctl: Controller, side: str, via: _Via, t0: float, keep: bool) -> None:
 
 
 def _via_tick(
-    ctl: Controller, ch: Character, side: str, vias: list[_Via], active: dict[str, int], r_via: float,
+    ctl: Controller | None, ch: Character, side: str, vias: list[_Via], active: dict[str, int], r_via: float,
     t: float, t0: float, late_s: float, lead_s: float,
 ) -> None:
-    """dsmc.md 2.5: score the active target, and move on when it is reached or late."""
+    """dsmc.md 2.5: score the active target, and move on when it is reached or late (aiming ``ctl`` at the
+    next one; None: the planned loop, which only scores)."""
     i = active[side]
     via = vias[i]
     e = via.point - ch.end_point(side)
@@ -226,9 +262,28 @@ def _via_tick(
         rec["reached"] = True
     if i + 1 < len(vias) and (r < r_via or t > via.time - lead_s + late_s):
         nxt = vias[i + 1]
-        # Within a segment the movement goes on; across a gap the next reach starts afresh.
-        _aim(ctl, side, nxt, t0, keep=nxt.segment == via.segment)
+        if ctl is not None:
+            # Within a segment the movement goes on; across a gap the next reach starts afresh.
+            _aim(ctl, side, nxt, t0, keep=nxt.segment == via.segment)
         active[side] = i + 1
+
+
+def _score_windows(times: np.ndarray, ends: np.ndarray, vias: list[_Via], r_via: float, late_s: float) -> None:
+    """The planned loop's scoring: target k is active from the previous target's time (the first: from the
+    start) to its own time plus ``late_s``, as the outer loop that made the path pursued it; its record
+    gets the end point's closest approach in that window (``times`` ``(S,)`` s, ``ends`` ``(S, 3)`` m)."""
+    start = times[0] if len(times) else 0.0
+    for v in vias:
+        lo, hi = np.searchsorted(times, [start, v.time + late_s], side="left")
+        hi = min(max(hi, lo + 1), len(times))
+        start = v.time
+        if lo >= len(times):
+            continue
+        d = np.linalg.norm(ends[lo:hi] - v.point, axis=1)
+        j = int(np.argmin(d))
+        rec = v.record
+        rec["min_distance_m"], rec["closest_time_s"] = float(d[j]), float(times[lo + j])
+        rec["reached"] = bool(d[j] < r_via)
 
 
 def _poses(T: np.ndarray) -> np.ndarray:

@@ -98,3 +98,83 @@ def test_lag_rmse_recovers_a_known_delay():
     r, lag = metrics.lag_rmse(ts, x, t, c)
     assert lag == pytest.approx(0.1, abs=1e-9) and r < 1e-4 < r0
     assert math.isnan(metrics.rmse(ts, x, t + 100.0, c))
+
+
+# -- the planned loop (pipeline/sim/plan.py) -----------------------------------------------------
+def _fast_circle(ch: Character, side: str, duration: float = 3.0, rate: float = 120.0):
+    """A fast circle (1.5 Hz, radius 0.15 m: about 1.4 m/s, as a waving hand) beside the shoulder."""
+    t = np.arange(int(duration * rate) + 1) / rate
+    c = ch.shoulder_point(side) + np.array([0.3, 0.0, -0.15])
+    a = 2 * np.pi * 1.5 * t
+    return t, c + 0.15 * np.stack([np.zeros_like(a), np.cos(a), np.sin(a)], axis=1)
+
+
+@pytest.fixture(scope="module")
+def small_map(tmp_path_factory, paper6dof):
+    from pipeline.config import LearnConfig
+    from pipeline.learn import load_or_learn
+
+    model, _ = load_or_learn(paper6dof, LearnConfig(learner="active", samples=3000, seed=1),
+                             models_dir=tmp_path_factory.mktemp("models"))
+    return model
+
+
+def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper6dof):
+    from pipeline.sim.plan import plan_arm
+
+    tc = dataclasses.replace(Config().track, controller="jacobian")
+    t, p = _fast_circle(paper6dof, "right", duration=1.0)
+    kin = paper6dof.clone()
+    q0 = paper6dof.ik("right", p[0])
+    path = plan_arm(kin, make_provider(tc), "right", t[::6], p[::6], q0, tc)
+    arm = paper6dof.arms["right"]
+    L = arm.length
+    assert np.allclose(np.diff(path.times), 0.01) and path.times[-1] == pytest.approx(t[::6][-1])
+    assert path.q.shape == (len(path.times), arm.n)
+    assert np.all(path.q >= arm.lower - 1e-12) and np.all(path.q <= arm.upper + 1e-12)
+    # Within a few mm of the straight lines between the targets, after the 8 Hz smoothing too.
+    assert np.median(path.error_m) < 0.005 * L and path.error_m.max() < 0.02 * L
+    q, qd, qdd = path.sample(np.array([path.times[0] - 1.0, path.times[-1] + 1.0]))
+    np.testing.assert_allclose(q, path.q[[0, -1]]) and np.testing.assert_array_equal(qd, 0.0)
+
+
+@pytest.mark.parametrize("method", ["dsmc", "jacobian"])
+def test_planned_loop_tracks_a_fast_circle_the_sensory_loop_lags_behind(paper6dof, small_map, method):
+    cfg = Config()
+    tc = dataclasses.replace(cfg.track, controller=method)
+    cfg = dataclasses.replace(cfg, track=tc)
+    t, p = _fast_circle(paper6dof, "right")
+    plans = {"right": Plan("right", [(t[::4], p[::4])])}
+    L = paper6dof.arms["right"].length
+    out = {}
+    for loop in ("planned", "sensory"):
+        c = dataclasses.replace(cfg, track=dataclasses.replace(tc, loop=loop))
+        res = track(paper6dof, make_provider(c.track, small_map), plans, c, method)
+        assert res.status == "ok" and res.loop == loop
+        out[loop] = metrics.arm_metrics(res.times, res.end_points["right"], [(t, p)], res.arms["right"].targets, L)
+    planned, sensory = out["planned"], out["sensory"]
+    assert planned["rmse_lag_rel"] < 0.02 and planned["targets_reached"] >= 0.95 * planned["targets"], planned
+    assert abs(planned["lag_s"]) <= 0.02  # the body keeps the captured timing: no delay to compensate
+    assert planned["rmse_m"] < 0.5 * sensory["rmse_m"], (planned, sensory)
+
+
+def test_the_dsmc_tracks_the_bundled_traffic_wave(tmp_path):
+    """Issue 5's target, with the default config (its 20k active map, learned here): the DSMC's right hand
+    on CMU 13_26 (up to 5 m/s) within 2% of the arm length, lag-compensated RMSE, and 95% of the targets."""
+    from dsmc_testutil import SAMPLES
+
+    from pipeline.config import load_config
+    from pipeline.learn import load_or_learn
+    from pipeline.run import prepare
+    from pipeline.sim.control import make_provider as provider_for
+
+    cfg = load_config(None)
+    ch = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
+    model, _ = load_or_learn(ch, cfg.learn, models_dir=tmp_path)
+    prep = prepare(SAMPLES / "cmu_13_26_direct_traffic_wave.bvh", cfg, ch)
+    tc = dataclasses.replace(cfg.track, controller="dsmc")
+    res = track(ch, provider_for(tc, model, model_side=cfg.learn.side), prep.plans, cfg, "dsmc")
+    assert res.status == "ok" and res.loop == "planned"
+    m = metrics.arm_metrics(res.times, res.end_points["right"], prep.captured["right"], res.arms["right"].targets,
+                            ch.arms["right"].length)
+    assert m["rmse_lag_rel"] <= 0.02 and m["targets_reached"] >= 0.95 * m["targets"], m

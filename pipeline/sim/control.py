@@ -508,16 +508,7 @@ class Controller:
         self.k += 1
 
     def _check(self, q_all: np.ndarray, qd_all: np.ndarray) -> None:
-        # One sum and one dot product tell finiteness and bound the speed; the exact max is taken only
-        # when the bound is exceeded (max |qd| <= ||qd||).
-        speed2 = float(qd_all @ qd_all)
-        if not (math.isfinite(float(q_all.sum())) and math.isfinite(speed2)):
-            raise SimulationDiverged("non-finite joint state")
-        vlim = self.cfg.max_joint_velocity
-        if speed2 > vlim * vlim:
-            vmax = float(np.abs(qd_all).max())
-            if vmax > vlim:
-                raise SimulationDiverged(f"joint speed {vmax:.0f} rad/s exceeds {vlim:g} rad/s")
+        check_state(q_all, qd_all, self.cfg.max_joint_velocity)
 
     def _pack(self) -> None:
         """This tick's reference, through the setpoint-weighting prefilter, as whole-skeleton vectors.
@@ -568,6 +559,19 @@ class Controller:
         e = expm(m * self._kin_every * self.ch.dt)
         self._filter = (e[:2, :2], e[:2, 2], e[:2, 3], (1.0 / alpha, beta / alpha))
         self._alpha = alpha
+
+
+def check_state(q_all: np.ndarray, qd_all: np.ndarray, vlim: float) -> None:
+    """Raise :class:`SimulationDiverged` on a non-finite state ``(n_dofs,)`` or a joint faster than ``vlim`` rad/s."""
+    # One sum and one dot product tell finiteness and bound the speed; the exact max is taken only
+    # when the bound is exceeded (max |qd| <= ||qd||).
+    speed2 = float(qd_all @ qd_all)
+    if not (math.isfinite(float(q_all.sum())) and math.isfinite(speed2)):
+        raise SimulationDiverged("non-finite joint state")
+    if speed2 > vlim * vlim:
+        vmax = float(np.abs(qd_all).max())
+        if vmax > vlim:
+            raise SimulationDiverged(f"joint speed {vmax:.0f} rad/s exceeds {vlim:g} rad/s")
 
 
 def _groups(ball_dofs: Sequence[int]) -> list[list[int]]:
