@@ -41,7 +41,7 @@ track:                   # the control loop shared by the DSMC and the analytic 
   stagnation_s: 0.5
   stagnation_frac: 0.001
   dsmc_gain: online      # online: measured task-space gain of the last tick's motion | map: the map's stored gains
-  dsmc_search_eps: 1.0   # DSMC map queries: approximate kd-tree search within (1 + eps) of the true K-th neighbour; 0 exact
+  dsmc_search_eps: 0.5   # DSMC map queries: approximate kd-tree search within (1 + eps) of the true K-th neighbour; 0 exact
   tracking_bandwidth_hz: 12.0  # tracking a capture: PID bandwidth (captured gestures are faster than the reaches)
   tracking_v_max: 6.0    # tracking: task-space speed cap, m/s (a waving hand reaches 4-5 m/s)
   tracking_eta_max: 0.3  # tracking: largest joint step per tick, rad

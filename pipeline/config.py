@@ -116,8 +116,8 @@ class TrackConfig:
     """... of at least this fraction of the arm length, or it fails as stagnant."""
     dsmc_gain: Literal["online", "map"] = "online"
     """DSMC step size from the task-space gain measured online (dsmc.md 2.2 step 5), or from the map's stored gains (which the null-space part of random exploration biases low)."""
-    dsmc_search_eps: float = 1.0
-    """DSMC map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; 1.0 makes a controller's query about half as costly and leaves the answers' alignment with the direction asked within 0.1% of exact; ``dsmc bench map`` measures both)."""
+    dsmc_search_eps: float = 0.5
+    """DSMC map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; 0.5 halves a controller's query and leaves its pointing as exact, ``dsmc bench map``; 1.0 is faster still and points as well on average, but its answers jump more from tick to tick, and the sensory loop tracks the bundled samples worse with it)."""
     tracking_bandwidth_hz: float = 12.0
     """Tracking a capture: PID bandwidth (replaces bandwidth_hz; captured gestures are faster than the benchmark's reaches)."""
     tracking_v_max: float = 6.0

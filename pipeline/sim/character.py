@@ -1226,6 +1226,7 @@ class Character:
             neutral[i] = dof.getRestPosition() if dof.getSpringStiffness() > 0 else dof.getPosition()
         self.arms: dict[str, Arm] = {}
         self._end: dict[str, Any] = {}
+        self._end_frame: dict[str, Any] = {}
         self._first_joint: dict[str, Any] = {}
         self._jac_cols: dict[str, np.ndarray] = {}
         self._chains: dict[str, _Chain] = {}
@@ -1306,6 +1307,9 @@ class Character:
         dep = [end.getDependentGenCoordIndex(i) for i in range(end.getNumDependentGenCoords())]
         self._jac_cols[side] = np.array([dep.index(d) for d in dofs], dtype=np.int64)
         self._end[side] = end
+        # A frame on the end body at the end point: DART keeps its world transform up to date, so a read is
+        # one call (the kinematic loop reads it every tick, with its caches cold after the physics).
+        self._end_frame[side] = dart.dynamics.SimpleFrame(end, f"{side}_end_point", _iso(t=adef.end_offset))
         self._first_joint[side] = first
         self._chains[side] = _Chain(skel, base, path, dofs, np.asarray(adef.end_offset, float))
         for k, d in enumerate(dofs):
@@ -1460,8 +1464,11 @@ class Character:
     # -- kinematics ---------------------------------------------------------------------------
     def end_point(self, side: str) -> np.ndarray:
         """``(3,)`` world position of the arm's end point, m."""
-        arm = self.arm(side)
-        return self._end_world(self._end[side], arm.end_offset)
+        try:
+            return self._end_frame[side].getWorldTransform().translation()
+        except KeyError:
+            self.arm(side)  # the error that names the sides
+            raise
 
     def shoulder_point(self, side: str) -> np.ndarray:
         """``(3,)`` world position of the shoulder joint centre (the first arm joint's), m."""

@@ -19,9 +19,9 @@ null-space noise from step to step, and the simulated body follows it with compu
 
     tau = M(q) (qdd_d + Kd (qd_d - qd) + Kp (q_d - q) + Ki int (q_d - q)) + h(q, qd)
 
-clipped at the torque limits, where M and h are DART's mass matrix and Coriolis and gravity forces
-(the arm block: the fingers are passive springs): the feed-forward a motor system gets from its
-internal model of the body. The gains put a triple pole at ``2 pi track.tracking_bandwidth_hz``.
+clipped at the torque limits, where M and h are DART's mass matrix (refreshed at the kinematic rate)
+and Coriolis and gravity forces (the arm block: the fingers are passive springs): the feed-forward a
+motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking_bandwidth_hz``.
 
 Arrays: times ``(T,)`` s on the capture's clock; points ``(T, 3)`` m, world frame; joint paths
 ``(T, n_arm)`` rad in the arm's DoF order. Ball-joint coordinates (model-file characters) are
@@ -192,6 +192,8 @@ class PathFollower:
         self._i_max = w * w
         self._integral = np.zeros(len(self.dofs))
         self._ix = np.ix_(self.dofs, self.dofs)
+        self._m_every = max(1, int(tc.kin_every))
+        self._m = np.zeros((len(self.dofs), len(self.dofs)))
         self.tau = np.zeros(character.n_dofs)
         self._tau_full = np.zeros(character.n_dofs)
         self.k = 0
@@ -209,7 +211,11 @@ class PathFollower:
         self._integral += e * ch.dt
         np.clip(self._integral, -self._i_max / self._ki, self._i_max / self._ki, out=self._integral)
         acc = self._qdd_d[k] + self._kd * ed + self._kp * e + self._ki * self._integral
-        tau_a = skel.getMassMatrix()[self._ix] @ acc + np.asarray(skel.getCoriolisAndGravityForces())[dofs]
+        if k % self._m_every == 0:
+            # DART rebuilds the whole body's mass matrix after every step (0.13 ms at 54 DoF, three times
+            # the step itself); the arm block changes little in one kinematic tick, so it is refreshed per tick.
+            self._m = skel.getMassMatrix()[self._ix]
+        tau_a = self._m @ acc + np.asarray(skel.getCoriolisAndGravityForces())[dofs]
         np.clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
         tau = self._tau_full
         tau[dofs] = tau_a
