@@ -539,7 +539,8 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
             res = track(ch, provider, pr.plans, dataclasses.replace(cfg, track=tc), method)
             wall = time.perf_counter() - t0
             entry[method] = {
-                "status": res.status, "wall_s": wall, "steps": res.steps,
+                "status": res.status, "wall_s": wall, "steps": res.steps, "loop": res.loop,
+                "plan_s": res.plan_seconds,
                 "real_time_factor": res.steps * ch.dt / wall if wall > 0 else None,
             }
         results.append(entry)
