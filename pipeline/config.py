@@ -88,6 +88,8 @@ class TrackConfig:
     """PID bandwidth: a triple real pole at -2*pi*bandwidth per joint."""
     inertia_floor: float = 0.002
     """Smallest effective joint inertia (kg m^2) used to derive gains, for light distal joints."""
+    gain_schedule: bool = True
+    """Re-derive the PID gains from the current posture's inertia at every kinematic tick (false: once, at the start posture of each reach)."""
     reference_weight: float = 0.5
     """PID proportional setpoint weight b (derivative on the measurement), as a reference prefilter: 1 is a plain PID (about 20% step overshoot), 0.5 settles a step in about 4/omega without overshoot."""
     gravity_compensation: bool = True

@@ -194,6 +194,15 @@ class PID:
         np.maximum(tau, self._neg_tau, out=tau)
         return tau
 
+    def set_gains(self, kp: np.ndarray, kd: np.ndarray, ki: np.ndarray) -> None:
+        """Replace the gains in place (gain scheduling); the torque limits stay. The integral is kept as
+        ``Ki I`` (N·m), so a new ``Ki`` leaves the integral's torque, not ``I``, continuous (bumpless)."""
+        g = self.gains
+        g.kp[:] = kp
+        g.kd[:] = kd
+        g.ki[:] = ki
+        np.multiply(g.ki, self.dt, out=self._ki_dt)
+
     def set_feedforward(self, ff: np.ndarray) -> None:
         """Start a tick for :meth:`torque_ff`: ``ff`` ``(n,)`` N·m is ``Kd qd_d + bias`` (``qd_d`` is
         constant between ticks). The integral is clamped here, once per tick, and carried inside
@@ -352,13 +361,10 @@ class Controller:
             ch.set_positions(q)
         ch.set_velocities(np.zeros(ch.n_dofs))
         q_all = ch.positions()
-        inertia = np.diag(ch.mass_matrix())
         tau_max = np.zeros(ch.n_dofs)
         for s in self.sides:
             tau_max[ch.arms[s].dofs] = ch.arms[s].torque_limits
-        gains = PIDGains.from_inertia(inertia, self.cfg.bandwidth_hz, tau_max, self.cfg.inertia_floor)
-        off = tau_max == 0.0
-        gains.kp[off] = gains.kd[off] = gains.ki[off] = 0.0
+        gains = self._gains_here(tau_max)
         wrap = np.zeros(ch.n_dofs, dtype=bool)
         for s in self.sides:
             arm = ch.arms[s]
@@ -380,6 +386,26 @@ class Controller:
             self.provider.reset()
         self._update_gravity()
         self._pack()
+
+    def _gains_here(self, tau_max: np.ndarray) -> PIDGains:
+        """PID gains for the current posture: the triple-pole design on the mass matrix's diagonal,
+        zero outside the arms (``tau_max == 0``)."""
+        inertia = np.diag(self.ch.mass_matrix())
+        gains = PIDGains.from_inertia(inertia, self.cfg.bandwidth_hz, tau_max, self.cfg.inertia_floor)
+        off = tau_max == 0.0
+        gains.kp[off] = gains.kd[off] = gains.ki[off] = 0.0
+        return gains
+
+    def _schedule_gains(self) -> None:
+        """Re-derive the PID gains from the current inertia (dsmc.md 2.3: "re-schedule it every step").
+
+        The design places a triple pole at ``-omega`` for the inertia it was given; gains frozen at the
+        start posture leave a joint whose inertia has since grown (the arm extended: up to 4x on the
+        shoulder across the benchmark's reaches) under-damped, and with the learned map's imperfect
+        directions that ends in a sustained oscillation around the target.
+        """
+        g = self._gains_here(self.pid.gains.tau_max)
+        self.pid.set_gains(g.kp, g.kd, g.ki)
 
     def set_target(
         self, side: str, target: np.ndarray | None, arrive_at: float | None = None, keep_history: bool = False
@@ -489,6 +515,8 @@ class Controller:
         if self.k % self._kin_every == 0:
             self._check(q_all, qd_all)
             self.pid.end_tick()
+            if self.cfg.gain_schedule:
+                self._schedule_gains()
             self._tick(q_all)
             self._pack()
         q_d = self._q_d
