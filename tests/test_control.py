@@ -181,3 +181,29 @@ def test_inv3_matches_numpy():
     for _ in range(20):
         a = rng.normal(size=(3, 3)) + 3 * np.eye(3)
         np.testing.assert_allclose(_inv3(a), np.linalg.inv(a), rtol=1e-10, atol=1e-12)
+
+
+def test_gain_schedule_follows_the_inertia(character):
+    """With track.gain_schedule the PID gains follow the current posture's inertia (tick by tick);
+    without it they stay those of the reset posture."""
+    arm = character.arms["right"]
+    home = _home(character)
+    bent, straight = home.copy(), home.copy()
+    bent[arm.dofs[3]] = 2.0  # elbow flexed: small shoulder inertia
+    straight[arm.dofs[3]] = 0.0  # extended: large
+    for schedule in (True, False):
+        cfg = dataclasses.replace(CFG, gain_schedule=schedule)
+        ctl = Controller(character, cfg, JacobianDirection())
+        ctl.reset(bent)
+        kp0 = ctl.pid.gains.kp.copy()
+        character.set_positions(straight)
+        want = PIDGains.from_inertia(
+            np.diag(character.mass_matrix()), cfg.bandwidth_hz, ctl.pid.gains.tau_max, cfg.inertia_floor
+        ).kp
+        ctl.step()  # a tick: the gains are re-derived here, at the posture before the physics step
+        got = ctl.pid.gains.kp[arm.dofs]
+        if schedule:
+            np.testing.assert_allclose(got, want[arm.dofs], rtol=1e-12)
+            assert got[0] > 1.5 * kp0[arm.dofs][0]
+        else:
+            np.testing.assert_array_equal(got, kp0[arm.dofs])
