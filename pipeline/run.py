@@ -266,7 +266,11 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         "warnings": list(capture.warnings) + rt.warnings,
         "simulation": {
             m: {"status": r.status, "error": r.error, "steps": r.steps, "seconds": r.seconds,
-                "real_time_factor": (r.steps * ch.dt) / r.seconds if r.seconds > 0 else None}
+                "real_time_factor": (r.steps * ch.dt) / r.seconds if r.seconds > 0 else None,
+                "loop": r.loop, "plan_seconds": r.plan_seconds,
+                # How far the planned joint path's own end point strays from the targets' path (m).
+                "plan_error_m": {s: {"median": float(np.median(e)), "max": float(e.max())}
+                                 for s, e in r.plan_error_m.items() if len(e)}}
             for m, r in tracks.items()
         },
         "timings": timings,

@@ -72,6 +72,12 @@ def test_metrics_json_has_every_method_and_arm(batch):
             assert r["frechet_m"] > 0 and r["dtw_m"] > 0 and -1 <= r["speed_corr"] <= 1 and r["torque_rms_nm"] > 0
     assert set(m["capture_movement"]) == {"left", "right"}
     assert m["capture_movement"]["right"]["peak_speed_mps"] > 0
+    for method in ("dsmc", "jacobian"):
+        sim = m["simulation"][method]
+        assert sim["loop"] == "planned" and 0 < sim["plan_seconds"] < sim["seconds"]
+        for side in ("left", "right"):
+            # the planned path itself meets the walk's targets within a few mm
+            assert 0 <= sim["plan_error_m"][side]["median"] <= sim["plan_error_m"][side]["max"] < 0.02
     one_arm = json.loads((out / "pyomeca_markers" / "metrics.json").read_text())
     assert set(one_arm["results"]["dsmc"]) == {"right"}
 
