@@ -129,7 +129,8 @@ def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper6dof):
     path = plan_arm(kin, make_provider(tc), "right", t[::6], p[::6], q0, tc)
     arm = paper6dof.arms["right"]
     L = arm.length
-    assert np.allclose(np.diff(path.times), 0.01) and path.times[-1] == pytest.approx(t[::6][-1])
+    assert np.allclose(np.diff(path.times)[:-1], 0.01) and 0 < np.diff(path.times)[-1] <= 0.01 + 1e-12
+    assert path.times[0] == t[0] and path.times[-1] == t[::6][-1]
     assert path.q.shape == (len(path.times), arm.n)
     assert np.all(path.q >= arm.lower - 1e-12) and np.all(path.q <= arm.upper + 1e-12)
     # Within a few mm of the straight lines between the targets, after the 8 Hz smoothing too.

@@ -47,7 +47,8 @@ class JointPath:
 
     Attributes:
         side: the arm.
-        times: ``(T,)`` s, capture clock, at the kinematic rate (the last one is the last target's time).
+        times: ``(T,)`` s, capture clock, at the kinematic rate from the first target's time; the last is
+            the last target's time.
         q: ``(T, n_arm)`` rad, the smoothed path (inside the joint limits).
         error_m: ``(T,)`` m, distance of the path's end point (forward kinematics) from the target path.
         iterations: provider steps taken while planning.
@@ -106,7 +107,12 @@ def plan_arm(
     rate = 1.0 / (tc.kin_every * character.dt)
     n = max(1, int(math.floor((times[-1] - times[0]) * rate + 1e-9)) + 1)
     grid = times[0] + np.arange(n) / rate
-    grid[-1] = min(grid[-1], times[-1])
+    # The path ends on the last target: its time is the last sample (a sliver of a step is merged into it).
+    if times[-1] - grid[-1] > 0.1 / rate:
+        grid = np.append(grid, times[-1])
+    else:
+        grid[-1] = times[-1]
+    n = len(grid)
     ref = np.stack([np.interp(grid, times, points[:, j]) for j in range(3)], axis=1)
     mid = 0.5 * (arm.lower + arm.upper)
     inv_half2 = 1.0 / np.maximum(0.5 * (arm.upper - arm.lower), 1e-6) ** 2
