@@ -120,6 +120,8 @@ BAD_VALUES = [
     "track.tracking_leash=-1", "track.tracking_lead_s=-0.1", "track.via_radius_rel=0", "track.via_radius_rel=1",
     "track.success_tol=0", "track.reference_weight=2", "track.min_time_to_go_s=0", "track.max_joint_velocity=0",
     "track.time_limit_s=0", "track.eta_max=0", "track.leash=0",
+    "track.loop=open", "track.plan_iters=0", "track.plan_tol_rel=0", "track.plan_posture_k=-0.1",
+    "track.plan_cutoff_hz=-1", "track.plan_cutoff_hz=.nan",
     "learn.samples=0", "learn.seed=-1", "learn.step_rad=0", "learn.n_neighbors=0", "learn.batch=0",
     "learn.eps_sensory_deg=180", "learn.taper=-1",
     "retarget.reach_fraction=0", "retarget.reach_fraction=1.01", "retarget.max_gap_s=-0.1",
