@@ -73,9 +73,9 @@ class JointPath:
             q = np.broadcast_to(self.q[0], (len(t), self.q.shape[1])).copy()
             return q, np.zeros_like(q), np.zeros_like(q)
         sp = CubicSpline(self.times, self.q, axis=0, bc_type="clamped")
-        tc = np.clip(t, self.times[0], self.times[-1])
+        held = np.clip(t, self.times[0], self.times[-1])
         inside = ((t >= self.times[0]) & (t <= self.times[-1]))[:, None]
-        return sp(tc), np.where(inside, sp(tc, 1), 0.0), np.where(inside, sp(tc, 2), 0.0)
+        return sp(held), np.where(inside, sp(held, 1), 0.0), np.where(inside, sp(held, 2), 0.0)
 
 
 def plan_arm(
@@ -97,8 +97,8 @@ def plan_arm(
         times: ``(K,)`` s, increasing: the via-points' times (all segments of the arm, in order).
         points: ``(K, 3)`` m, world: the via-points; between two the path is a straight line.
         q_start: ``(n_arm,)`` rad, the posture at the first target.
-        tc: the tracking config (``kin_every``, ``dt``-derived rate, ``tracking_eta_max``, ``gain_floor``,
-            ``plan_*``).
+        tc: the tracking config: ``kin_every`` sets the sampling (every ``kin_every`` physics steps),
+            ``tracking_eta_max`` the largest step, ``gain_floor`` the step law's floor, and ``plan_*``.
     """
     arm = character.arms[side]
     idx = arm.dofs.tolist()
