@@ -27,7 +27,7 @@ track:                   # the control loop shared by the DSMC and the analytic 
   kin_every: 10          # physics steps per kinematic tick (100 Hz)
   bandwidth_hz: 4.0      # PID triple pole at -2*pi*bandwidth
   inertia_floor: 0.002   # kg m^2, floor of the effective inertia used for gains
-  gain_schedule: true    # re-derive the PID gains from the current inertia every tick (false: once per reach, at its start posture)
+  gain_schedule_every: 10  # re-derive the PID gains from the current inertia every this many ticks (0: once per reach, at its start posture)
   reference_weight: 0.5  # PID proportional setpoint weight (as a prefilter): 1 = plain PID, about 20% step overshoot
   gravity_compensation: true  # false: the paper-faithful PID-only run
   v_max: 1.0             # m/s, task-space speed cap

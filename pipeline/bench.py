@@ -280,7 +280,7 @@ def _query_us(model, ch, side: str, n: int = 300, eps: float = 0.0) -> float:
 
 
 def bench_step(
-    cfg: Config, *, character: str | None = None, steps: int = 5000, models: str | None = None
+    cfg: Config, *, character: str | None = None, steps: int = 20000, models: str | None = None
 ) -> dict[str, Any]:
     """Physics steps/s of the bare character, and the cost of control on top, in one run.
 

@@ -126,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--out", required=True, metavar="FILE.png")
     b = bsub.add_parser("step", parents=[common], help="physics steps/s: bare, under PID + baseline, under PID + DSMC")
     b.add_argument("--character", metavar="NAME")
-    b.add_argument("--steps", type=int, default=5000)
+    b.add_argument("--steps", type=int, default=20000)
     b.add_argument("--models", metavar="DIR", help="where the DSMC's learned map is cached")
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("track", parents=[common], help="wall time of tracking whole captures, per method")

@@ -88,8 +88,8 @@ class TrackConfig:
     """PID bandwidth: a triple real pole at -2*pi*bandwidth per joint."""
     inertia_floor: float = 0.002
     """Smallest effective joint inertia (kg m^2) used to derive gains, for light distal joints."""
-    gain_schedule: bool = True
-    """Re-derive the PID gains from the current posture's inertia at every kinematic tick (false: once, at the start posture of each reach)."""
+    gain_schedule_every: int = 10
+    """Re-derive the PID gains from the current posture's inertia every this many kinematic ticks (10: at 10 Hz; 0: never, the gains of each reach's start posture). Each costs the whole body's mass matrix, which also leaves the next ticks' caches colder."""
     reference_weight: float = 0.5
     """PID proportional setpoint weight b (derivative on the measurement), as a reference prefilter: 1 is a plain PID (about 20% step overshoot), 0.5 settles a step in about 4/omega without overshoot."""
     gravity_compensation: bool = True
@@ -576,6 +576,8 @@ def _rules(cfg: Config) -> dict[str, list[_Rule]]:
             ("bandwidth_hz", t.bandwidth_hz, _fin(t.bandwidth_hz) and 0.0 < t.bandwidth_hz < nyq,
              f"must be in (0, {nyq:g}) Hz (below half the physics rate)"),
             ("inertia_floor", t.inertia_floor, _gt(t.inertia_floor, 0.0), "must be > 0 kg m^2"),
+            ("gain_schedule_every", t.gain_schedule_every, 0 <= t.gain_schedule_every <= 100000,
+             "must be in [0, 100000] ticks (0 disables it)"),
             ("reference_weight", t.reference_weight, _ge(t.reference_weight, 0.0, 1.0), "must be in [0, 1]"),
             ("v_max", t.v_max, _gt(t.v_max, 0.0, 100.0), "must be in (0, 100] m/s"),
             ("k_e", t.k_e, _gt(t.k_e, 0.0), "must be > 0 (1/s)"),

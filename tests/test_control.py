@@ -184,15 +184,15 @@ def test_inv3_matches_numpy():
 
 
 def test_gain_schedule_follows_the_inertia(character):
-    """With track.gain_schedule the PID gains follow the current posture's inertia (tick by tick);
-    without it they stay those of the reset posture."""
+    """With track.gain_schedule_every the PID gains follow the current posture's inertia (from the first
+    tick on, every so many ticks); with 0 they stay those of the reset posture."""
     arm = character.arms["right"]
     home = _home(character)
     bent, straight = home.copy(), home.copy()
     bent[arm.dofs[3]] = 2.0  # elbow flexed: small shoulder inertia
     straight[arm.dofs[3]] = 0.0  # extended: large
-    for schedule in (True, False):
-        cfg = dataclasses.replace(CFG, gain_schedule=schedule)
+    for schedule in (1, 10, 0):
+        cfg = dataclasses.replace(CFG, gain_schedule_every=schedule)
         ctl = Controller(character, cfg, JacobianDirection())
         ctl.reset(bent)
         kp0 = ctl.pid.gains.kp.copy()

@@ -522,9 +522,12 @@ class Controller:
         if self.k % self._kin_every == 0:
             self._check(q_all, qd_all)
             self.pid.end_tick()
-            if self.cfg.gain_schedule:
-                self._schedule_gains()
             self._tick(q_all)
+            # After the outer loop, which reads no PID gain: the 54-DoF mass matrix behind the gains would
+            # otherwise leave the tick's caches colder still than the physics does. _pack uses the new ones.
+            every = self.cfg.gain_schedule_every
+            if every and (self.ticks - 1) % every == 0:  # from the first tick on (_tick counted it)
+                self._schedule_gains()
             self._pack()
         q_d = self._q_d
         q_d += self._q_step
