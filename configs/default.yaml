@@ -56,7 +56,7 @@ track:                   # the control loop shared by the DSMC and the analytic 
   plan_iters: 10         # planned: most outer-loop steps per sample of the target path
   plan_tol_rel: 0.001    # planned: a sample is reached within this fraction of the arm length
   plan_posture_k: 0.1    # planned: pull towards mid-range before each sample, rad (0 disables)
-  plan_cutoff_hz: 8.0    # planned: zero-phase low-pass of the joint path, Hz (0 disables)
+  plan_cutoff_hz: 12.0   # planned: zero-phase low-pass of the joint path, Hz (0 disables)
 
 learn:                   # the sensory-motor map, learned by exploring the arm (dsmc.md section 4); cached under data/models
   learner: active        # active (sensory-space novelty test, section 4.2 A) | naive (the paper: joint-space novelty test)

@@ -146,7 +146,7 @@ class TrackConfig:
     """Planned loop: a sample is reached within this fraction of the arm length."""
     plan_posture_k: float = 0.1
     """Planned loop: pull towards the middle of the joint ranges before each sample, as a fraction of a radian (0 disables it)."""
-    plan_cutoff_hz: float = 8.0
+    plan_cutoff_hz: float = 12.0
     """Planned loop: zero-phase low-pass cutoff of the joint path, Hz (0 disables it)."""
 
 

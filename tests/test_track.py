@@ -133,7 +133,7 @@ def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper6dof):
     assert path.times[0] == t[0] and path.times[-1] == t[::6][-1]
     assert path.q.shape == (len(path.times), arm.n)
     assert np.all(path.q >= arm.lower - 1e-12) and np.all(path.q <= arm.upper + 1e-12)
-    # Within a few mm of the straight lines between the targets, after the 8 Hz smoothing too.
+    # Within a few mm of the straight lines between the targets, after the 12 Hz smoothing too.
     assert np.median(path.error_m) < 0.005 * L and path.error_m.max() < 0.02 * L
     q, qd, qdd = path.sample(np.array([path.times[0] - 1.0, path.times[-1] + 1.0]))
     np.testing.assert_allclose(q, path.q[[0, -1]]) and np.testing.assert_array_equal(qd, 0.0)
