@@ -135,9 +135,10 @@ def test_failures_stay_isolated(inputs, models, tmp_path):
     (d / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n{\n")
     (d / "wave.bvh").write_bytes((SAMPLES / "cmu_13_26_direct_traffic_wave.bvh").read_bytes())
     out = tmp_path / "out"
-    # The waving arm exceeds 25 rad/s within 8 s (the simulation counts as diverged); the still one never.
+    # The waving arm's joints exceed 12 rad/s within 8 s (the simulation counts as diverged: both methods
+    # reach 18-22 rad/s there); the still one's never.
     proc = dsmc("run", str(d), "--out", str(out), "--models", models, *COMMON,
-                "--set", "run.max_duration_s=8", "--set", "track.max_joint_velocity=25")
+                "--set", "run.max_duration_s=8", "--set", "track.max_joint_velocity=12")
     assert proc.returncode == 3, proc.stderr
     rows = {r["capture"]: r for r in csv.DictReader((out / "summary.csv").open())}
     assert rows["still"]["status"] == "ok"
