@@ -197,14 +197,12 @@ def track(
     status, error = "ok", ""
     i_rec = i_body = 0
     k = 0
-    lead = tc.tracking_lead_s
-    aim = None if planned else ctl
     try:
         for k in range(n_steps + 1):
             t = t0 + k * dt
             if not planned and k % tc.kin_every == 0:
                 for side, vias in schedules.items():
-                    _via_tick(aim, ch, side, vias, active, r_via[side], t, t0, tc.late_s, lead)
+                    _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tc.late_s, tc.tracking_lead_s)
             if k % rec_every == 0:
                 times[i_rec] = t
                 Q[i_rec] = ch.skeleton.getPositions()
@@ -246,11 +244,10 @@ def _aim(ctl: Controller, side: str, via: _Via, t0: float, keep: bool) -> None:
 
 
 def _via_tick(
-    ctl: Controller | None, ch: Character, side: str, vias: list[_Via], active: dict[str, int], r_via: float,
+    ctl: Controller, ch: Character, side: str, vias: list[_Via], active: dict[str, int], r_via: float,
     t: float, t0: float, late_s: float, lead_s: float,
 ) -> None:
-    """dsmc.md 2.5: score the active target, and move on when it is reached or late (aiming ``ctl`` at the
-    next one; None: the planned loop, which only scores)."""
+    """dsmc.md 2.5 (the sensory loop): score the active target, and aim at the next when it is reached or late."""
     i = active[side]
     via = vias[i]
     e = via.point - ch.end_point(side)
@@ -262,9 +259,8 @@ def _via_tick(
         rec["reached"] = True
     if i + 1 < len(vias) and (r < r_via or t > via.time - lead_s + late_s):
         nxt = vias[i + 1]
-        if ctl is not None:
-            # Within a segment the movement goes on; across a gap the next reach starts afresh.
-            _aim(ctl, side, nxt, t0, keep=nxt.segment == via.segment)
+        # Within a segment the movement goes on; across a gap the next reach starts afresh.
+        _aim(ctl, side, nxt, t0, keep=nxt.segment == via.segment)
         active[side] = i + 1
 
 
