@@ -261,8 +261,9 @@ def bench_reach(
 
 
 def _query_us(model, ch, side: str, n: int = 300, eps: float = 0.0) -> float:
-    """Median wall time (microseconds) of one map query for both arms (a 2-row batch), searched as the
-    controller searches (``eps``, see ``track.dsmc_search_eps``)."""
+    """Median wall time (microseconds) of one ``predict_full`` query for both arms (a 2-row batch), with the
+    controller's search ``eps`` (see ``track.dsmc_search_eps``; the controller itself asks the leaner
+    ``predict_direction``, which ``dsmc bench map`` times)."""
     import numpy as np
 
     rng = np.random.default_rng(0)

@@ -156,13 +156,13 @@ def track(
     paths: dict[str, JointPath] = {}
     wall = time.perf_counter()
     if planned:
-        # The outer loop runs first, on a kinematic copy in the starting posture (pipeline/sim/plan.py).
-        kin = ch.clone()
-        kin.set_positions(q)
+        # The outer loop runs first, kinematically, on this (private) clone in the starting posture
+        # (pipeline/sim/plan.py); the simulation then starts from that posture at rest.
+        ch.set_positions(q)
         for side, vias in schedules.items():
             vt = np.array([v.time for v in vias])
             vp = np.array([v.point for v in vias])
-            paths[side] = plan_arm(kin, provider, side, vt, vp, q[ch.arms[side].dofs], tc)
+            paths[side] = plan_arm(ch, provider, side, vt, vp, q[ch.arms[side].dofs], tc)
         ch.set_positions(q)
         ch.set_velocities(np.zeros(ch.n_dofs))
         ctl: Controller | PathFollower = PathFollower(ch, tc, paths, t0, n_steps)

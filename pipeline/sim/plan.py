@@ -4,7 +4,7 @@ In the paper's loop (``track.loop = "sensory"``, :class:`pipeline.sim.control.Co
 queries the map at the *measured* posture, so the body's dynamics sit inside the sensory loop. At
 captured speeds (a waving hand reaches 5 m/s) the servo's lag lets the reference run into the joint
 limits, and the arm falls into postures from which a local step cannot reach the next target (on the
-bundled traffic wave, 14% of the right hand's targets stay further than 2% of the arm length).
+bundled traffic wave the DSMC's right hand reaches only 13% of its targets that way).
 
 Here the same outer loop — the same direction provider (the DSMC's learned map, or the Jacobian
 baseline), the same step law — runs first on the character's kinematics, as on an internal model:
@@ -201,7 +201,6 @@ class PathFollower:
         self._m_every = max(1, int(tc.kin_every))
         self._m = np.zeros((len(self.dofs), len(self.dofs)))
         self.tau = np.zeros(character.n_dofs)
-        self._tau_full = np.zeros(character.n_dofs)
         self.k = 0
 
     def step(self) -> None:
@@ -223,9 +222,9 @@ class PathFollower:
             self._m = skel.getMassMatrix()[self._ix]
         tau_a = self._m @ acc + np.asarray(skel.getCoriolisAndGravityForces())[dofs]
         np.clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
-        tau = self._tau_full
+        tau = np.zeros(ch.n_dofs)
         tau[dofs] = tau_a
-        self.tau = tau.copy()
+        self.tau = tau
         skel.setForces(tau)
         ch.world.step()
         self.k += 1
