@@ -107,10 +107,11 @@ def run_job(job: Job) -> dict[str, Any]:
         tail = [ln for ln in stderr.strip().splitlines() if ln.strip()][-1:]
         if tail:
             reason += f": {tail[0][:300]}"
-    from pipeline.run import _sha256, write_metrics
+    from pipeline.provenance import file_sha256
+    from pipeline.run import write_metrics
 
     m = {"capture": job.name, "file": job.input, "status": "failed", "error": f"{job.input}: {reason}",
-         "seconds": seconds, "sha256": _sha256(Path(job.input))}
+         "seconds": seconds, "sha256": file_sha256(job.input)}
     write_metrics(Path(job.out_dir) / job.name, m)
     return m
 
@@ -144,7 +145,7 @@ def _kill(proc: subprocess.Popen) -> None:
 def up_to_date(folder: Path, input_path: Path, cfg: Config) -> dict[str, Any] | None:
     """The capture's stored ``metrics.json`` when its outputs are complete and were made from these
     input bytes, this config and this code version; else None."""
-    from pipeline.run import provenance
+    from pipeline import provenance
 
     try:
         m = json.loads((folder / "metrics.json").read_text())
@@ -152,7 +153,7 @@ def up_to_date(folder: Path, input_path: Path, cfg: Config) -> dict[str, Any] | 
         return None
     if not isinstance(m, dict) or m.get("status") != "ok" or "provenance" not in m:
         return None
-    if m["provenance"] != provenance(input_path, cfg):
+    if m["provenance"] != provenance.record(input_path, cfg):
         return None
     needed = ["track.npz", "track.mcap", "targets.json", "plots/thumbnail.png"]
     if cfg.video.enabled:
@@ -193,12 +194,10 @@ def run_batch(
         _folder_names,
         _Stages,
         check_out_dir,
-        check_run_config,
         write_manifest,
         write_summary,
     )
 
-    check_run_config(cfg)
     if executor not in EXECUTORS:
         raise UsageError("--executor", f"must be one of {', '.join(EXECUTORS)}, got {executor!r}")
     if scheduler and executor != "dask":

@@ -15,9 +15,9 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from pipeline import __version__
 from pipeline.config import Config, IngestConfig
 from pipeline.errors import PipelineError
+from pipeline.provenance import versions
 
 
 def _machine() -> dict[str, Any]:
@@ -25,7 +25,7 @@ def _machine() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "cpus": os.cpu_count(),
-        "code_version": __version__,
+        "code_version": versions(),
     }
 
 
@@ -142,6 +142,22 @@ if __name__ == "__main__":
 # -- reaching (the paper's protocol) and stepping speed --------------------------------------------
 
 
+def _provider(cfg: Config, method: str, model=None):
+    """The direction provider of ``method`` with the config's settings (the map for ``dsmc``)."""
+    from pipeline.sim.control import make_provider
+
+    return make_provider(method, jacobian=cfg.track.jacobian, dsmc=cfg.track.dsmc, model=model,
+                         model_side=cfg.learn.side, map_gain=cfg.experiment.dsmc_gain == "map")
+
+
+def _reach_controller(ch, cfg: Config, provider):
+    """A controller with the reach benchmark's loop (``track.reach``) and the PID design of ``track.pid``."""
+    from pipeline.sim.control import Controller
+
+    tc = cfg.track
+    return Controller(ch, provider, tc.reach, tc.pid, kin_every=tc.kin_every, max_joint_velocity=tc.max_joint_velocity)
+
+
 def _reach_once(ch, ctl, problems, side, track, progress):
     """Run every problem from its start posture (the other arm at neutral); outcomes in order."""
     from pipeline.sim.control import reach
@@ -199,20 +215,20 @@ def bench_reach(
     """The paper's reaching benchmark with full dynamics (dsmc.md 6.1).
 
     Random reachable targets and random initial postures from ``protocol`` (one seed gives the same
-    problems to every controller); success within ``track.success_tol`` of the arm length before
-    ``track.time_limit_s``. The other arm holds its neutral posture. For ``dsmc``, one ``results``
+    problems to every controller); success within ``track.reach.success_tol`` of the arm length before
+    ``track.reach.time_limit_s``. The other arm holds its neutral posture. For ``dsmc``, one ``results``
     entry per map size in ``samples`` (maps learned once and cached), and the analytic baseline on
     the same problems as ``baseline``, the floor.
     """
     import dataclasses
 
     from pipeline.sim.character import Character
-    from pipeline.sim.control import Controller, make_provider, reach_problems
+    from pipeline.sim.control import reach_problems
 
     t_all = time.perf_counter()
-    track = dataclasses.replace(cfg.track, controller=controller)
+    task = cfg.track.reach
     name = character or cfg.character.name
-    ch = Character.load(name, dt=track.dt, height_m=cfg.character.height_m)
+    ch = Character.load(name, dt=cfg.track.dt, height_m=cfg.character.height_m)
     problems = reach_problems(ch, side, targets, protocol, seed)
     arm = ch.arms[side]
     out: dict[str, Any] = {
@@ -223,11 +239,11 @@ def bench_reach(
         "seed": seed,
         "side": side,
         "arm_length_m": arm.length,
-        "time_limit_s": track.time_limit_s,
+        "time_limit_s": task.time_limit_s,
     }
     if controller != "dsmc":
-        ctl = Controller(ch, track, make_provider(track))
-        out["results"] = [_summarise(_reach_once(ch, ctl, problems, side, track, progress), arm.length)]
+        ctl = _reach_controller(ch, cfg, _provider(cfg, controller))
+        out["results"] = [_summarise(_reach_once(ch, ctl, problems, side, task, progress), arm.length)]
     else:
         from pipeline.learn import load_or_learn
 
@@ -237,12 +253,12 @@ def bench_reach(
         for p in samples or [learn_cfg.samples]:
             lc = dataclasses.replace(learn_cfg, samples=int(p))
             model, info = load_or_learn(ch, lc, models_dir=models, progress=None)
-            provider = make_provider(track, model, model_side=lc.side)
-            ctl = Controller(ch, track, provider)
-            entry = _summarise(_reach_once(ch, ctl, problems, side, track, progress), arm.length)
+            provider = _provider(dataclasses.replace(cfg, learn=lc), "dsmc", model)
+            ctl = _reach_controller(ch, cfg, provider)
+            entry = _summarise(_reach_once(ch, ctl, problems, side, task, progress), arm.length)
             entry.update(
                 samples=int(p),
-                query_us_median=_query_us(model, ch, lc.side, eps=track.dsmc_search_eps),
+                query_us_median=_query_us(model, ch, lc.side, eps=cfg.track.dsmc.search_eps),
                 learn_seconds=info.get("original_learn_seconds", info.get("learn_seconds")),
                 map_cached=bool(info.get("cached")),
                 map_path=str(info.get("path")),
@@ -251,10 +267,9 @@ def bench_reach(
             )
             results.append(entry)
         out["results"] = results
-        base = dataclasses.replace(track, controller="jacobian")
-        ctl = Controller(ch, base, make_provider(base))
+        ctl = _reach_controller(ch, cfg, _provider(cfg, "jacobian"))
         out["baseline"] = {"controller": "jacobian", **_summarise(
-            _reach_once(ch, ctl, problems, side, base, progress), arm.length)}
+            _reach_once(ch, ctl, problems, side, task, progress), arm.length)}
     out["machine"] = _machine()
     out["seconds"] = time.perf_counter() - t_all
     return out
@@ -262,7 +277,7 @@ def bench_reach(
 
 def _query_us(model, ch, side: str, n: int = 300, eps: float = 0.0) -> float:
     """Median wall time (microseconds) of one ``predict_full`` query for both arms (a 2-row batch), with the
-    controller's search ``eps`` (see ``track.dsmc_search_eps``; the controller itself asks the leaner
+    controller's search ``eps`` (see ``track.dsmc.search_eps``; the controller itself asks the leaner
     ``predict_direction``, which ``dsmc bench map`` times)."""
     import numpy as np
 
@@ -300,13 +315,10 @@ def bench_step(
     enter DART's solver), so this one also depends on how the controller moves the arm.
     The DSMC uses the map of the ``learn`` section (learned once and cached).
     """
-    import dataclasses
-
     import numpy as np
 
     from pipeline.learn import load_or_learn
     from pipeline.sim.character import Character
-    from pipeline.sim.control import Controller, make_provider
 
     name = character or cfg.character.name
     base = Character.load(name, dt=cfg.track.dt, height_m=cfg.character.height_m)
@@ -333,9 +345,8 @@ def bench_step(
         return time.process_time() - t0
 
     def controlled(kind: str | None):
-        track = dataclasses.replace(cfg.track, controller=kind or "jacobian")
         ch = base.clone()
-        ctl = Controller(ch, track, make_provider(track, model, model_side=cfg.learn.side))
+        ctl = _reach_controller(ch, cfg, _provider(cfg, kind or "jacobian", model))
         ctl.reset(ch.positions().copy())
         k = 0
 
@@ -396,7 +407,7 @@ def bench_map(
     * ``query``: one ``predict_full`` for both arms (a 2-row batch, as the controller asks it) over the
       cached naive map of ``samples`` samples, at random postures within the limits and random
       directions; median and p99 wall time over ``queries`` calls with the exact search, the kd-tree
-      search alone, and the same with the controller's approximate search (``track.dsmc_search_eps``).
+      search alone, and the same with the controller's approximate search (``track.dsmc.search_eps``).
     * ``learn``: samples stored per second for each learner, learning ``learn_samples`` samples afresh
       (not cached); candidates per second too.
     * ``direction``: per search ``eps``, the controller's one-row query (its latency) and the alignment of
@@ -432,7 +443,7 @@ def bench_map(
             t[i] = time.perf_counter() - t0
         return t * 1e6
 
-    eps = cfg.track.dsmc_search_eps
+    eps = cfg.track.dsmc.search_eps
     lat, knn = timed(model.predict_full), timed(model.kneighbors)
     lat_eps = timed(lambda x: model.predict_full(x, eps=eps))
     out: dict[str, Any] = {
@@ -512,13 +523,10 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
     per method the wall time of the simulation, its steps and real-time factor (simulated seconds per
     wall second). The learned map is loaded (or learned) once, before any timing.
     """
-    import dataclasses
-
     from pipeline.ingest import expand_inputs
     from pipeline.learn import load_or_learn
     from pipeline.run import prepare
     from pipeline.sim.character import Character
-    from pipeline.sim.control import make_provider
     from pipeline.track import track
 
     ch = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
@@ -534,10 +542,9 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
             "prepare_s": time.perf_counter() - t0,
         }
         for method in cfg.run.methods:
-            tc = dataclasses.replace(cfg.track, controller=method)
-            provider = make_provider(tc, model, model_side=cfg.learn.side)
+            provider = _provider(cfg, method, model)
             t0 = time.perf_counter()
-            res = track(ch, provider, pr.plans, dataclasses.replace(cfg, track=tc), method)
+            res = track(ch, provider, pr.plans, cfg, method)
             wall = time.perf_counter() - t0
             entry[method] = {
                 "status": res.status, "wall_s": wall, "steps": res.steps, "loop": res.loop,

@@ -14,7 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pipeline import __version__
-from pipeline.config import Config, default_config_path, describe, load_config
+from pipeline.config import Config, describe, load_config
 from pipeline.errors import PipelineError, UsageError
 
 EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_PARTIAL = 0, 1, 2, 3
@@ -30,10 +30,10 @@ class _Parser(argparse.ArgumentParser):
 def _common() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(add_help=False)
     g = p.add_argument_group("config")
-    g.add_argument("--config", metavar="FILE", help="YAML config (default: configs/default.yaml)")
+    g.add_argument("--config", metavar="FILE", help="YAML config naming what it changes (every key: configs/default.yaml)")
     g.add_argument(
         "--set", metavar="SECTION.KEY=VALUE", action="append", default=[], dest="overrides",
-        help="override one config value (repeatable), e.g. --set ingest.units=cm",
+        help="override one config value (repeatable), e.g. --set ingest.units=cm or --set track.tracking.v_max=5",
     )
     g.add_argument("--debug", action="store_true", help="show tracebacks for errors")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -67,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("landmarks", parents=[common], help="list the landmark presets")
 
     p = sub.add_parser("learn", parents=[common], help="learn the character's sensory-motor map (cached)")
-    p.add_argument("--character", metavar="NAME", help="configs/characters name or YAML path (default: config)")
+    p.add_argument("--character", metavar="NAME", help="a built-in character (default, paper6dof) or a character YAML (default: character.name)")
     p.add_argument("--samples", type=int, metavar="N", help="samples p to store (default: learn.samples)")
     p.add_argument("--learner", choices=("naive", "active"), help="default: learn.learner")
     p.add_argument("--seed", type=int, metavar="S", help="exploration seed (default: learn.seed)")
@@ -107,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeat", type=int, default=3, help="timed repetitions per file (median is kept)")
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("reach", parents=[common], help="the paper's reaching benchmark (full dynamics)")
-    b.add_argument("--controller", choices=("jacobian", "dsmc"), help="direction provider (default: track.controller)")
+    b.add_argument("--controller", choices=("jacobian", "dsmc"), default="dsmc", help="direction provider (default: dsmc)")
     b.add_argument("--learner", choices=("naive", "active"), help="dsmc: how the map is learned (default: config)")
     b.add_argument(
         "--samples", metavar="N[,N...]",
@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--models", metavar="DIR", help="dsmc: where learned maps are cached")
     b.add_argument("--plot", metavar="FILE.png", help="draw failure rate against map size")
-    b.add_argument("--character", metavar="NAME", help="configs/characters name or YAML path (default: config)")
+    b.add_argument("--character", metavar="NAME", help="a built-in character (default, paper6dof) or a character YAML (default: character.name)")
     b.add_argument("--targets", type=int, default=1000)
     b.add_argument("--protocol", choices=("central", "full"), default="central")
     b.add_argument("--seed", type=int, default=0)
@@ -149,9 +149,16 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def resolve_config(path: str | Path | None, overrides: Sequence[str] = ()) -> Config:
+    """The config every command runs with: :func:`pipeline.config.load_config` plus the registries' checks
+    (landmark presets), so that a bad value is one line before any work starts."""
+    from pipeline import landmarks
+
+    return load_config(path, overrides, checks=(landmarks.check_config,))
+
+
 def _config(args: argparse.Namespace) -> Config:
-    path = Path(args.config) if args.config else default_config_path()
-    return load_config(path, args.overrides)
+    return resolve_config(args.config, args.overrides)
 
 
 def _progress(enabled: bool, desc: str):
@@ -293,7 +300,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 raise UsageError("--samples", f"{args.samples!r}: expected N[,N...]") from None
             if not samples or min(samples) < 1:
                 raise UsageError("--samples", "map sizes must be positive")
-        controller = args.controller or cfg.track.controller
+        controller = args.controller
         if controller != "dsmc" and (samples or args.learner):
             raise UsageError("--samples", "--samples and --learner apply to --controller dsmc")
         result = bench.bench_reach(

@@ -1,270 +1,459 @@
-"""YAML config -> frozen dataclasses, one section per stage; unknown keys and wrong types are errors.
+"""YAML config -> frozen dataclasses: every key declared once, with its type, default, doc and range rule.
 
-The schema is the dataclasses below: every field has a default and a one-line docstring (the
-string literal after it), so ``IngestConfig()`` is always valid and ``dsmc config`` can print the
-documentation. ``load_config`` merges, in order: the built-in defaults, ``configs/default.yaml`` (or
-``--config FILE``), then each ``--set section.key=value``.
+Each section is a frozen dataclass whose fields are made by :func:`key` (a default, a one-line doc
+and an optional :class:`Rule`) or :func:`section` (a nested section). Types and rules are checked
+when a section is constructed, so a ``Config`` cannot exist with a value no stage can use: a bad value
+is one :class:`ConfigError` naming the key, and, when it was loaded, the file or ``--set`` flag it
+came from. ``load_config`` merges, in order: the built-in defaults, ``--config FILE``, then each
+``--set section.key=value`` (nested keys: ``--set track.tracking.v_max=5``). ``describe()`` prints
+every key as YAML; ``configs/default.yaml`` is that text (a test keeps them equal).
 """
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import hashlib
-import inspect
 import json
 import math
-import textwrap
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import yaml
 
 from pipeline.errors import ConfigError
+from pipeline.types import LANDMARKS
 
 UNITS = ("auto", "m", "cm", "mm", "inch", "cmu")
 """Length units a file may be read in. ``cmu`` is the CMU ASF unit (inch / 0.45, 5.64 cm)."""
 
+RUN_METHODS = ("dsmc", "jacobian")
+"""The controllers ``run.methods`` may name: the DSMC (learned map) and the analytic baseline."""
+
+VIDEO_FORMATS = ("webm", "mp4")
+"""The containers ``video.formats`` may name."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Rules and declarations
+# ---------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
-class IngestConfig:
+class Rule:
+    """A range rule: ``ok(value)`` says whether a (type-checked) value is usable; ``why`` says what is."""
+
+    ok: Callable[[Any], bool]
+    why: str
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _fmt(v: float) -> str:
+    return "pi" if v == math.pi else ("2 pi" if v == 2 * math.pi else f"{v:g}")
+
+
+def between(lo: float, hi: float, unit: str = "", *, open_lo: bool = False, open_hi: bool = False) -> Rule:
+    """``lo <= v <= hi`` (``<`` where open), finite."""
+    left, right = "(" if open_lo else "[", ")" if open_hi else "]"
+
+    def ok(v: Any) -> bool:
+        return _finite(v) and (lo < v if open_lo else lo <= v) and (v < hi if open_hi else v <= hi)
+
+    return Rule(ok, f"must be in {left}{_fmt(lo)}, {_fmt(hi)}{right}{' ' + unit if unit else ''}")
+
+
+def above(lo: float, unit: str = "") -> Rule:
+    """``v > lo``, finite."""
+    return Rule(lambda v: _finite(v) and v > lo, f"must be > {_fmt(lo)}{' ' + unit if unit else ''}")
+
+
+def at_least(lo: float, unit: str = "", note: str = "") -> Rule:
+    """``v >= lo``, finite."""
+    return Rule(lambda v: _finite(v) and v >= lo, f"must be a finite number >= {_fmt(lo)}{' ' + unit if unit else ''}{note}")
+
+
+def optional(rule: Rule) -> Rule:
+    """None, or a value that passes ``rule``."""
+    return Rule(lambda v: v is None or rule.ok(v), f"{rule.why} or null")
+
+
+def even(lo: int, hi: int) -> Rule:
+    return Rule(lambda v: lo <= v <= hi and v % 2 == 0, f"must be even, {lo}..{hi} (4:2:0 video)")
+
+
+def distinct(choices: Sequence[str], *, allow_empty: bool = False) -> Rule:
+    """A list of distinct names from ``choices`` (at least one unless ``allow_empty``)."""
+    return Rule(lambda v: (allow_empty or len(v) > 0) and len(set(v)) == len(v) and all(x in choices for x in v),
+                f"must be distinct names from {', '.join(choices)}")
+
+
+def key(default: Any, doc: str, rule: Rule | None = None) -> Any:
+    """A config key: its default, its one-line doc and its range rule, declared together."""
+    meta = {"doc": " ".join(doc.split()), "rule": rule}
+    if isinstance(default, (dict, list)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def section(cls: type, **defaults: Any) -> Any:
+    """A nested section, with its own defaults unless given here."""
+    return field(default_factory=lambda: cls(**defaults), metadata={"doc": " ".join((cls.__doc__ or "").split())})
+
+
+@cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _is_section(tp: Any) -> bool:
+    return isinstance(tp, type) and issubclass(tp, Section)
+
+
+class Section:
+    """Base of every config section: checks each field's type and rule on construction (and on
+    ``dataclasses.replace``), then the section's cross-field rules (:meth:`_check`)."""
+
+    PATH: ClassVar[str] = ""
+    """The section's dotted name in the config (``track.tracking``): errors name keys by it."""
+
+    def __post_init__(self) -> None:
+        hints = _hints(type(self))
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value, tp, name = getattr(self, f.name), hints[f.name], f"{self.PATH}.{f.name}"
+            if _is_section(tp):
+                if not isinstance(value, tp):
+                    raise ConfigError("config", f"{name}: expected a mapping of {tp.PATH} keys, got {value!r}")
+                continue
+            value = _coerce(value, tp, name)
+            object.__setattr__(self, f.name, value)
+            rule = f.metadata.get("rule")
+            if rule is not None and not rule.ok(value):
+                raise ConfigError("config", f"{name}: {rule.why}, got {_shown(value)}")
+        self._check()
+
+    def _check(self) -> None:
+        """Rules that tie several keys of the section together (none by default)."""
+
+    def _fail(self, name: str, why: str) -> None:
+        raise ConfigError("config", f"{self.PATH}.{name}: {why}, got {_shown(getattr(self, name))}")
+
+
+def _shown(v: Any) -> str:
+    return repr(list(v)) if isinstance(v, tuple) else repr(v)
+
+
+# ---------------------------------------------------------------------------------------------
+# The sections
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class IngestConfig(Section):
     """How capture files are read into canonical captures."""
 
-    units: Literal["auto", "m", "cm", "mm", "inch", "cmu"] = "auto"
-    """Length unit of the files' coordinates; auto: as stated by the file, else inferred from body size."""
-    up_axis: Literal["auto", "x", "y", "z"] = "auto"
-    """Up axis of the files' coordinates; auto: the format's convention or what the file states."""
-    rate_hz: float | None = None
-    """Frame rate to use instead of the file's (for files whose header lies); null keeps the file's."""
-    drop_tpose: Literal["auto", "always", "never"] = "auto"
-    """Drop a leading T-pose frame (CMU BVH conversions add one): auto detects it."""
-    c3d_timeout_s: float = 120.0
-    """Seconds one C3D parser process may take before it is stopped (a fallback parser gets its own)."""
-    c3d_fallback: bool = True
-    """Retry with the pure-Python c3d package where ezc3d rejects a file."""
-    max_memory_mb: int = 4096
-    """Ceiling on an isolated parser process's address space, MiB; the worker sets a lower one sized from the file."""
-    require_landmarks: bool = True
-    """Fail a capture that lacks the arm landmarks (shoulder, elbow, wrist) for at least one side."""
-    mcap_topics: tuple[str, ...] = ()
-    """MCAP topics (or TF child frames) to read; empty reads every supported one."""
+    PATH = "ingest"
+    units: Literal["auto", "m", "cm", "mm", "inch", "cmu"] = key(
+        "auto", "Length unit of the files' coordinates; auto: as stated by the file, else inferred from body size.")
+    up_axis: Literal["auto", "x", "y", "z"] = key(
+        "auto", "Up axis of the files' coordinates; auto: the format's convention or what the file states.")
+    rate_hz: float | None = key(
+        None, "Frame rate to use instead of the file's (for files whose header lies); null keeps the file's.",
+        optional(between(0.0, 100_000.0, "Hz", open_lo=True)))
+    drop_tpose: Literal["auto", "always", "never"] = key(
+        "auto", "Drop a leading T-pose frame (CMU BVH conversions add one): auto detects it.")
+    c3d_timeout_s: float = key(
+        120.0, "Seconds one C3D parser process may take before it is stopped (a fallback parser gets its own).",
+        between(0.0, 86_400.0, "s", open_lo=True))
+    c3d_fallback: bool = key(True, "Retry with the pure-Python c3d package where ezc3d rejects a file.")
+    max_memory_mb: int = key(
+        4096, "Ceiling on an isolated parser process's address space, MiB; the worker sets a lower one sized from the file.",
+        between(64, 1 << 22, "MiB"))
+    require_landmarks: bool = key(
+        True, "Fail a capture that lacks the arm landmarks (shoulder, elbow, wrist) for at least one side.")
+    mcap_topics: tuple[str, ...] = key((), "MCAP topics (or TF child frames) to read; empty reads every supported one.")
 
 
 @dataclass(frozen=True)
-class LandmarksConfig:
+class LandmarksConfig(Section):
     """How capture point names map to the shoulder/elbow/wrist/hand landmarks that later stages use."""
 
-    preset: str = "auto"
-    """Landmark preset name (see ``dsmc landmarks``), or auto: the first preset that matches."""
-    mapping: Mapping[str, str] = field(default_factory=dict)
-    """User mapping, landmark -> point name or 'A+B' (mean of points); it overrides the preset."""
+    PATH = "landmarks"
+    preset: str = key("auto", "Landmark preset name (see ``dsmc landmarks``), or auto: the first preset that matches.",
+                      Rule(bool, "must not be empty"))
+    mapping: Mapping[str, str] = key(
+        {}, "User mapping, landmark -> point name or 'A+B' (mean of points); it overrides the preset.",
+        Rule(lambda m: all(k in LANDMARKS for k in m), f"has an unknown landmark; valid: {', '.join(LANDMARKS)}"))
 
 
 @dataclass(frozen=True)
-class CharacterConfig:
+class CharacterConfig(Section):
     """Which simulated character to build."""
 
-    name: str = "default"
-    """Character YAML: a name in configs/characters (default, paper6dof, ...) or a path to one."""
-    height_m: float | None = None
-    """Body height in metres that scales the anthropometric segments; null keeps the YAML's."""
+    PATH = "character"
+    name: str = key("default", "Character: a built-in name (default, paper6dof; see `dsmc characters`) or a path to a character YAML.")
+    height_m: float | None = key(None, "Body height in metres that scales the anthropometric segments; null keeps the YAML's.",
+                                 optional(between(0.5, 2.5, "m")))
 
 
 @dataclass(frozen=True)
-class TrackConfig:
-    """The control loop shared by the DSMC and the analytic baseline (dsmc.md section 2)."""
+class PIDConfig(Section):
+    """The per-joint PID and its gain design (dsmc.md 2.3), shared by every loop."""
 
-    controller: Literal["jacobian", "dsmc"] = "dsmc"
-    """Direction provider of the outer loop: dsmc (the learned map, section learn) or jacobian (the analytic baseline: damped least squares + null-space limit avoidance)."""
-    dt: float = 0.001
-    """Physics and PID time step, seconds (1 kHz)."""
-    kin_every: int = 10
-    """Physics steps per kinematic tick of the outer loop (10 gives 100 Hz)."""
-    bandwidth_hz: float = 4.0
-    """PID bandwidth: a triple real pole at -2*pi*bandwidth per joint."""
-    inertia_floor: float = 0.002
-    """Smallest effective joint inertia (kg m^2) used to derive gains, for light distal joints."""
-    gain_schedule_every: int = 10
-    """Re-derive the PID gains from the current posture's inertia every this many kinematic ticks (10: at 10 Hz; 0: never, the gains of each reach's start posture). Each costs the whole body's mass matrix, which also leaves the next ticks' caches colder."""
-    reference_weight: float = 0.5
-    """PID proportional setpoint weight b (derivative on the measurement), as a reference prefilter: 1 is a plain PID (about 20% step overshoot), 0.5 settles a step in about 4/omega without overshoot."""
-    gravity_compensation: bool = True
-    """Add DART's gravity torques to the PID; false gives the paper-faithful PID-only run."""
-    v_max: float = 1.0
-    """Task-space speed cap of the step law, m/s."""
-    k_e: float = 6.0
-    """Task-space P gain of the step law, 1/s (v_des = min(v_max, k_e * distance))."""
-    eta_max: float = 0.05
-    """Largest joint-space step per kinematic tick, rad."""
-    leash: float = 0.15
-    """Largest distance of the joint reference from the measured posture, rad."""
-    gain_floor: float = 0.05
-    """Smallest task-space gain of a unit joint step, as a fraction of the arm length per rad."""
-    dls_lambda: float = 0.03
-    """Damping of the damped-least-squares Jacobian inverse, metres."""
-    nullspace_k: float = 0.5
-    """Weight of the null-space joint-limit avoidance term (0 disables it)."""
-    success_tol: float = 0.01
-    """Reaching succeeds within this fraction of the arm length."""
-    time_limit_s: float = 4.0
-    """A reach that has not succeeded by then fails."""
-    stagnation_s: float = 0.5
-    """Window over which a reach must make progress ..."""
-    stagnation_frac: float = 0.001
-    """... of at least this fraction of the arm length, or it fails as stagnant."""
-    dsmc_gain: Literal["online", "map"] = "online"
-    """DSMC step size from the task-space gain measured online (dsmc.md 2.2 step 5), or from the map's stored gains (which the null-space part of random exploration biases low)."""
-    dsmc_search_eps: float = 0.5
-    """DSMC map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; 0.5 halves a controller's query and leaves its pointing as exact, ``dsmc bench map``; 1.0 is faster still and points as well on average, but its answers jump more from tick to tick, and the sensory loop tracks the bundled samples worse with it)."""
-    tracking_bandwidth_hz: float = 12.0
-    """Tracking a capture: PID bandwidth (replaces bandwidth_hz; captured gestures are faster than the benchmark's reaches)."""
-    tracking_v_max: float = 6.0
-    """Tracking a capture: task-space speed cap, m/s (replaces v_max; a waving hand reaches 4-5 m/s)."""
-    tracking_eta_max: float = 0.3
-    """Tracking a capture: largest joint step per tick, rad (replaces eta_max)."""
-    tracking_leash: float = 0.6
-    """Tracking a capture: largest distance of the reference from the measured posture, rad (replaces leash)."""
-    tracking_lead_s: float = 0.1
-    """Tracking a capture: each target is aimed at this much before its captured time, which cancels the loop's own delay (PID and prefilter)."""
-    via_radius_rel: float = 0.02
-    """Tracking: the next target becomes active when the end point is within this fraction of the arm length of the current one (dsmc.md 2.5)."""
-    late_s: float = 0.1
-    """Tracking: ...or when the current target's time is this many seconds past."""
-    min_time_to_go_s: float = 0.05
-    """Tracking: speed towards a target = distance / max(time left, this), capped at v_max, so the captured timing is kept."""
-    max_joint_velocity: float = 100.0
-    """Joint speed (rad/s) beyond which the simulation counts as diverged."""
-    loop: Literal["planned", "sensory"] = "planned"
-    """Tracking a capture: ``planned`` runs the outer loop ahead on the character's kinematics (an internal model: the end point of the commanded posture) and the body follows the smoothed joint path by computed torque; ``sensory`` is the paper's loop, the map queried at the measured posture through the dynamics (see pipeline/sim/plan.py)."""
-    plan_iters: int = 10
-    """Planned loop: most outer-loop steps per sample of the target path."""
-    plan_tol_rel: float = 0.001
-    """Planned loop: a sample is reached within this fraction of the arm length."""
-    plan_posture_k: float = 0.1
-    """Planned loop: pull towards the middle of the joint ranges before each sample, as a fraction of a radian (0 disables it)."""
-    plan_cutoff_hz: float = 12.0
-    """Planned loop: zero-phase low-pass cutoff of the joint path, Hz (0 disables it)."""
+    PATH = "track.pid"
+    inertia_floor: float = key(0.002, "Smallest effective joint inertia (kg m^2) used to derive gains, for light distal joints.",
+                               above(0.0, "kg m^2"))
+    gain_schedule_every: int = key(
+        10, "Re-derive the PID gains from the current posture's inertia every this many kinematic ticks (10: at 10 Hz; "
+            "0: never, the gains of each reach's start posture). Each costs the whole body's mass matrix.",
+        Rule(lambda v: 0 <= v <= 100_000, "must be in [0, 100000] ticks (0 disables it)"))
+    reference_weight: float = key(
+        0.5, "Proportional setpoint weight b (derivative on the measurement), as a reference prefilter: 1 is a plain PID "
+             "(about 20% step overshoot), 0.5 settles a step in about 4/omega without overshoot.", between(0.0, 1.0))
+    gravity_compensation: bool = key(True, "Add DART's gravity torques to the PID; false gives the paper-faithful PID-only run.")
 
 
 @dataclass(frozen=True)
-class RetargetConfig:
-    """Stage 2: each captured hand path in the character's shoulder frame, scaled to its arm (dsmc.md 6.2)."""
+class ReachConfig(Section):
+    """The reaching loop of the paper's benchmark (``dsmc bench reach``, ``dsmc bench step``): its step law and success test."""
 
-    end: Literal["auto", "hand", "wrist"] = "auto"
-    """Captured point that the character's end point follows: hand (where the capture has one), wrist, or auto (hand, else wrist)."""
-    torso_frame: bool = True
-    """Remove whole-body motion (walking, turning): paths relative to a torso frame from both shoulders (and pelvis or spine when present)."""
-    reach_fraction: float = 0.97
-    """Targets farther from the shoulder than this fraction of the character's arm length are pulled back to it (and counted)."""
-    max_gap_s: float = 0.1
-    """Gaps up to this long are interpolated linearly; longer ones split the path into separately tracked segments."""
-    min_segment_s: float = 0.25
-    """Segments shorter than this (after splitting at long gaps) are dropped, with a warning."""
-    spike_speed_mps: float = 10.0
-    """A one-frame spike (teleporting marker): a sample that leaves both neighbours faster than this, m/s, while they stay close to each other, is made a gap (counted, with a warning)."""
-    freeze_s: float = 1.0
-    """A landmark point that stays exactly still for longer than this, s, while the others move, is reported as frozen (a warning; the data are kept)."""
-
-
-@dataclass(frozen=True)
-class SubsampleConfig:
-    """Stage 3: adaptive sub-sampling of each path into via-point targets (dsmc.md 5.2, DPPLA-style)."""
-
-    tolerance_rel: float = 0.01
-    """Largest synchronous Euclidean distance between the path and its piecewise-linear reconstruction, fraction of the arm length."""
-    lowpass_hz: float = 8.0
-    """Zero-phase Butterworth low-pass applied before sub-sampling, Hz (0 disables it)."""
-    lowpass_order: int = 4
-    """Order of that filter (applied forwards and backwards, so the response is of twice this order)."""
-    max_segment_s: float = 1.0
-    """Longest time between two targets, s; it also bounds the search, which keeps the cost linear in the capture's length."""
+    PATH = "track.reach"
+    bandwidth_hz: float = key(4.0, "PID bandwidth: a triple real pole at -2*pi*bandwidth per joint.",
+                              above(0.0, "Hz"))
+    v_max: float = key(1.0, "Task-space speed cap of the step law, m/s.", between(0.0, 100.0, "m/s", open_lo=True))
+    k_e: float = key(6.0, "Task-space P gain of the step law, 1/s (v_des = min(v_max, k_e * distance)).",
+                     above(0.0, "(1/s)"))
+    eta_max: float = key(0.05, "Largest joint-space step per kinematic tick, rad.",
+                         between(0.0, math.pi, "rad", open_lo=True))
+    leash: float = key(0.15, "Largest distance of the joint reference from the measured posture, rad.",
+                       between(0.0, 2 * math.pi, "rad", open_lo=True))
+    gain_floor: float = key(0.05, "Smallest task-space gain of a unit joint step, as a fraction of the arm length per rad.",
+                            above(0.0))
+    success_tol: float = key(0.01, "Reaching succeeds within this fraction of the arm length.",
+                             between(0.0, 1.0, open_lo=True, open_hi=True))
+    time_limit_s: float = key(4.0, "A reach that has not succeeded by then fails.", between(0.0, 3600.0, "s", open_lo=True))
+    stagnation_s: float = key(0.5, "Window over which a reach must make progress ...", above(0.0, "s"))
+    stagnation_frac: float = key(0.001, "... of at least this fraction of the arm length, or it fails as stagnant.",
+                                 between(0.0, 1.0))
 
 
 @dataclass(frozen=True)
-class RunConfig:
-    """`dsmc run`: the whole pipeline per capture."""
+class TrackingConfig(Section):
+    """Tracking a capture (``dsmc run``): the outer loop's step law and the via-point schedule (dsmc.md 2.5)."""
 
-    methods: tuple[str, ...] = ("dsmc", "jacobian")
-    """Controllers tracked on the same targets: dsmc (learned map) and jacobian (analytic baseline)."""
-    record_hz: float = 200.0
-    """Rate at which joint states, torques and end points are recorded, Hz."""
-    body_hz: float = 30.0
-    """Rate at which body transforms are recorded (for Foxglove and the videos), Hz."""
-    max_duration_s: float | None = None
-    """Track at most this much of each capture (from its start), s; null tracks all of it."""
-    time_limit_factor: float = 10.0
-    """A capture still running after this many times its duration, plus time_limit_base_s, is stopped and recorded as failed."""
-    time_limit_base_s: float = 60.0
-    """The fixed part of each capture's time limit, s (start-up, learning the map is done before)."""
-
-
-@dataclass(frozen=True)
-class VideoConfig:
-    """Stage 6: the rendered video of each capture (drawn from the recorded body transforms)."""
-
-    enabled: bool = True
-    """Render a video per capture in dsmc run and dsmc report (false: plots and pages only)."""
-    fps: float = 30.0
-    """Frames per second; the video keeps the capture's own timing."""
-    width: int = 1280
-    """Frame width, pixels."""
-    height: int = 720
-    """Frame height, pixels."""
-    azimuth_deg: float = 35.0
-    """Camera yaw about the world Z axis; 0 looks at the character's front (it faces +X)."""
-    elevation_deg: float = 12.0
-    """Camera elevation above the horizontal, degrees."""
-    fov_deg: float = 35.0
-    """Camera vertical field of view, degrees."""
-    method: Literal["dsmc", "jacobian"] = "dsmc"
-    """Which simulated character is drawn (the other method's end-point path is drawn too)."""
-    formats: tuple[str, ...] = ("webm", "mp4")
-    """Containers written: webm (VP9, plays in browsers) and mp4 (mp4v)."""
+    PATH = "track.tracking"
+    bandwidth_hz: float = key(12.0, "PID (sensory loop) or computed-torque (planned loop) bandwidth, Hz: captured "
+                                    "gestures are faster than the benchmark's reaches.", above(0.0, "Hz"))
+    v_max: float = key(6.0, "Task-space speed cap, m/s (a waving hand reaches 4-5 m/s).",
+                       between(0.0, 100.0, "m/s", open_lo=True))
+    eta_max: float = key(0.3, "Largest joint step per kinematic tick, rad.", between(0.0, math.pi, "rad", open_lo=True))
+    leash: float = key(0.6, "Largest distance of the reference from the measured posture, rad.",
+                       between(0.0, 2 * math.pi, "rad", open_lo=True))
+    gain_floor: float = key(0.05, "Smallest task-space gain of a unit joint step, as a fraction of the arm length per rad.",
+                            above(0.0))
+    lead_s: float = key(0.1, "Each target is aimed at this much before its captured time, which cancels the loop's own "
+                             "delay (PID and prefilter).", between(0.0, 1.0, "s"))
+    via_radius_rel: float = key(0.02, "The next target becomes active when the end point is within this fraction of the "
+                                      "arm length of the current one (dsmc.md 2.5).",
+                                between(0.0, 1.0, "(fraction of the arm length)", open_lo=True, open_hi=True))
+    late_s: float = key(0.1, "...or when the current target's time is this many seconds past.", between(0.0, 60.0, "s"))
+    min_time_to_go_s: float = key(0.05, "Speed towards a target = distance / max(time left, this), capped at v_max, so "
+                                        "the captured timing is kept.", between(0.0, 60.0, "s", open_lo=True))
 
 
 @dataclass(frozen=True)
-class LearnConfig:
+class PlanConfig(Section):
+    """The planned loop (``track.loop = planned``, pipeline/sim/plan.py): the outer loop run ahead on the kinematics."""
+
+    PATH = "track.plan"
+    iters: int = key(10, "Most outer-loop steps per sample of the target path.",
+                     Rule(lambda v: 1 <= v <= 1000, "must be in [1, 1000]"))
+    tol_rel: float = key(0.001, "A sample is reached within this fraction of the arm length.",
+                         between(0.0, 0.5, "(fraction of the arm length)", open_lo=True))
+    posture_k: float = key(0.1, "Pull towards the middle of the joint ranges before each sample, as a fraction of a "
+                                "radian (0 disables it).", between(0.0, 1.0, "rad"))
+    cutoff_hz: float = key(12.0, "Zero-phase low-pass cutoff of the joint path, Hz (0 disables it).",
+                           at_least(0.0, "Hz", " (0 disables it)"))
+
+
+@dataclass(frozen=True)
+class JacobianConfig(Section):
+    """The analytic baseline's direction provider: damped least squares + null-space limit avoidance (dsmc.md 2.7)."""
+
+    PATH = "track.jacobian"
+    dls_lambda: float = key(0.03, "Damping of the damped-least-squares Jacobian inverse, metres.", at_least(0.0, "m"))
+    nullspace_k: float = key(0.5, "Weight of the null-space joint-limit avoidance term (0 disables it).", at_least(0.0))
+
+
+@dataclass(frozen=True)
+class DSMCConfig(Section):
+    """The DSMC's direction provider: the learned map (section learn) queried in the Jacobian's place."""
+
+    PATH = "track.dsmc"
+    search_eps: float = key(
+        0.5, "Map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; "
+             "0.5 halves a controller's query and leaves its pointing as exact, ``dsmc bench map``).", at_least(0.0))
+
+
+@dataclass(frozen=True)
+class TrackConfig(Section):
+    """Stage 5: the simulation and the control loops shared by the DSMC and the analytic baseline (dsmc.md section 2)."""
+
+    PATH = "track"
+    dt: float = key(0.001, "Physics and PID time step, seconds (1 kHz).",
+                    between(0.0, 0.01, "s (at least 100 Hz physics)", open_lo=True))
+    kin_every: int = key(10, "Physics steps per kinematic tick of the outer loop (10 gives 100 Hz).",
+                         Rule(lambda v: 1 <= v <= 1000, "must be in [1, 1000] physics steps"))
+    max_joint_velocity: float = key(100.0, "Joint speed (rad/s) beyond which the simulation counts as diverged.",
+                                    above(0.0, "rad/s"))
+    loop: Literal["planned", "sensory"] = key(
+        "planned", "Tracking a capture: planned runs the outer loop ahead on the character's kinematics (an internal "
+                   "model) and the body follows the smoothed joint path by computed torque; sensory is the paper's "
+                   "loop, the map queried at the measured posture through the dynamics (see pipeline/sim/plan.py).")
+    pid: PIDConfig = section(PIDConfig)
+    reach: ReachConfig = section(ReachConfig)
+    tracking: TrackingConfig = section(TrackingConfig)
+    plan: PlanConfig = section(PlanConfig)
+    jacobian: JacobianConfig = section(JacobianConfig)
+    dsmc: DSMCConfig = section(DSMCConfig)
+
+    def _check(self) -> None:
+        nyq = 0.5 / self.dt
+        for loop in (self.reach, self.tracking):
+            if not loop.bandwidth_hz < nyq:
+                raise ConfigError("config", f"{loop.PATH}.bandwidth_hz: must be in (0, {nyq:g}) Hz (below half the "
+                                            f"physics rate), got {loop.bandwidth_hz!r}")
+
+
+@dataclass(frozen=True)
+class LearnConfig(Section):
     """How the sensory-motor map is learned by exploring the character's own arm (dsmc.md section 4)."""
 
-    learner: Literal["naive", "active"] = "active"
-    """naive: the paper's joint-space novelty test (section 4.1); active: the sensory-space novelty test (section 4.2 A)."""
-    samples: int = 20000
-    """Samples p to store in the map (the paper's naive learner needs about 60k; the active one does as well with 20k, see README)."""
-    seed: int = 0
-    """Seed of the exploration (random postures and joint steps); one seed always gives the same map."""
-    side: Literal["left", "right"] = "right"
-    """The arm the map is learned on; the other arm reuses it with the query direction mirrored (y -> -y)."""
-    step_rad: float = 0.01
-    """Length r of the small exploratory joint step, rad (also the active learner's probe along the map's answer)."""
-    eps_start: float = 1.0
-    """Naive: novelty chord epsilon_0 at the first sample (chord between unit joint directions; 1.0 is about 58 deg)."""
-    eps_min: float = 0.3
-    """Naive: the schedule epsilon_i = max(eps_min, eps_start * (1 - i/p)^0.5) never goes below this chord."""
-    eps_sensory_deg: float = 20.0
-    """Active: store a candidate when the map's own step moves the hand more than this many degrees off its direction."""
-    limit_aware: bool = True
-    """Active: scale the step's joint j by (distance to its nearest limit) / (half its range) + 0.05, which learns limit avoidance."""
-    n_neighbors: int = 40
-    """K, the neighbours each map query averages (the paper asks for at least 40); the first K samples are always stored."""
-    taper: float = 2.0
-    """Kernel taper c: the K-th neighbour weighs exp(-c) relative to a sample on the query (0 is a plain K-NN mean)."""
-    state_scale: float = 1.0
-    """Weight a_y of the joint angles in the neighbour metric, 1/rad."""
-    sensory_scale: float = 1.0
-    """Weight a_s of the unit direction in the neighbour metric (chord between directions, about the angle in rad)."""
-    min_acceptance: float = 0.01
-    """Active: when fewer than this share of 1000 candidates is stored, the threshold shrinks by 0.85 (down to 2 deg)."""
-    max_candidates_factor: int = 40
-    """Active: give up, with a warning, after samples x this many candidates (when eps_sensory_deg makes acceptance too rare)."""
-    batch: int = 2048
-    """Candidates per forward-kinematics batch (speed only: the map is the same for any batch)."""
+    PATH = "learn"
+    learner: Literal["naive", "active"] = key(
+        "active", "naive: the paper's joint-space novelty test (section 4.1); active: the sensory-space novelty test "
+                  "(section 4.2 A) with joint-limit-aware exploration.")
+    samples: int = key(20000, "Samples p to store in the map (the paper's naive learner needs about 60k; the active one "
+                              "does as well with 20k, see README).", Rule(lambda v: 1 <= v <= 10_000_000, "must be in [1, 10000000]"))
+    seed: int = key(0, "Seed of the exploration (random postures and joint steps); one seed always gives the same map.",
+                    Rule(lambda v: 0 <= v < 2**63, "must be in [0, 2^63)"))
+    side: Literal["left", "right"] = key(
+        "right", "The arm the map is learned on; the other arm reuses it with the query direction mirrored (y -> -y).")
+    step_rad: float = key(0.01, "Length r of the small exploratory joint step, rad (also the active learner's probe "
+                                "along the map's answer).", between(0.0, 0.5, "rad", open_lo=True))
+    eps_start: float = key(1.0, "Naive: novelty chord epsilon_0 at the first sample (chord between unit joint "
+                                "directions; 1.0 is about 58 deg).", above(0.0))
+    eps_min: float = key(0.3, "Naive: the schedule epsilon_i = max(eps_min, eps_start * (1 - i/p)^0.5) never goes below "
+                              "this chord.", between(0.0, 2.0, "(a chord between unit vectors)"))
+    eps_sensory_deg: float = key(20.0, "Active: store a candidate when the map's own step moves the hand more than this "
+                                       "many degrees off its direction.", between(0.0, 180.0, "degrees", open_lo=True, open_hi=True))
+    n_neighbors: int = key(40, "K, the neighbours each map query averages (the paper asks for at least 40); the first K "
+                               "samples are always stored.", Rule(lambda v: 1 <= v <= 10_000, "must be in [1, 10000]"))
+    taper: float = key(2.0, "Kernel taper c: the K-th neighbour weighs exp(-c) relative to a sample on the query (0 is a "
+                            "plain K-NN mean).", at_least(0.0))
+    state_scale: float = key(1.0, "Weight a_y of the joint angles in the neighbour metric, 1/rad.", above(0.0))
+    sensory_scale: float = key(1.0, "Weight a_s of the unit direction in the neighbour metric (chord between directions, "
+                                    "about the angle in rad).", above(0.0))
+    min_acceptance: float = key(0.01, "Active: when fewer than this share of 1000 candidates is stored, the threshold "
+                                      "shrinks by 0.85 (down to 2 deg).", between(0.0, 1.0, open_hi=True))
+    max_candidates_factor: int = key(40, "Active: give up, with a warning, after samples x this many candidates (when "
+                                         "eps_sensory_deg makes acceptance too rare).", Rule(lambda v: v >= 1, "must be at least 1"))
 
 
-SECTIONS: dict[str, type] = {
+@dataclass(frozen=True)
+class RetargetConfig(Section):
+    """Stage 2: each captured hand path in the character's shoulder frame, scaled to its arm (dsmc.md 6.2)."""
+
+    PATH = "retarget"
+    end: Literal["auto", "hand", "wrist"] = key(
+        "auto", "Captured point that the character's end point follows: hand (where the capture has one), wrist, or "
+                "auto (hand, else wrist).")
+    torso_frame: bool = key(True, "Remove whole-body motion (walking, turning): paths relative to a torso frame from "
+                                  "both shoulders (and pelvis or spine when present).")
+    reach_fraction: float = key(0.97, "Targets farther from the shoulder than this fraction of the character's arm "
+                                      "length are pulled back to it (and counted).", between(0.0, 1.0, open_lo=True))
+    max_gap_s: float = key(0.1, "Gaps up to this long are interpolated linearly; longer ones split the path into "
+                                "separately tracked segments.", at_least(0.0, "s"))
+    min_segment_s: float = key(0.25, "Segments shorter than this (after splitting at long gaps) are dropped, with a "
+                                     "warning.", at_least(0.0, "s"))
+    spike_speed_mps: float = key(10.0, "A one-frame spike (teleporting marker): a sample that leaves both neighbours "
+                                       "faster than this, m/s, while they stay close to each other, is made a gap "
+                                       "(counted, with a warning).", above(0.0, "m/s"))
+    freeze_s: float = key(1.0, "A landmark point that stays exactly still for longer than this, s, while the others "
+                               "move, is reported as frozen (a warning; the data are kept).", above(0.0, "s"))
+
+
+@dataclass(frozen=True)
+class SubsampleConfig(Section):
+    """Stage 3: adaptive sub-sampling of each path into via-point targets (dsmc.md 5.2, DPPLA-style)."""
+
+    PATH = "subsample"
+    tolerance_rel: float = key(0.01, "Largest synchronous Euclidean distance between the path and its piecewise-linear "
+                                     "reconstruction, fraction of the arm length.",
+                               between(0.0, 1.0, "(fraction of the arm length)", open_lo=True, open_hi=True))
+    lowpass_hz: float = key(8.0, "Zero-phase Butterworth low-pass applied before sub-sampling, Hz (0 disables it).",
+                            at_least(0.0, "Hz", " (0 disables it)"))
+    lowpass_order: int = key(4, "Order of that filter (applied forwards and backwards, so the response is of twice "
+                                "this order).", Rule(lambda v: 1 <= v <= 10, "must be in [1, 10]"))
+    max_segment_s: float = key(1.0, "Longest time between two targets, s; it also bounds the search, which keeps the "
+                                    "cost linear in the capture's length.", between(0.0, 60.0, "s", open_lo=True))
+
+
+@dataclass(frozen=True)
+class RunConfig(Section):
+    """`dsmc run`: the whole pipeline per capture."""
+
+    PATH = "run"
+    methods: tuple[str, ...] = key(("dsmc", "jacobian"), "Controllers tracked on the same targets: dsmc (learned map) "
+                                                         "and jacobian (analytic baseline).", distinct(RUN_METHODS))
+    record_hz: float = key(200.0, "Rate at which joint states, torques and end points are recorded, Hz.", above(0.0, "Hz"))
+    body_hz: float = key(30.0, "Rate at which body transforms are recorded (for Foxglove and the videos), Hz.",
+                         above(0.0, "Hz"))
+    max_duration_s: float | None = key(None, "Track at most this much of each capture (from its start), s; null tracks "
+                                             "all of it.", optional(above(0.0, "s")))
+    time_limit_factor: float = key(10.0, "A capture still running after this many times its duration, plus "
+                                         "time_limit_base_s, is stopped and recorded as failed.", above(0.0))
+    time_limit_base_s: float = key(60.0, "The fixed part of each capture's time limit, s (start-up; learning the map is "
+                                         "done before).", above(0.0, "s"))
+
+
+@dataclass(frozen=True)
+class VideoConfig(Section):
+    """Stage 6: the rendered video of each capture (drawn from the recorded body transforms)."""
+
+    PATH = "video"
+    enabled: bool = key(True, "Render a video per capture in dsmc run and dsmc report (false: plots and pages only).")
+    fps: float = key(30.0, "Frames per second; the video keeps the capture's own timing.", between(0.0, 240.0, open_lo=True))
+    width: int = key(1280, "Frame width, pixels.", even(160, 7680))
+    height: int = key(720, "Frame height, pixels.", even(120, 4320))
+    azimuth_deg: float = key(35.0, "Camera yaw about the world Z axis; 0 looks at the character's front (it faces +X).",
+                             Rule(_finite, "must be finite"))
+    elevation_deg: float = key(12.0, "Camera elevation above the horizontal, degrees.", between(-80.0, 80.0))
+    fov_deg: float = key(35.0, "Camera vertical field of view, degrees.", between(5.0, 120.0))
+    method: Literal["dsmc", "jacobian"] = key("dsmc", "Which simulated character is drawn (the other method's end-point "
+                                                      "path is drawn too).")
+    formats: tuple[str, ...] = key(VIDEO_FORMATS, "Containers written: webm (VP9, plays in browsers) and mp4 (mp4v).",
+                                   distinct(VIDEO_FORMATS))
+
+
+@dataclass(frozen=True)
+class ExperimentConfig(Section):
+    """Switches that exist for experiments and ablations, not for ordinary use."""
+
+    PATH = "experiment"
+    dsmc_gain: Literal["online", "map"] = key(
+        "online", "DSMC step size from the task-space gain measured online (dsmc.md 2.2 step 5), or from the map's "
+                  "stored gains (which the null-space part of random exploration biases low: 2-4 times the reach "
+                  "failures).")
+
+
+SECTIONS: dict[str, type[Section]] = {
     "ingest": IngestConfig,
     "landmarks": LandmarksConfig,
     "character": CharacterConfig,
@@ -274,13 +463,14 @@ SECTIONS: dict[str, type] = {
     "subsample": SubsampleConfig,
     "run": RunConfig,
     "video": VideoConfig,
+    "experiment": ExperimentConfig,
 }
-"""Config sections, by name. Each later stage adds its own."""
+"""The top-level sections, by name."""
 
 
 @dataclass(frozen=True)
 class Config:
-    """The resolved config: one frozen dataclass per section."""
+    """The resolved config: one frozen section per stage (each checked when made)."""
 
     ingest: IngestConfig = field(default_factory=IngestConfig)
     landmarks: LandmarksConfig = field(default_factory=LandmarksConfig)
@@ -291,6 +481,14 @@ class Config:
     subsample: SubsampleConfig = field(default_factory=SubsampleConfig)
     run: RunConfig = field(default_factory=RunConfig)
     video: VideoConfig = field(default_factory=VideoConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
+
+    def __post_init__(self) -> None:
+        top = 1.0 / self.track.dt
+        for name in ("record_hz", "body_hz"):
+            v = getattr(self.run, name)
+            if not v <= top:
+                raise ConfigError("config", f"run.{name}: must be in (0, {top:g}] Hz (the physics rate), got {v!r}")
 
     def to_json(self) -> dict[str, Any]:
         return {name: _plain(dataclasses.asdict(getattr(self, name))) for name in SECTIONS}
@@ -309,21 +507,31 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def field_docs(cls: type) -> dict[str, str]:
-    """The docstring that follows each field in a dataclass's source (nerfstudio/tyro style)."""
-    src = textwrap.dedent(inspect.getsource(cls))
-    body = ast.parse(src).body[0].body  # type: ignore[attr-defined]
-    docs: dict[str, str] = {}
-    for prev, node in zip(body, body[1:], strict=False):
-        if (
-            isinstance(prev, ast.AnnAssign)
-            and isinstance(prev.target, ast.Name)
-            and isinstance(node, ast.Expr)
-            and isinstance(node.value, ast.Constant)
-            and isinstance(node.value.value, str)
-        ):
-            docs[prev.target.id] = " ".join(node.value.value.split())
-    return docs
+# Old key names: one line naming the new one (keys renamed when `track` was nested by concern).
+_RENAMED = {
+    **{f"track.{k}": f"track.pid.{k}" for k in ("inertia_floor", "gain_schedule_every", "reference_weight",
+                                                "gravity_compensation")},
+    **{f"track.{k}": f"track.reach.{k}" for k in ("bandwidth_hz", "v_max", "k_e", "eta_max", "leash", "gain_floor",
+                                                  "success_tol", "time_limit_s", "stagnation_s", "stagnation_frac")},
+    **{f"track.tracking_{k}": f"track.tracking.{k}" for k in ("bandwidth_hz", "v_max", "eta_max", "leash")},
+    "track.tracking_lead_s": "track.tracking.lead_s",
+    **{f"track.{k}": f"track.tracking.{k}" for k in ("via_radius_rel", "late_s", "min_time_to_go_s")},
+    **{f"track.plan_{k}": f"track.plan.{k}" for k in ("iters", "tol_rel", "posture_k", "cutoff_hz")},
+    "track.dls_lambda": "track.jacobian.dls_lambda",
+    "track.nullspace_k": "track.jacobian.nullspace_k",
+    "track.dsmc_search_eps": "track.dsmc.search_eps",
+    "track.dsmc_gain": "experiment.dsmc_gain",
+}
+_REMOVED = {
+    "track.controller": "dsmc run tracks every method of run.methods; dsmc bench reach takes --controller",
+    "learn.batch": "it only chunked the learner's queries, which never changes the map",
+    "learn.limit_aware": "the active learner always explores limit-aware",
+}
+
+
+# ---------------------------------------------------------------------------------------------
+# Checking values against their declared types
+# ---------------------------------------------------------------------------------------------
 
 
 def _type_name(tp: Any) -> str:
@@ -341,11 +549,11 @@ def _type_name(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
-def _coerce(value: Any, tp: Any, where: str, key: str) -> Any:
-    """Check ``value`` against annotation ``tp``; return it in the field's type or raise ConfigError."""
+def _coerce(value: Any, tp: Any, name: str) -> Any:
+    """``value`` in the field's type (ints become floats for a float key), or ConfigError naming ``name``."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
-    bad = ConfigError(where, f"{key}: expected {_type_name(tp)}, got {value!r}")
+    bad = ConfigError("config", f"{name}: expected {_type_name(tp)}, got {value!r}")
     if origin is Literal:
         if value in args and not isinstance(value, bool):
             return value
@@ -353,7 +561,7 @@ def _coerce(value: Any, tp: Any, where: str, key: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         for a in args:
             try:
-                return _coerce(value, a, where, key)
+                return _coerce(value, a, name)
             except ConfigError:
                 continue
         raise bad
@@ -381,29 +589,18 @@ def _coerce(value: Any, tp: Any, where: str, key: str) -> Any:
         if isinstance(value, str) or not isinstance(value, (list, tuple)):
             raise bad
         item = args[0] if args else Any
-        return tuple(_coerce(v, item, where, f"{key}[{i}]") if item is not Any else v for i, v in enumerate(value))
+        return tuple(v if item is Any else _coerce(v, item, f"{name}[{i}]") for i, v in enumerate(value))
     if origin in (Mapping, dict):
         if not isinstance(value, Mapping):
             raise bad
         kt, vt = args if args else (str, Any)
-        return {
-            _coerce(k, kt, where, f"{key} key"): _coerce(v, vt, where, f"{key}.{k}") for k, v in value.items()
-        }
+        return {_coerce(k, kt, f"{name} key"): _coerce(v, vt, f"{name}.{k}") for k, v in value.items()}
     return value
 
 
-def build_section(cls: type, values: Mapping[str, Any], where: str, section: str) -> Any:
-    """Make ``cls(**values)`` after checking every key and type; errors name the valid keys."""
-    hints = typing.get_type_hints(cls)
-    valid = [f.name for f in dataclasses.fields(cls)]
-    kwargs = {}
-    for key, value in values.items():
-        if key not in hints:
-            raise ConfigError(
-                where, f"unknown key {section}.{key}; valid keys in [{section}]: {', '.join(valid)}"
-            )
-        kwargs[key] = _coerce(value, hints[key], where, f"{section}.{key}")
-    return cls(**kwargs)
+# ---------------------------------------------------------------------------------------------
+# Loading
+# ---------------------------------------------------------------------------------------------
 
 
 def read_yaml(path: Path, kind: str = "config", top: str = "the top level must be a mapping of sections") -> dict[str, Any]:
@@ -427,244 +624,173 @@ def read_yaml(path: Path, kind: str = "config", top: str = "the top level must b
     return data
 
 
-def parse_override(text: str) -> tuple[str, str, Any]:
-    """``"ingest.units=cm"`` -> ``("ingest", "units", "cm")``; the value is parsed as YAML."""
+def parse_override(text: str) -> tuple[tuple[str, ...], Any]:
+    """``"track.tracking.v_max=5"`` -> ``(("track", "tracking", "v_max"), 5.0)``; the value is parsed as YAML."""
     if "=" not in text:
         raise ConfigError("--set", f"{text!r}: expected section.key=value")
     dotted, raw = text.split("=", 1)
-    parts = dotted.strip().split(".")
-    if len(parts) != 2 or not all(parts):
+    parts = tuple(p.strip() for p in dotted.strip().split("."))
+    if len(parts) < 2 or not all(parts):
         raise ConfigError("--set", f"{text!r}: expected section.key=value")
     try:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
         value = raw
-    return parts[0], parts[1], value
+    return parts, value
 
 
-def load_config(path: str | Path | None = None, overrides: Sequence[str] = ()) -> Config:
-    """Resolve the config: defaults, then the YAML file (if any), then ``--set`` overrides."""
-    merged: dict[str, dict[str, Any]] = {name: {} for name in SECTIONS}
-    origin: dict[tuple[str, str], str] = {}
+Check = Callable[["Config"], None]
+"""A check of a loaded config by the module that owns a registry (landmark presets, characters): it raises
+ConfigError(``"config"``, ``"<dotted key>: <why>"``), which ``load_config`` attributes to where the key was set."""
+
+
+def load_config(path: str | Path | None = None, overrides: Sequence[str] = (), checks: Iterable[Check] = ()) -> Config:
+    """Resolve the config: the declared defaults, then the YAML file (if any), then ``--set`` overrides.
+
+    Every error is one ConfigError naming the key and the file or ``--set`` flag it came from; an old key
+    name names its new one. ``checks`` run on the result (see :data:`Check`).
+    """
+    merged: dict[str, Any] = {}
+    origin: dict[str, str] = {}
+
+    def put(parts: Sequence[str], value: Any, where: str) -> None:
+        node = merged
+        for p in parts[:-1]:
+            nxt = node.get(p)
+            if not isinstance(nxt, dict):
+                nxt = node[p] = {}
+            node = nxt
+        node[parts[-1]] = value
+        origin[".".join(parts)] = where
+
+    def flatten(prefix: tuple[str, ...], values: Mapping[str, Any], where: str) -> None:
+        for k, v in values.items():
+            parts = (*prefix, str(k))
+            # A nested section given as a mapping is merged key by key (a later file or --set changes one key).
+            if isinstance(v, dict) and _is_section(_field_type(parts)):
+                flatten(parts, v, where)
+            else:
+                put(parts, v, where)
+
     if path is not None:
         path = Path(path)
         data = read_yaml(path)
-        for section, values in data.items():
-            if section not in SECTIONS:
-                raise ConfigError(
-                    path, f"unknown section {section!r}; valid sections: {', '.join(SECTIONS)}"
-                )
+        for name, values in data.items():
+            if name not in SECTIONS:
+                raise ConfigError(path, f"unknown section {name!r}; valid sections: {', '.join(SECTIONS)}")
             if values is None:
                 continue
             if not isinstance(values, dict):
-                raise ConfigError(path, f"section {section!r} must be a mapping")
-            for key, value in values.items():
-                merged[section][str(key)] = value
-                origin[(section, str(key))] = str(path)
+                raise ConfigError(path, f"section {name!r} must be a mapping")
+            flatten((name,), values, str(path))
     for text in overrides:
-        section, key, value = parse_override(text)
-        if section not in SECTIONS:
-            raise ConfigError("--set", f"unknown section {section!r}; valid sections: {', '.join(SECTIONS)}")
-        merged[section][key] = value
-        origin[(section, key)] = f"--set {text}"
-    sections = {}
-    for name, cls in SECTIONS.items():
-        values = merged[name]
-        # Report a bad key against the place that supplied it (the file, or the --set flag).
-        for key in values:
-            where = origin.get((name, key), "config")
-            build_section(cls, {key: values[key]}, where, name)
-        sections[name] = build_section(cls, values, "config", name)
-    _check_landmarks(sections["landmarks"], origin)
-    cfg = Config(**sections)
-    _check_ranges(cfg, origin)
+        parts, value = parse_override(text)
+        if parts[0] not in SECTIONS:
+            raise ConfigError("--set", f"unknown section {parts[0]!r}; valid sections: {', '.join(SECTIONS)}")
+        if isinstance(value, dict) and _is_section(_field_type(parts)):
+            flatten(parts, value, f"--set {text}")
+        else:
+            put(parts, value, f"--set {text}")
+
+    def where(name: str) -> str:
+        # The key's own origin, else that of the nearest enclosing key set as a whole.
+        parts = name.split(".")
+        for n in range(len(parts), 0, -1):
+            w = origin.get(".".join(parts[:n]))
+            if w is not None:
+                return w
+        return "config"
+
+    try:
+        cfg = Config(**{name: _build(cls, merged.get(name, {}), where) for name, cls in SECTIONS.items()})
+        for check in checks:
+            check(cfg)
+    except ConfigError as exc:
+        if exc.where != "config":
+            raise
+        raise ConfigError(where(exc.reason.split(":", 1)[0]), exc.reason) from None
     return cfg
 
 
-def _check_landmarks(lm: LandmarksConfig, origin: Mapping[tuple[str, str], str]) -> None:
-    # Late import: landmarks sits above config in the layering only for its preset table.
-    from pipeline.landmarks import LANDMARKS, PRESET_NAMES
+def _field_type(parts: Sequence[str]) -> Any:
+    """The declared type at a dotted path (None where there is no such key)."""
+    tp: Any = SECTIONS.get(parts[0])
+    for p in parts[1:]:
+        if not _is_section(tp):
+            return None
+        tp = _hints(tp).get(p)
+    return tp
 
-    if lm.preset != "auto" and lm.preset not in PRESET_NAMES:
-        where = origin.get(("landmarks", "preset"), "config")
-        raise ConfigError(where, f"landmarks.preset: unknown preset {lm.preset!r}; valid: auto, {', '.join(PRESET_NAMES)}")
-    for key in lm.mapping:
-        if key not in LANDMARKS:
-            where = origin.get(("landmarks", "mapping"), "config")
-            raise ConfigError(where, f"landmarks.mapping: unknown landmark {key!r}; valid: {', '.join(LANDMARKS)}")
+
+def _build(cls: type[Section], values: Mapping[str, Any], where: Callable[[str], str]) -> Any:
+    """``cls(**values)``, nested sections built first; unknown, renamed and removed keys are errors."""
+    hints = _hints(cls)
+    valid = [f.name for f in dataclasses.fields(cls)]  # type: ignore[arg-type]
+    kwargs = {}
+    for k, v in values.items():
+        name = f"{cls.PATH}.{k}"
+        if k not in valid:
+            if name in _RENAMED:
+                raise ConfigError(where(name), f"{name} is now {_RENAMED[name]}")
+            if name in _REMOVED:
+                raise ConfigError(where(name), f"{name} was removed: {_REMOVED[name]}")
+            raise ConfigError(where(name), f"unknown key {name}; valid keys in [{cls.PATH}]: {', '.join(valid)}")
+        tp = hints[k]
+        if _is_section(tp):
+            if not isinstance(v, Mapping):
+                raise ConfigError(where(name), f"{name} must be a mapping of keys ({', '.join(f.name for f in dataclasses.fields(tp))})")
+            v = _build(tp, v, where)
+        kwargs[k] = v
+    return cls(**kwargs)
+
+
+def build_dataclass(cls: type, values: Mapping[str, Any], where: str | Path, prefix: str) -> Any:
+    """``cls(**values)`` for a plain dataclass read from a file (a character YAML), every key and type
+    checked: an unknown key or a wrong type is one ConfigError naming ``where`` and ``prefix.key``."""
+    hints = _hints(cls)
+    valid = [f.name for f in dataclasses.fields(cls)]
+    kwargs = {}
+    for k, v in values.items():
+        if k not in valid:
+            raise ConfigError(where, f"unknown key {prefix}.{k}; valid keys in [{prefix}]: {', '.join(valid)}")
+        try:
+            kwargs[k] = _coerce(v, hints[k], f"{prefix}.{k}")
+        except ConfigError as exc:
+            raise ConfigError(where, exc.reason) from None
+    return cls(**kwargs)
 
 
 # ---------------------------------------------------------------------------------------------
-# Range checks: every value a stage cannot use is a one-line ConfigError naming its key, at load
+# Documentation
 # ---------------------------------------------------------------------------------------------
 
-RUN_METHODS = ("dsmc", "jacobian")
-"""The controllers ``run.methods`` may name."""
-
-_Rule = tuple[str, Any, bool, str]  # (key, value, ok, why)
-
-
-def _fin(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _gt(v: Any, lo: float, hi: float = math.inf) -> bool:
-    """``lo < v <= hi``, finite."""
-    return _fin(v) and lo < v <= hi
-
-
-def _ge(v: Any, lo: float, hi: float = math.inf) -> bool:
-    """``lo <= v <= hi``, finite."""
-    return _fin(v) and lo <= v <= hi
-
-
-def _opt(v: Any, ok: bool) -> bool:
-    return v is None or ok
-
-
-def learn_rules(c: LearnConfig) -> list[_Rule]:
-    """The ``learn`` range rules (also used by ``pipeline.learn.check_config``)."""
-    return [
-        ("samples", c.samples, 1 <= c.samples <= 10_000_000, "must be in [1, 10000000]"),
-        ("seed", c.seed, 0 <= c.seed < 2**63, "must be in [0, 2^63)"),
-        ("step_rad", c.step_rad, _gt(c.step_rad, 0.0, 0.5), "must be in (0, 0.5] rad"),
-        ("eps_start", c.eps_start, _gt(c.eps_start, 0.0), "must be > 0"),
-        ("eps_min", c.eps_min, _ge(c.eps_min, 0.0, 2.0), "must be in [0, 2] (a chord between unit vectors)"),
-        ("eps_sensory_deg", c.eps_sensory_deg, _fin(c.eps_sensory_deg) and 0.0 < c.eps_sensory_deg < 180.0,
-         "must be in (0, 180) degrees"),
-        ("n_neighbors", c.n_neighbors, 1 <= c.n_neighbors <= 10_000, "must be in [1, 10000]"),
-        ("taper", c.taper, _ge(c.taper, 0.0), "must be a finite number >= 0"),
-        ("state_scale", c.state_scale, _gt(c.state_scale, 0.0), "must be > 0"),
-        ("sensory_scale", c.sensory_scale, _gt(c.sensory_scale, 0.0), "must be > 0"),
-        ("min_acceptance", c.min_acceptance, _fin(c.min_acceptance) and 0.0 <= c.min_acceptance < 1.0,
-         "must be in [0, 1)"),
-        ("max_candidates_factor", c.max_candidates_factor, c.max_candidates_factor >= 1, "must be at least 1"),
-        ("batch", c.batch, 1 <= c.batch <= 1_000_000, "must be in [1, 1000000]"),
-    ]
-
-
-def retarget_rules(r: RetargetConfig) -> list[_Rule]:
-    """The ``retarget`` range rules (also used by ``pipeline.retarget``)."""
-    return [
-        ("reach_fraction", r.reach_fraction, _gt(r.reach_fraction, 0.0, 1.0), "must be in (0, 1]"),
-        ("max_gap_s", r.max_gap_s, _ge(r.max_gap_s, 0.0), "must be a finite number >= 0 s"),
-        ("min_segment_s", r.min_segment_s, _ge(r.min_segment_s, 0.0), "must be a finite number >= 0 s"),
-        ("spike_speed_mps", r.spike_speed_mps, _gt(r.spike_speed_mps, 0.0), "must be > 0 m/s"),
-        ("freeze_s", r.freeze_s, _gt(r.freeze_s, 0.0), "must be > 0 s"),
-    ]
-
-
-def _rules(cfg: Config) -> dict[str, list[_Rule]]:
-    i, ch, t, s, ru = cfg.ingest, cfg.character, cfg.track, cfg.subsample, cfg.run
-    dt = t.dt
-    nyq = 0.5 / dt if _gt(dt, 0.0) else math.inf
-    top = 1.0 / dt if _gt(dt, 0.0) else math.inf
-    bad_methods = (not ru.methods or len(set(ru.methods)) != len(ru.methods)
-                   or any(m not in RUN_METHODS for m in ru.methods))
-    return {
-        "ingest": [
-            ("rate_hz", i.rate_hz, _opt(i.rate_hz, _gt(i.rate_hz, 0.0, 100_000.0)), "must be in (0, 100000] Hz or null"),
-            ("c3d_timeout_s", i.c3d_timeout_s, _gt(i.c3d_timeout_s, 0.0, 86_400.0), "must be in (0, 86400] s"),
-            ("max_memory_mb", i.max_memory_mb, 64 <= i.max_memory_mb <= 1 << 22, "must be in [64, 4194304] MiB"),
-        ],
-        "character": [
-            ("height_m", ch.height_m, _opt(ch.height_m, _ge(ch.height_m, 0.5, 2.5)), "must be in [0.5, 2.5] m or null"),
-        ],
-        "track": [
-            ("dt", dt, _gt(dt, 0.0, 0.01), "must be in (0, 0.01] s (at least 100 Hz physics)"),
-            ("kin_every", t.kin_every, 1 <= t.kin_every <= 1000, "must be in [1, 1000] physics steps"),
-            ("bandwidth_hz", t.bandwidth_hz, _fin(t.bandwidth_hz) and 0.0 < t.bandwidth_hz < nyq,
-             f"must be in (0, {nyq:g}) Hz (below half the physics rate)"),
-            ("inertia_floor", t.inertia_floor, _gt(t.inertia_floor, 0.0), "must be > 0 kg m^2"),
-            ("gain_schedule_every", t.gain_schedule_every, 0 <= t.gain_schedule_every <= 100000,
-             "must be in [0, 100000] ticks (0 disables it)"),
-            ("reference_weight", t.reference_weight, _ge(t.reference_weight, 0.0, 1.0), "must be in [0, 1]"),
-            ("v_max", t.v_max, _gt(t.v_max, 0.0, 100.0), "must be in (0, 100] m/s"),
-            ("k_e", t.k_e, _gt(t.k_e, 0.0), "must be > 0 (1/s)"),
-            ("eta_max", t.eta_max, _gt(t.eta_max, 0.0, math.pi), "must be in (0, pi] rad"),
-            ("leash", t.leash, _gt(t.leash, 0.0, 2 * math.pi), "must be in (0, 2 pi] rad"),
-            ("gain_floor", t.gain_floor, _gt(t.gain_floor, 0.0), "must be > 0"),
-            ("dls_lambda", t.dls_lambda, _ge(t.dls_lambda, 0.0), "must be a finite number >= 0 m"),
-            ("nullspace_k", t.nullspace_k, _ge(t.nullspace_k, 0.0), "must be a finite number >= 0"),
-            ("success_tol", t.success_tol, _fin(t.success_tol) and 0.0 < t.success_tol < 1.0, "must be in (0, 1)"),
-            ("time_limit_s", t.time_limit_s, _gt(t.time_limit_s, 0.0, 3600.0), "must be in (0, 3600] s"),
-            ("stagnation_s", t.stagnation_s, _gt(t.stagnation_s, 0.0), "must be > 0 s"),
-            ("stagnation_frac", t.stagnation_frac, _ge(t.stagnation_frac, 0.0, 1.0), "must be in [0, 1]"),
-            ("dsmc_search_eps", t.dsmc_search_eps, _ge(t.dsmc_search_eps, 0.0), "must be a finite number >= 0"),
-            ("tracking_bandwidth_hz", t.tracking_bandwidth_hz,
-             _fin(t.tracking_bandwidth_hz) and 0.0 < t.tracking_bandwidth_hz < nyq,
-             f"must be in (0, {nyq:g}) Hz (below half the physics rate)"),
-            ("tracking_v_max", t.tracking_v_max, _gt(t.tracking_v_max, 0.0, 100.0), "must be in (0, 100] m/s"),
-            ("tracking_eta_max", t.tracking_eta_max, _gt(t.tracking_eta_max, 0.0, math.pi), "must be in (0, pi] rad"),
-            ("tracking_leash", t.tracking_leash, _gt(t.tracking_leash, 0.0, 2 * math.pi), "must be in (0, 2 pi] rad"),
-            ("tracking_lead_s", t.tracking_lead_s, _ge(t.tracking_lead_s, 0.0, 1.0), "must be in [0, 1] s"),
-            ("via_radius_rel", t.via_radius_rel, _fin(t.via_radius_rel) and 0.0 < t.via_radius_rel < 1.0,
-             "must be in (0, 1) (fraction of the arm length)"),
-            ("late_s", t.late_s, _ge(t.late_s, 0.0, 60.0), "must be in [0, 60] s"),
-            ("min_time_to_go_s", t.min_time_to_go_s, _gt(t.min_time_to_go_s, 0.0, 60.0), "must be in (0, 60] s"),
-            ("max_joint_velocity", t.max_joint_velocity, _gt(t.max_joint_velocity, 0.0), "must be > 0 rad/s"),
-            ("plan_iters", t.plan_iters, 1 <= t.plan_iters <= 1000, "must be in [1, 1000]"),
-            ("plan_tol_rel", t.plan_tol_rel, _gt(t.plan_tol_rel, 0.0, 0.5), "must be in (0, 0.5] (fraction of the arm length)"),
-            ("plan_posture_k", t.plan_posture_k, _ge(t.plan_posture_k, 0.0, 1.0), "must be in [0, 1] rad"),
-            ("plan_cutoff_hz", t.plan_cutoff_hz, _ge(t.plan_cutoff_hz, 0.0), "must be a finite number >= 0 Hz (0 disables it)"),
-        ],
-        "learn": learn_rules(cfg.learn),
-        "retarget": retarget_rules(cfg.retarget),
-        "subsample": [
-            ("tolerance_rel", s.tolerance_rel, _fin(s.tolerance_rel) and 0.0 < s.tolerance_rel < 1.0,
-             "must be in (0, 1) (fraction of the arm length)"),
-            ("lowpass_hz", s.lowpass_hz, _ge(s.lowpass_hz, 0.0), "must be a finite number >= 0 Hz (0 disables it)"),
-            ("lowpass_order", s.lowpass_order, 1 <= s.lowpass_order <= 10, "must be in [1, 10]"),
-            ("max_segment_s", s.max_segment_s, _gt(s.max_segment_s, 0.0, 60.0), "must be in (0, 60] s"),
-        ],
-        "run": [
-            ("methods", list(ru.methods), not bad_methods, f"must be distinct names from {', '.join(RUN_METHODS)}"),
-            ("record_hz", ru.record_hz, _gt(ru.record_hz, 0.0, top), f"must be in (0, {top:g}] Hz (the physics rate)"),
-            ("body_hz", ru.body_hz, _gt(ru.body_hz, 0.0, top), f"must be in (0, {top:g}] Hz (the physics rate)"),
-            ("max_duration_s", ru.max_duration_s, _opt(ru.max_duration_s, _gt(ru.max_duration_s, 0.0)),
-             "must be > 0 s or null"),
-            ("time_limit_factor", ru.time_limit_factor, _gt(ru.time_limit_factor, 0.0), "must be > 0"),
-            ("time_limit_base_s", ru.time_limit_base_s, _gt(ru.time_limit_base_s, 0.0), "must be > 0 s"),
-        ],
-    }
-
-
-def check_config(cfg: Config) -> None:
-    """Raise ConfigError, one line naming the key, for any value that no stage can use (a negative
-    tolerance, zero samples, a rate beyond the physics rate, a NaN ...). ``load_config`` calls it, so
-    every command checks its config before it does any work."""
-    _check_ranges(cfg, {})
-
-
-def _check_ranges(cfg: Config, origin: Mapping[tuple[str, str], str]) -> None:
-    for section, rules in _rules(cfg).items():
-        for key, value, ok, why in rules:
-            if not ok:
-                raise ConfigError(origin.get((section, key), "config"), f"{section}.{key}: {why}, got {value!r}")
-    # The video section keeps its checks beside the renderer, which knows its codecs.
-    from pipeline.viz.video import check_settings
-
-    try:
-        check_settings(cfg.video)
-    except ConfigError as exc:
-        raise ConfigError(origin.get(tuple(exc.where.split(".", 1)), "config"), f"{exc.where}: {exc.reason}") from None
-
-def default_config_path() -> Path | None:
-    """``configs/default.yaml`` of the source tree, where the package runs from one."""
-    p = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
-    return p if p.is_file() else None
+_HEADER = """\
+# Every config key of the dsmc pipeline, with its default and meaning: generated by `dsmc config --doc`
+# from the declarations in pipeline/config.py (tests/test_config.py keeps this file equal to them).
+# A config file names only what it changes; pass it with --config FILE, or change one key with
+# --set section.key=value (nested: --set track.tracking.v_max=5). Unknown keys and bad values are errors.
+"""
 
 
 def describe() -> str:
-    """Every section, key, default and docstring, as YAML comments (``dsmc config``)."""
-    lines = []
-    for name, cls in SECTIONS.items():
-        lines.append(f"{name}:  # {(cls.__doc__ or '').strip()}")
-        docs = field_docs(cls)
+    """Every section and key with its default and doc, as commented YAML (``dsmc config --doc``)."""
+    lines = [_HEADER.rstrip("\n")]
+
+    def emit(cls: type, indent: str) -> None:
         for f in dataclasses.fields(cls):
+            tp = _hints(cls)[f.name]
+            if _is_section(tp):
+                lines.append(f"{indent}{f.name}:  # {f.metadata['doc']}")
+                emit(tp, indent + "  ")
+                continue
             default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
-            shown = yaml.safe_dump(_plain(default), default_flow_style=True).strip()
+            shown = yaml.safe_dump(_plain(default), default_flow_style=True, width=10_000).strip()
             if shown.endswith("..."):
                 shown = shown[:-3].strip()
-            lines.append(f"  {f.name}: {shown}  # {docs.get(f.name, '')}")
+            lines.append(f"{indent}{f.name}: {shown}  # {f.metadata['doc']}")
+
+    for name, cls in SECTIONS.items():
+        lines.append("")
+        lines.append(f"{name}:  # {' '.join((cls.__doc__ or '').split())}")
+        emit(cls, "  ")
     return "\n".join(lines) + "\n"

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline import landmarks
+from pipeline import landmarks, provenance
 from pipeline.config import Config
 from pipeline.errors import PipelineError, UsageError
 from pipeline.formats import READERS, read_capture
@@ -142,6 +142,7 @@ class IngestResult:
 SUMMARY_FIELDS = (
     "file", "status", "error", "format", "frames", "rate_hz", "duration_s", "points",
     "gap_fraction", "units", "up_axis", "landmark_preset", "arms", "warnings", "output",
+    "sha256", "config_sha256", "code_version",
 )
 
 
@@ -193,16 +194,19 @@ def ingest_batch(
             # Not the file's fault (or not provably so): reported as an internal error, batch goes on.
             msg = f"{path}: internal error: {type(exc).__name__}: {exc}"
             results.append(IngestResult(path, None, "internal-error", msg, None, None, time.perf_counter() - t0))
-    write_summary(out_dir / "summary.csv", results)
+    write_summary(out_dir / "summary.csv", results, cfg)
     return results
 
 
-def summary_rows(results: Sequence[IngestResult]) -> list[dict[str, Any]]:
+def summary_rows(results: Sequence[IngestResult], cfg: Config) -> list[dict[str, Any]]:
+    """One row per input; ``sha256``, ``config_sha256`` and ``code_version`` say what its output was made from."""
     rows = []
     for r in results:
         c = r.capture
         row: dict[str, Any] = {k: "" for k in SUMMARY_FIELDS}
-        row.update(file=str(r.file), status=r.status, error=r.error, output="" if r.output is None else str(r.output))
+        rec = provenance.record(r.file, cfg, c.source.sha256 if c is not None else None)
+        row.update(file=str(r.file), status=r.status, error=r.error, output="" if r.output is None else str(r.output),
+                   sha256=rec["input_sha256"] or "", config_sha256=rec["config_sha256"], code_version=rec["code_version"])
         if c is not None:
             row.update(
                 format=c.source.format,
@@ -221,11 +225,11 @@ def summary_rows(results: Sequence[IngestResult]) -> list[dict[str, Any]]:
     return rows
 
 
-def write_summary(path: Path, results: Sequence[IngestResult]) -> Path:
+def write_summary(path: Path, results: Sequence[IngestResult], cfg: Config) -> Path:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=SUMMARY_FIELDS, lineterminator="\n")
     w.writeheader()
-    for row in summary_rows(results):
+    for row in summary_rows(results, cfg):
         w.writerow(row)
     return write_bytes_atomic(path, buf.getvalue().encode("utf-8"))
 

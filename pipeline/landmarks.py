@@ -14,15 +14,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.errors import LandmarkError
-from pipeline.types import Capture
+from pipeline.errors import ConfigError, LandmarkError
+from pipeline.types import LANDMARKS, SIDES, Capture
 
-SIDES = ("left", "right")
-ARM = ("shoulder", "elbow", "wrist", "hand")
 REQUIRED_ARM = ("shoulder", "elbow", "wrist")
-TORSO = ("sternum", "spine", "pelvis")
-LANDMARKS = tuple(f"{s}_{a}" for s in SIDES for a in ARM) + TORSO
-"""Every landmark name: ``left_shoulder`` ... ``right_hand``, then ``sternum``, ``spine``, ``pelvis``."""
 
 _SIDE_WORDS = {
     "left": {"L": "L", "Left": "Left", "l": "l", "left": "left", "_L": "_L"},
@@ -189,6 +184,13 @@ PRESETS: tuple[Preset, ...] = (
 )
 
 PRESET_NAMES = tuple(p.name for p in PRESETS)
+
+
+def check_config(cfg) -> None:
+    """A :data:`pipeline.config.Check`: ``landmarks.preset`` must name a preset (or be auto)."""
+    preset = cfg.landmarks.preset
+    if preset != "auto" and preset not in PRESET_NAMES:
+        raise ConfigError("config", f"landmarks.preset: unknown preset {preset!r}; valid: auto, {', '.join(PRESET_NAMES)}")
 
 
 @dataclass(frozen=True)

@@ -15,14 +15,16 @@ from typing import Any
 import numpy as np
 
 import pipeline
-from pipeline.config import LearnConfig, learn_rules
+from pipeline.config import LearnConfig
 from pipeline.errors import ConfigError, InputError, SchemaError
 from pipeline.grnn import GRNNRegressor
+from pipeline.provenance import code_version
 from pipeline.sim.character import SIDES, Character
 from pipeline.types import write_bytes_atomic
 
-LEARN_ALGO_VERSION = 1
-"""Bump whenever a change to this module changes the map a given config learns (it is part of the cache key)."""
+MAP_SOURCES = ("learn.py", "grnn.py", "types.py", "sim", "characters")
+"""The package files that shape a learned map (the learners, the map, its file format, the character and its
+kinematics): their code version is part of the cache key, so a change to any of them relearns the map."""
 
 MIRROR = np.array([1.0, -1.0, 1.0])
 """The sagittal (x-z plane) mirror, diagonal: a direction seen by one arm is ``MIRROR * d`` for the other."""
@@ -38,13 +40,15 @@ Progress = Callable[[int, int], None]
 """``progress(stored, target)``: called after each chunk of candidates with the samples stored so far."""
 
 # Candidates are drawn from the seeded generator in blocks of this many, whatever the chunking of the
-# map queries, so that the n-th candidate is the same for every `batch` (the map does not depend on it).
+# map queries, so that the n-th candidate is the same for every chunking (the map does not depend on it).
 _GEN_BLOCK = 4096
 # A hand displacement shorter than this (m) has no usable direction: the candidate is skipped.
 _TINY = 1e-12
 # Relative slack of the "a new sample may have entered this query's K nearest" test: erring towards
 # "it may have" only costs a recomputation, never a different map.
 _STALE_SLACK = 1e-9
+CHUNK_MAX = 2048
+"""Most candidates a chunk answers in one batched search (speed only: the map is the same for any chunking)."""
 _ACCEPTANCE_BINS = 10
 _ACCEPT_WINDOW = 1000  # active: candidates per acceptance check
 _EPS_SENSORY_SHRINK = 0.85  # active: eps_sensory is multiplied by this when acceptance falls too low
@@ -57,10 +61,8 @@ _EPS_SENSORY_FLOOR_DEG = 2.0  # active: ...but never below this angle
 
 
 def check_config(character: Character, cfg: LearnConfig) -> None:
-    """Raise ConfigError (one line naming the key) for learner settings no map can be learned with."""
-    for key, value, ok, why in learn_rules(cfg):
-        if not ok:
-            raise ConfigError("config", f"learn.{key}: {why}, got {value!r}")
+    """Raise ConfigError (one line) where the learner's arm is not one of the character's (the ranges of
+    ``cfg`` were checked when it was made)."""
     if cfg.side not in character.sides:
         raise ConfigError(
             "config", f"learn.side: {character.name} has no {cfg.side!r} arm; sides: {', '.join(character.sides)}"
@@ -166,7 +168,7 @@ def _draw_block(body: Character, cfg: LearnConfig, rng: np.random.Generator) -> 
     lo, hi = arm.lower, arm.upper
     y = rng.uniform(lo, hi, (_GEN_BLOCK, arm.n))
     z = rng.standard_normal((_GEN_BLOCK, arm.n))
-    if cfg.learner == "active" and cfg.limit_aware:
+    if cfg.learner == "active":
         # dsmc.md §4.2: a step covariance shrinking near the limits makes the map's conditional mean
         # a weighted pseudo-inverse that keeps away from them (§3.7).
         z *= np.minimum(y - lo, hi - y) / (0.5 * (hi - lo)) + 0.05
@@ -191,12 +193,12 @@ def _draw_block(body: Character, cfg: LearnConfig, rng: np.random.Generator) -> 
 
 
 def learn_map(
-    character: Character, cfg: LearnConfig, progress: Progress | None = None
+    character: Character, cfg: LearnConfig, progress: Progress | None = None, *, chunk_max: int = CHUNK_MAX
 ) -> tuple[GRNNRegressor, dict[str, Any]]:
     """Learn the map f(q, ds) -> unit dq of one arm by exploring it kinematically (dsmc.md §4.1, §4.2 A).
 
     Each candidate is a random posture y (uniform in the joint limits), a small random joint step
-    dy = step_rad * unit(z), z ~ N(0, I) (active with limit_aware: z_j scaled by h_j(y)), clipped at the
+    dy = step_rad * unit(z), z ~ N(0, I) (active: z_j scaled by h_j(y)), clipped at the
     limits, and the observed hand direction ds = unit(FK(y + dy) - FK(y)) from exact forward kinematics
     (no dynamics). The first K valid candidates are always stored; afterwards a candidate is stored when
 
@@ -210,17 +212,18 @@ def learn_map(
     A stored sample is input [y (rad), ds (unit)], output unit(dy) and gain |Δs|/|dy| (m/rad).
 
     The result is exactly that of testing the candidates one by one against the map as it grows
-    (``batch=1``). For speed, a chunk of candidates is answered in one batched search with the map as it
+    (``chunk_max=1``). For speed, a chunk of candidates is answered in one batched search with the map as it
     stood at the chunk start, the active probes go through one batched FK, and a candidate whose K-th
     neighbour radius a sample stored later in the chunk falls inside is answered again, alone (index
     search, and DART's ``fk`` for the probe, which agrees with ``fk_many`` to about 1e-16 m), before its
     test. Candidates are drawn in fixed blocks, so the map depends on the config and seed, never on
-    ``batch``. The character's own state is left untouched (a reset clone is explored).
+    ``chunk_max``. The character's own state is left untouched (a reset clone is explored).
 
     Args:
         character: the character; its ``cfg.side`` arm is explored.
         cfg: the learner settings.
         progress: optional ``progress(stored, target)`` callback.
+        chunk_max: most candidates answered per batched search (speed only: the map is the same for any).
 
     Returns:
         ``(model, stats)``: the map (compacted), and a JSON-ready dict: ``learner``, ``side``, ``samples``
@@ -267,7 +270,7 @@ def learn_map(
             # stored sample invalidates costs one lone search (~100 us). About (recent * m / 2) * K / n of
             # a chunk's m answers go stale, so m ~ sqrt(6 n / (recent K)) balances the two.
             m = max(8, int(math.sqrt(6.0 * n / (max(recent, 0.01) * K))))
-        m = min(m, cfg.batch, _GEN_BLOCK - pos)
+        m = min(m, chunk_max, _GEN_BLOCK - pos)
         if max_candidates is not None:
             m = min(m, max_candidates - candidates)
         sl = slice(pos, pos + m)
@@ -471,22 +474,13 @@ def character_identity(character: Character) -> dict[str, Any]:
     return ident
 
 
-def _learn_settings(cfg: LearnConfig) -> dict[str, Any]:
-    # `batch` only sets the chunking, which provably leaves the map unchanged (see learn_map): a new
-    # batch size must not throw a cached map away.
-    d = dataclasses.asdict(cfg)
-    d.pop("batch")
-    return d
-
-
 def model_key(character: Character, cfg: LearnConfig) -> str:
     """16 hex digits of sha256 over the character's identity, the learner settings (seed included) and the
-    code version (``pipeline.__version__``, :data:`LEARN_ALGO_VERSION`): the map's cache key."""
+    code version of the files that shape a map (:data:`MAP_SOURCES`): the map's cache key."""
     payload = {
         "character": character_identity(character),
-        "learn": _learn_settings(cfg),
-        "pipeline_version": pipeline.__version__,
-        "learn_algo_version": LEARN_ALGO_VERSION,
+        "learn": dataclasses.asdict(cfg),
+        "code_version": code_version(MAP_SOURCES),
     }
     blob = json.dumps(payload, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
@@ -564,8 +558,8 @@ def load_or_learn(
         "side": cfg.side,
         "dof_names": list(character.arm(cfg.side).dof_names),
         "learn": dataclasses.asdict(cfg),
-        "pipeline_version": pipeline.__version__,
-        "learn_algo_version": LEARN_ALGO_VERSION,
+        "release": pipeline.__version__,
+        "code_version": code_version(MAP_SOURCES),
         "stats": stats,
     }
     try:

@@ -110,7 +110,6 @@ def retarget(
     Raises:
         InputError: fewer than 2 frames, no arm in common, or no usable frame on any arm.
     """
-    _check_config(cfg)
     if capture.n_frames < 2:
         raise InputError(capture.source.file, f"the capture has {capture.n_frames} frame(s); a path needs at least 2")
     sides = [s for s in lm.sides if s in shoulders]
@@ -215,16 +214,6 @@ def _frozen(capture: Capture, lm: LandmarkMap, freeze_s: float, warnings: list[s
             f"(frozen markers? their data are kept): {listed}{more}"
         )
     return {name: d for name, (d, _, _) in found.items()}
-
-
-def _check_config(cfg: RetargetConfig) -> None:
-    """The ``retarget`` range rules of :func:`pipeline.config.check_config`, for a config made in code."""
-    from pipeline.config import retarget_rules
-    from pipeline.errors import ConfigError
-
-    for key, value, ok, why in retarget_rules(cfg):
-        if not ok:
-            raise ConfigError(f"retarget.{key}", f"{why}, got {value!r}")
 
 
 def _path(capture: Capture, lm: LandmarkMap, name: str) -> tuple[np.ndarray, np.ndarray] | None:

@@ -26,29 +26,24 @@ import re
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pipeline import __version__, metrics
+from pipeline import metrics, provenance
 from pipeline.config import RUN_METHODS as METHODS
-from pipeline.config import Config, check_config
+from pipeline.config import Config
 from pipeline.errors import ConfigError, InputError, PipelineError, UsageError
 from pipeline.ingest import expand_inputs, ingest_one
+from pipeline.provenance import file_sha256, versions
 from pipeline.types import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, save_npz_atomic, write_bytes_atomic
 
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
     "speed_corr", "peak_speed_ratio", "sim_sparc", "sim_power_law_beta", "torque_rms_nm",
 )
-
-
-def check_run_config(cfg: Config) -> None:
-    """Raise ConfigError (one line naming the key) for settings no run can use: the whole range check of
-    :func:`pipeline.config.check_config` (``load_config`` already ran it; this covers a Config built in code)."""
-    check_config(cfg)
 
 
 # Names a capture folder must not take: the run's own files and folders in OUT.
@@ -121,10 +116,10 @@ class _Stages:
     def provider(self, method: str):
         from pipeline.sim.control import make_provider
 
-        tc = replace(self.cfg.track, controller=method)
-        if method == "dsmc":
-            return make_provider(tc, self.model(), model_side=self.cfg.learn.side), tc
-        return make_provider(tc), tc
+        cfg = self.cfg
+        return make_provider(method, jacobian=cfg.track.jacobian, dsmc=cfg.track.dsmc,
+                             model=self.model() if method == "dsmc" else None, model_side=cfg.learn.side,
+                             map_gain=cfg.experiment.dsmc_gain == "map")
 
 
 @dataclass
@@ -213,11 +208,11 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
     errors = []
     for method in cfg.run.methods:
         t = time.perf_counter()
-        provider, tc = st.provider(method)
+        provider = st.provider(method)
         if method == "dsmc":
             timings["learn_s"] = time.perf_counter() - t
             t = time.perf_counter()
-        res = track(ch, provider, plans, replace(cfg, track=tc), method)
+        res = track(ch, provider, plans, cfg, method)
         timings[f"track_{method}_s"] = time.perf_counter() - t
         tracks[method] = res
         if res.status != "ok":
@@ -226,7 +221,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         results[method] = {
             side: metrics.arm_metrics(
                 res.times, res.end_points[side], captured[side], res.arms[side].targets, lengths[side],
-                reached_rel=cfg.track.via_radius_rel, tau=res.tau[:, ch.arms[side].dofs],
+                reached_rel=cfg.track.tracking.via_radius_rel, tau=res.tau[:, ch.arms[side].dofs],
                 torque_limits=ch.arms[side].torque_limits,
             )
             for side in plans
@@ -407,19 +402,6 @@ def rebuild_report(run_dir: str | Path, cfg: Config, *, videos: bool = True,
     return path
 
 
-def _sha256(path: Path) -> str | None:
-    import hashlib
-
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
-    except OSError:
-        return None
-    return h.hexdigest()
-
-
 def _finite(v: Any) -> Any:
     """JSON has no NaN or infinity: they become null."""
     if isinstance(v, float):
@@ -448,8 +430,8 @@ def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool =
              "error": f"{path}: internal error: {type(exc).__name__}: {exc}",
              "internal": True, "traceback": traceback.format_exc()}
     m["seconds"] = time.perf_counter() - t
-    m.setdefault("sha256", _sha256(path))
-    m["provenance"] = provenance(path, st.cfg, m["sha256"])
+    m.setdefault("sha256", file_sha256(path))
+    m["provenance"] = provenance.record(path, st.cfg, m["sha256"])
     # Written last, with the provenance: its presence says the capture's outputs are complete.
     write_metrics(out_dir / name, m)
     return m
@@ -461,11 +443,6 @@ def clean_temporaries(folder: Path) -> None:
     if folder.is_dir():
         for p in list(folder.glob(".*.tmp*")) + list(folder.glob("plots/.*.tmp*")):
             p.unlink(missing_ok=True)
-
-
-def provenance(path: Path, cfg: Config, sha256: str | None = None) -> dict[str, Any]:
-    """What a capture's results depend on: the input's bytes, the resolved config, the code version."""
-    return {"input_sha256": sha256 or _sha256(path), "config_sha256": cfg.digest(), "code_version": __version__}
 
 
 def write_metrics(folder: Path, m: dict[str, Any]) -> None:
@@ -484,7 +461,6 @@ def subsample_batch(
     """
     from pipeline.sim.character import Character
 
-    check_config(cfg)
     if Path(out_dir).exists() and not Path(out_dir).is_dir():
         raise UsageError("--out", f"{out_dir} exists and is not a folder")
     files = expand_inputs(inputs)
@@ -501,7 +477,8 @@ def subsample_batch(
             continue
         folder = out_dir / name
         folder.mkdir(parents=True, exist_ok=True)
-        doc = {"capture": name, "file": str(path), "character": ch.name, "arms": pr.targets_json,
+        doc = {"capture": name, "file": str(path), "provenance": provenance.record(path, cfg, pr.capture.source.sha256),
+               "character": ch.name, "arms": pr.targets_json,
                "retarget": {s: a.stats for s, a in pr.retargeted.arms.items()},
                "warnings": list(pr.capture.warnings) + pr.retargeted.warnings}
         write_bytes_atomic(folder / "targets.json", (json.dumps(_finite(doc), indent=1) + "\n").encode())
@@ -538,7 +515,8 @@ def write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: _
     doc = {
         "schema": "dsmc.run",
         "schema_version": 1,
-        "code_version": __version__,
+        "code_version": versions()["code"],
+        "release": versions()["release"],
         "config": cfg.to_json(),
         "config_sha256": cfg.digest(),
         "character": st.character.name,

@@ -428,13 +428,12 @@ def subsample(times: np.ndarray, points: np.ndarray, cfg: SubsampleConfig, arm_l
 
     Raises:
         ValueError: (one line) bad shapes, non-finite values, times not strictly increasing, fewer than
-            2 samples, or a non-positive tolerance, arm length or segment bound.
+            2 samples, or a non-positive arm length (``cfg`` was checked when it was made).
     """
     start = time.perf_counter()
     t, raw = _check_path(times, points)
     arm = _check_positive("arm_length_m", arm_length_m)
-    rel = _check_positive("subsample.tolerance_rel", cfg.tolerance_rel)
-    tol = rel * arm
+    tol = cfg.tolerance_rel * arm
     filtered, applied = _lowpass(t, raw, float(cfg.lowpass_hz), cfg.lowpass_order)
     index = dppla(t, filtered, tol, cfg.max_segment_s)
 

@@ -22,24 +22,16 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from pipeline.config import Config, TrackConfig
+from pipeline.config import Config
 from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Character
 from pipeline.sim.control import Controller, DirectionProvider
 from pipeline.sim.plan import JointPath, PathFollower, plan_arm
-
-
-def tracking_config(tc: TrackConfig) -> TrackConfig:
-    """The loop settings for tracking a capture: the ``tracking_*`` keys replace their reaching twins."""
-    return replace(
-        tc, bandwidth_hz=tc.tracking_bandwidth_hz, v_max=tc.tracking_v_max, eta_max=tc.tracking_eta_max,
-        leash=tc.tracking_leash,
-    )
 
 
 @dataclass(frozen=True)
@@ -138,7 +130,8 @@ def track(
         method: the name recorded (``dsmc`` or ``jacobian``).
         progress: optional callback with the fraction simulated, in [0, 1].
     """
-    tc, rc = tracking_config(cfg.track), cfg.run
+    tc, rc = cfg.track, cfg.run
+    tk = tc.tracking
     ch = character.clone()
     ch.reset()
     dt = ch.dt
@@ -146,7 +139,7 @@ def track(
     if not schedules:
         raise ValueError("nothing to track: no arm has a target")
     t0 = min(v[0].time for v in schedules.values())
-    t_end = max(v[-1].time for v in schedules.values()) + tc.late_s + 0.2
+    t_end = max(v[-1].time for v in schedules.values()) + tk.late_s + 0.2
     q = ch.positions().copy()
     for side, vias in schedules.items():
         arm = ch.arms[side]
@@ -162,12 +155,14 @@ def track(
         for side, vias in schedules.items():
             vt = np.array([v.time for v in vias])
             vp = np.array([v.point for v in vias])
-            paths[side] = plan_arm(ch, provider, side, vt, vp, q[ch.arms[side].dofs], tc)
+            paths[side] = plan_arm(ch, provider, side, vt, vp, q[ch.arms[side].dofs], tc.plan, tk, tc.kin_every)
         ch.set_positions(q)
         ch.set_velocities(np.zeros(ch.n_dofs))
-        ctl: Controller | PathFollower = PathFollower(ch, tc, paths, t0, n_steps)
+        ctl: Controller | PathFollower = PathFollower(
+            ch, paths, t0, n_steps, bandwidth_hz=tk.bandwidth_hz, kin_every=tc.kin_every,
+            max_joint_velocity=tc.max_joint_velocity)
     else:
-        ctl = Controller(ch, tc, provider)
+        ctl = Controller(ch, provider, tk, tc.pid, kin_every=tc.kin_every, max_joint_velocity=tc.max_joint_velocity)
         ctl.reset(q)
     plan_seconds = time.perf_counter() - wall
 
@@ -183,7 +178,7 @@ def track(
     poses = np.empty((n_body, len(ch.body_names), 7))
     arms = {s: ArmRecord(s) for s in schedules}
     active = {s: 0 for s in schedules}
-    r_via = {s: tc.via_radius_rel * ch.arms[s].length for s in schedules}
+    r_via = {s: tk.via_radius_rel * ch.arms[s].length for s in schedules}
     for side, vias in schedules.items():
         for v in vias:
             v.record = {
@@ -202,7 +197,7 @@ def track(
             t = t0 + k * dt
             if not planned and k % tc.kin_every == 0:
                 for side, vias in schedules.items():
-                    _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tc.late_s, tc.tracking_lead_s)
+                    _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tk.late_s, tk.lead_s)
             if k % rec_every == 0:
                 times[i_rec] = t
                 Q[i_rec] = ch.skeleton.getPositions()
@@ -224,7 +219,7 @@ def track(
         status, error = "failed", f"{method}: simulation diverged at t = {t0 + k * dt:.3f} s: {exc}"
     if planned:
         for side, vias in schedules.items():
-            _score_windows(times[:i_rec], ends[side][:i_rec], vias, r_via[side], tc.late_s)
+            _score_windows(times[:i_rec], ends[side][:i_rec], vias, r_via[side], tk.late_s)
     if progress is not None:
         progress(1.0)
     return TrackResult(
@@ -239,8 +234,8 @@ def track(
 
 
 def _aim(ctl: Controller, side: str, via: _Via, t0: float, keep: bool) -> None:
-    # Aimed ahead of the capture's clock by the loop's own delay (track.tracking_lead_s).
-    ctl.set_target(side, via.point, arrive_at=via.time - t0 - ctl.cfg.tracking_lead_s, keep_history=keep)
+    # Aimed ahead of the capture's clock by the loop's own delay (track.tracking.lead_s).
+    ctl.set_target(side, via.point, arrive_at=via.time - t0 - ctl.loop.lead_s, keep_history=keep)
 
 
 def _via_tick(

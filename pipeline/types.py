@@ -29,6 +29,15 @@ import numpy as np
 
 from pipeline.errors import SchemaError
 
+SIDES = ("left", "right")
+"""The two arms, everywhere: landmarks, retargeted paths, the character's arms, results."""
+ARM = ("shoulder", "elbow", "wrist", "hand")
+"""The landmarks of each arm, proximal to distal."""
+TORSO = ("sternum", "spine", "pelvis")
+"""The torso's landmarks."""
+LANDMARKS = tuple(f"{s}_{a}" for s in SIDES for a in ARM) + TORSO
+"""Every landmark name: ``left_shoulder`` ... ``right_hand``, then ``sternum``, ``spine``, ``pelvis``."""
+
 CAPTURE_SCHEMA = "dsmc.capture"
 CAPTURE_SCHEMA_VERSION = 1
 

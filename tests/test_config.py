@@ -3,18 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from pathlib import Path
 
 import pytest
 import yaml
 
+from pipeline.cli import resolve_config
 from pipeline.config import (
     SECTIONS,
     Config,
     IngestConfig,
-    check_config,
+    Section,
     describe,
-    field_docs,
     load_config,
     parse_override,
 )
@@ -24,22 +25,43 @@ ROOT = Path(__file__).resolve().parent.parent
 DEFAULT = ROOT / "configs" / "default.yaml"
 
 
-def test_default_yaml_equals_builtin_defaults():
-    # The shipped file must say what the code does when it is absent (installed package).
+def _nested(cls: type) -> dict[str, type | None]:
+    """Each key of a section: its section class where it is a nested section, else None."""
+    hints = typing.get_type_hints(cls)
+    return {f.name: (hints[f.name] if isinstance(hints[f.name], type) and issubclass(hints[f.name], Section) else None)
+            for f in dataclasses.fields(cls)}
+
+
+def _keys(cls: type) -> dict:
+    """Every key of a section, nested sections as dicts of their own keys."""
+    return {k: (_keys(sub) if sub else None) for k, sub in _nested(cls).items()}
+
+
+def test_default_yaml_is_generated_from_the_declarations():
+    # configs/default.yaml is `dsmc config --doc`: regenerate it with `dsmc config --doc > configs/default.yaml`.
+    assert DEFAULT.read_text() == describe()
     assert load_config(DEFAULT) == Config()
     data = yaml.safe_load(DEFAULT.read_text())
     assert set(data) == set(SECTIONS)
+
+    def shape(d):
+        return {k: (shape(v) if isinstance(v, dict) and k not in ("mapping",) else None) for k, v in d.items()}
+
     for name, cls in SECTIONS.items():
-        assert set(data[name]) == {f.name for f in dataclasses.fields(cls)}, name
+        assert shape(data[name]) == _keys(cls), name
 
 
-def test_every_field_has_a_docstring():
-    for cls in SECTIONS.values():
-        docs = field_docs(cls)
+def test_every_key_declares_a_doc_and_its_type():
+    def walk(cls):
         for f in dataclasses.fields(cls):
-            assert docs.get(f.name), f"{cls.__name__}.{f.name} has no docstring"
+            assert f.metadata.get("doc"), f"{cls.__name__}.{f.name} has no doc"
+            if _nested(cls)[f.name]:
+                walk(_nested(cls)[f.name])
+
+    for cls in SECTIONS.values():
+        walk(cls)
     text = describe()
-    assert "ingest:" in text and "drop_tpose" in text
+    assert "ingest:" in text and "drop_tpose" in text and "    v_max: 6.0  #" in text
 
 
 def test_overrides_parse_yaml_values():
@@ -83,7 +105,8 @@ def test_bad_override_syntax():
     for bad in ["ingest", "ingest.units", "units=cm", "a.b.c=1"]:
         with pytest.raises(ConfigError):
             load_config(None, [bad])
-    assert parse_override("ingest.units= cm") == ("ingest", "units", "cm")
+    assert parse_override("ingest.units= cm") == (("ingest", "units"), "cm")
+    assert parse_override("track.tracking.v_max=5") == (("track", "tracking", "v_max"), 5)
 
 
 def test_invalid_yaml_and_missing_file(tmp_path):
@@ -99,8 +122,8 @@ def test_invalid_yaml_and_missing_file(tmp_path):
 
 
 def test_landmark_preset_checked_at_load():
-    with pytest.raises(ConfigError, match="unknown preset"):
-        load_config(None, ["landmarks.preset=nope"])
+    with pytest.raises(ConfigError, match="^--set landmarks.preset=nope: landmarks.preset: unknown preset"):
+        resolve_config(None, ["landmarks.preset=nope"])
     with pytest.raises(ConfigError, match="unknown landmark"):
         load_config(None, ["landmarks.mapping={right_thumb: X}"])
 
@@ -115,14 +138,16 @@ def test_digest_is_stable_and_sensitive():
 BAD_VALUES = [
     "ingest.rate_hz=0", "ingest.rate_hz=-5", "ingest.c3d_timeout_s=0", "ingest.max_memory_mb=1",
     "character.height_m=0.1", "track.dt=0", "track.dt=-0.001", "track.dt=0.02", "track.dt=.nan",
-    "track.kin_every=0", "track.bandwidth_hz=0", "track.bandwidth_hz=600", "track.v_max=0", "track.v_max=.inf",
-    "track.tracking_bandwidth_hz=-1", "track.tracking_v_max=0", "track.tracking_eta_max=0",
-    "track.tracking_leash=-1", "track.tracking_lead_s=-0.1", "track.via_radius_rel=0", "track.via_radius_rel=1",
-    "track.success_tol=0", "track.reference_weight=2", "track.min_time_to_go_s=0", "track.max_joint_velocity=0",
-    "track.time_limit_s=0", "track.eta_max=0", "track.leash=0",
-    "track.loop=open", "track.plan_iters=0", "track.plan_tol_rel=0", "track.plan_posture_k=-0.1",
-    "track.plan_cutoff_hz=-1", "track.plan_cutoff_hz=.nan",
-    "learn.samples=0", "learn.seed=-1", "learn.step_rad=0", "learn.n_neighbors=0", "learn.batch=0",
+    "track.kin_every=0", "track.reach.bandwidth_hz=0", "track.reach.bandwidth_hz=600", "track.reach.v_max=0",
+    "track.reach.v_max=.inf",
+    "track.tracking.bandwidth_hz=-1", "track.tracking.v_max=0", "track.tracking.eta_max=0",
+    "track.tracking.leash=-1", "track.tracking.lead_s=-0.1", "track.tracking.via_radius_rel=0",
+    "track.tracking.via_radius_rel=1",
+    "track.reach.success_tol=0", "track.pid.reference_weight=2", "track.tracking.min_time_to_go_s=0",
+    "track.max_joint_velocity=0", "track.reach.time_limit_s=0", "track.reach.eta_max=0", "track.reach.leash=0",
+    "track.loop=open", "track.plan.iters=0", "track.plan.tol_rel=0", "track.plan.posture_k=-0.1",
+    "track.plan.cutoff_hz=-1", "track.plan.cutoff_hz=.nan", "track.jacobian.dls_lambda=-1", "track.dsmc.search_eps=-1",
+    "learn.samples=0", "learn.seed=-1", "learn.step_rad=0", "learn.n_neighbors=0",
     "learn.eps_sensory_deg=180", "learn.taper=-1",
     "retarget.reach_fraction=0", "retarget.reach_fraction=1.01", "retarget.max_gap_s=-0.1",
     "retarget.min_segment_s=-1", "retarget.spike_speed_mps=0", "retarget.freeze_s=0",
@@ -151,15 +176,53 @@ def test_range_errors_name_the_config_file(tmp_path):
         load_config(p)
 
 
-def test_check_config_accepts_the_defaults_and_edge_values():
-    check_config(Config())
+def test_the_defaults_and_edge_values_are_accepted():
+    Config()
     cfg = load_config(None, ["retarget.reach_fraction=1", "retarget.max_gap_s=0", "subsample.lowpass_hz=0",
                              "track.dt=0.01", "run.record_hz=100", "track.kin_every=1", "run.max_duration_s=null",
-                             "ingest.rate_hz=null", "track.tracking_lead_s=0"])
-    check_config(cfg)
+                             "ingest.rate_hz=null", "track.tracking.lead_s=0"])
+    assert cfg.track.dt == 0.01 and cfg.track.tracking.lead_s == 0.0
 
 
-def test_check_config_catches_a_config_built_in_code():
-    bad = dataclasses.replace(Config(), track=dataclasses.replace(Config().track, dt=0.0))
+def test_a_config_built_in_code_is_checked_when_made():
     with pytest.raises(ConfigError, match=r"^config: track.dt: must be in \(0, 0.01\]"):
-        check_config(bad)
+        dataclasses.replace(Config().track, dt=0.0)
+    with pytest.raises(ConfigError, match=r"^config: track.tracking.v_max: must be in \(0, 100\] m/s, got -1.0"):
+        dataclasses.replace(Config().track.tracking, v_max=-1)
+    with pytest.raises(ConfigError, match=r"^config: learn.samples: expected int, got 1.5"):
+        dataclasses.replace(Config().learn, samples=1.5)
+    # Cross-key rules: a rate beyond the physics rate.
+    with pytest.raises(ConfigError, match=r"^config: run.record_hz: must be in \(0, 100\] Hz"):
+        Config(track=dataclasses.replace(Config().track, dt=0.01), run=dataclasses.replace(Config().run, record_hz=200.0))
+
+
+@pytest.mark.parametrize("old, new", [
+    ("track.tracking_v_max=5", "track.tracking.v_max"), ("track.bandwidth_hz=5", "track.reach.bandwidth_hz"),
+    ("track.plan_iters=5", "track.plan.iters"), ("track.dsmc_search_eps=0", "track.dsmc.search_eps"),
+    ("track.gravity_compensation=false", "track.pid.gravity_compensation"),
+    ("track.dsmc_gain=map", "experiment.dsmc_gain"),
+])
+def test_an_old_key_name_names_the_new_one(old, new):
+    with pytest.raises(ConfigError) as e:
+        load_config(None, [old])
+    assert str(e.value) == f"--set {old}: {old.split('=')[0]} is now {new}"
+
+
+def test_a_removed_key_says_why(tmp_path):
+    p = tmp_path / "old.yaml"
+    p.write_text("learn:\n  batch: 64\n")
+    with pytest.raises(ConfigError, match=rf"^{p}: learn.batch was removed: "):
+        load_config(p)
+
+
+def test_nested_sections_merge_key_by_key(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("track:\n  tracking:\n    v_max: 4\n  plan:\n    iters: 3\n")
+    cfg = load_config(p, ["track.tracking.leash=0.5"])
+    assert cfg.track.tracking.v_max == 4.0 and cfg.track.tracking.leash == 0.5 and cfg.track.plan.iters == 3
+    assert cfg.track.tracking.eta_max == Config().track.tracking.eta_max
+    with pytest.raises(ConfigError, match=rf"^{p}: unknown key track.tracking.vmax; valid keys in \[track.tracking\]"):
+        p.write_text("track:\n  tracking:\n    vmax: 4\n")
+        load_config(p)
+    with pytest.raises(ConfigError, match="track.plan must be a mapping"):
+        load_config(None, ["track.plan=3"])

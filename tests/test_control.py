@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.config import TrackConfig
+from pipeline.config import PIDConfig, TrackConfig
 from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Character
 from pipeline.sim.control import (
@@ -24,6 +24,12 @@ from pipeline.sim.control import (
 )
 
 CFG = TrackConfig()
+
+
+def _controller(character: Character, pid: PIDConfig = CFG.pid) -> Controller:
+    """The baseline under the reach benchmark's loop (``track.reach``)."""
+    return Controller(character, JacobianDirection(), CFG.reach, pid, kin_every=CFG.kin_every,
+                      max_joint_velocity=CFG.max_joint_velocity)
 
 
 def _home(character: Character) -> np.ndarray:
@@ -87,9 +93,9 @@ def test_pid_integral_is_of_the_error_and_clamped():
     assert tau[0] <= 2.0
 
 
-def _elbow_step(character: Character, cfg: TrackConfig, step: float = 0.3) -> tuple[float, float, float]:
+def _elbow_step(character: Character, pid: PIDConfig, step: float = 0.3) -> tuple[float, float, float]:
     """A step of the elbow's reference: ``(overshoot fraction, 2% settling time s, final error rad)``."""
-    ctl = Controller(character, cfg, JacobianDirection())
+    ctl = _controller(character, pid)
     ctl.reset(_home(character))
     arm = character.arms["right"]
     j = next(i for i, n in enumerate(arm.dof_names) if "elbow" in n.lower())
@@ -113,13 +119,13 @@ def _elbow_step(character: Character, cfg: TrackConfig, step: float = 0.3) -> tu
 
 def test_elbow_step_response(character):
     """PID + gravity compensation on the real arm: a critically damped step, settling in about 4/omega."""
-    overshoot, settling, final = _elbow_step(character, CFG)
-    omega = 2 * math.pi * CFG.bandwidth_hz
+    overshoot, settling, final = _elbow_step(character, CFG.pid)
+    omega = 2 * math.pi * CFG.reach.bandwidth_hz
     assert overshoot < 0.05, overshoot
     assert settling < 1.6 * 4 / omega, settling
     assert final < 0.003
     # Without the setpoint weighting the integral's zero gives the textbook PID overshoot.
-    plain, _, _ = _elbow_step(character, dataclasses.replace(CFG, reference_weight=1.0))
+    plain, _, _ = _elbow_step(character, dataclasses.replace(CFG.pid, reference_weight=1.0))
     assert plain > 0.1 and plain > overshoot
 
 
@@ -127,7 +133,7 @@ def test_reaching_run_succeeds_and_is_deterministic(character):
     problems = reach_problems(character, "right", 4, "central", seed=3)
     again = reach_problems(character, "right", 4, "central", seed=3)
     np.testing.assert_array_equal(problems.targets, again.targets)
-    ctl = Controller(character, CFG, JacobianDirection())
+    ctl = _controller(character)
     arm = character.arms["right"]
     home = _home(character)
 
@@ -135,7 +141,7 @@ def test_reaching_run_succeeds_and_is_deterministic(character):
         q = home.copy()
         q[arm.dofs] = problems.q0[i]
         ctl.reset(q)
-        return reach(ctl, "right", problems.targets[i], CFG)
+        return reach(ctl, "right", problems.targets[i], CFG.reach)
 
     results = [run(i) for i in range(4)]
     assert all(r.success for r in results), results
@@ -145,7 +151,7 @@ def test_reaching_run_succeeds_and_is_deterministic(character):
 
 
 def test_divergence_is_detected(character):
-    ctl = Controller(character, CFG, JacobianDirection())
+    ctl = _controller(character)
     qd = np.zeros(character.n_dofs)
     qd[character.arms["right"].dofs[0]] = 500.0
     character.set_velocities(qd)
@@ -164,8 +170,7 @@ def test_gravity_compensation_switch_changes_the_sag(character):
     """Holding the neutral posture: PID-only sags more than PID + gravity compensation early on."""
     sags = {}
     for gc in (True, False):
-        cfg = dataclasses.replace(CFG, gravity_compensation=gc)
-        ctl = Controller(character, cfg, JacobianDirection())
+        ctl = _controller(character, dataclasses.replace(CFG.pid, gravity_compensation=gc))
         ctl.reset(_home(character))
         p0 = character.end_point("right").copy()
         for _ in range(100):
@@ -192,13 +197,13 @@ def test_gain_schedule_follows_the_inertia(character):
     bent[arm.dofs[3]] = 2.0  # elbow flexed: small shoulder inertia
     straight[arm.dofs[3]] = 0.0  # extended: large
     for schedule in (1, 10, 0):
-        cfg = dataclasses.replace(CFG, gain_schedule_every=schedule)
-        ctl = Controller(character, cfg, JacobianDirection())
+        pid = dataclasses.replace(CFG.pid, gain_schedule_every=schedule)
+        ctl = _controller(character, pid)
         ctl.reset(bent)
         kp0 = ctl.pid.gains.kp.copy()
         character.set_positions(straight)
         want = PIDGains.from_inertia(
-            np.diag(character.mass_matrix()), cfg.bandwidth_hz, ctl.pid.gains.tau_max, cfg.inertia_floor
+            np.diag(character.mass_matrix()), CFG.reach.bandwidth_hz, ctl.pid.gains.tau_max, pid.inertia_floor
         ).kp
         ctl.step()  # a tick: the gains are re-derived here, at the posture before the physics step
         got = ctl.pid.gains.kp[arm.dofs]

@@ -20,10 +20,11 @@ from pipeline.sim.dsmc import MIRROR, DSMCDirection
 def test_small_learned_map_reaches_targets(tmp_path):
     ch = Character.load("paper6dof")
     model, info = load_or_learn(ch, LearnConfig(learner="active", samples=3000, seed=1), models_dir=tmp_path)
-    track = TrackConfig(controller="dsmc")
-    provider = make_provider(track, model)
+    track = TrackConfig()
+    provider = make_provider("dsmc", dsmc=track.dsmc, model=model)
     assert isinstance(provider, DSMCDirection)
-    ctl = Controller(ch, track, provider)
+    ctl = Controller(ch, provider, track.reach, track.pid, kin_every=track.kin_every,
+                     max_joint_velocity=track.max_joint_velocity)
     problems = reach_problems(ch, "right", 6, "central", seed=4)
     arm = ch.arms["right"]
     reached = 0
@@ -31,7 +32,7 @@ def test_small_learned_map_reaches_targets(tmp_path):
         q = ch.neutral.copy()
         q[arm.dofs] = problems.q0[i]
         ctl.reset(q)
-        r = reach(ctl, "right", problems.targets[i], track)
+        r = reach(ctl, "right", problems.targets[i], track.reach)
         reached += r.success
         # Even a failed reach gets most of the way: the map points the hand towards the target.
         start = np.linalg.norm(problems.targets[i] - ch.fk("right", problems.q0[i]))

@@ -56,7 +56,12 @@ EXPECTED: dict[str, tuple[int, int, int, int, float]] = {
     "edge/pybvh_full_precision_frame_time.bvh": (2, 1, 9, 3, 23.976),
     "edge/pybvh_rotation_first_root.bvh": (4, 2, 15, 4, 25.0),
     "edge/pybvh_standard_skeleton.bvh": (24, 5, 75, 1, 120.005),
+    # Leap Motion hand-only captures: the header's Frames is one short of the rows (MANIFEST.md).
+    "hands/leap_clenching.bvh": (17, 5, 54, 191, 40.0),
+    "hands/leap_fingers_ok.bvh": (17, 5, 54, 246, 40.0),
 }
+HEADER_FRAMES = {"hands/leap_clenching.bvh": 190, "hands/leap_fingers_ok.bvh": 245}
+"""Files whose header declares fewer frames than they hold (the reader warns and reads every row)."""
 
 SHARED_BVH = shared_files("bvh/**/*.bvh")
 SAMPLE_BVH = [SAMPLES / "cmu_13_26_direct_traffic_wave.bvh", SAMPLES / "cmu_12_01_walk.bvh"]
@@ -195,17 +200,19 @@ def test_shared_file_counts(path: Path):
     cap = load(path, IngestConfig(drop_tpose="never"))
     ex = cap.source.extra
     assert (ex["joints"], ex["end_sites"], ex["channels"]) == (joints, ends, channels)
-    assert cap.n_frames == frames == cap.source.frames_in_file == ex["frames_present"]
+    assert cap.n_frames == frames == ex["frames_present"]
+    assert cap.source.frames_in_file == HEADER_FRAMES.get(rel(path), frames)
+    assert (rel(path) in HEADER_FRAMES) == any("the header declares" in w for w in cap.warnings)
     assert round(cap.rate_hz, 3) == fps
     assert cap.n_points == joints + ends
     assert cap.skeleton is not None and len(cap.skeleton.joint_names) == joints
     assert cap.source.format == "bvh" and cap.source.reader.startswith("pipeline.bvh")
     assert cap.source.up_axis == "y"
-    assert not any("declares" in w or "partial" in w for w in cap.warnings)
+    assert not any(("declares" in w and rel(path) not in HEADER_FRAMES) or "partial" in w for w in cap.warnings)
     # Default config: only the CMU conversions lose a frame (their added T-pose).
     auto = load(path)
-    assert auto.n_frames == frames - (path.parent.name == "cmu")
-    assert auto.source.frames_in_file == frames
+    assert auto.n_frames == frames - (path.parent.name in ("cmu", "hands"))  # a leading T-pose (or rest-pose) row
+    assert auto.source.frames_in_file == HEADER_FRAMES.get(rel(path), frames)
 
 
 @pytest.mark.parametrize("path", SAMPLE_BVH, ids=ids(SAMPLE_BVH))

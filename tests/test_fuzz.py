@@ -21,7 +21,7 @@ from dsmc_testutil import ROOT, SAMPLES, SHARED
 
 from pipeline import fuzz
 from pipeline.config import IngestConfig
-from pipeline.errors import CaptureFormatError
+from pipeline.errors import CaptureFormatError, ConfigError
 from pipeline.formats.trc import read as _REAL_TRC_READ
 from pipeline.types import Capture
 
@@ -120,9 +120,12 @@ def test_c3d_memory_limit_fails_cleanly(tmp_path):
     if edge.exists():
         out = fuzz.check_one(edge)
         assert out.kind == "error" and "ran out of memory" in out.detail, out
-    # Below what the worker needs to start, the limit itself is refused, naming the config key.
-    out = fuzz.check_one(p, cfg=IngestConfig(max_memory_mb=16))
+    # Below what the worker needs to start (about 100 MiB of address space: Python and numpy), the limit
+    # itself is refused, naming the config key; below 64 MiB the config refuses it when it is made.
+    out = fuzz.check_one(p, cfg=IngestConfig(max_memory_mb=64))
     assert "ConfigError" in out.detail and "ingest.max_memory_mb" in out.detail, out
+    with pytest.raises(ConfigError, match="ingest.max_memory_mb"):
+        IngestConfig(max_memory_mb=16)
 
 
 def _dense_bvh(joints: int, frames: int) -> bytes:

@@ -21,7 +21,6 @@ from pipeline.errors import ConfigError, SchemaError
 from pipeline.grnn import GRNNRegressor
 from pipeline.learn import (
     MIRROR,
-    check_config,
     default_models_dir,
     learn_map,
     load_or_learn,
@@ -50,10 +49,10 @@ def learned(paper):
     """``learned(learner, samples, **settings)`` -> (model, stats), learned once per module."""
     memo: dict = {}
 
-    def get(learner: str, samples: int, **kw):
-        key = (learner, samples, tuple(sorted(kw.items())))
+    def get(learner: str, samples: int, chunk_max: int = learn.CHUNK_MAX, **kw):
+        key = (learner, samples, chunk_max, tuple(sorted(kw.items())))
         if key not in memo:
-            memo[key] = learn_map(paper, LearnConfig(learner=learner, samples=samples, **kw))
+            memo[key] = learn_map(paper, LearnConfig(learner=learner, samples=samples, **kw), chunk_max=chunk_max)
         return memo[key]
 
     return get
@@ -79,9 +78,9 @@ def test_deterministic_for_a_seed(learner, paper, learned):
 
 @pytest.mark.parametrize("learner", LEARNERS)
 def test_chunked_learning_equals_one_candidate_at_a_time(learner, learned):
-    # batch=1 tests every candidate against the map as it stands (the algorithm as written in dsmc.md §4);
+    # chunk_max=1 tests every candidate against the map as it stands (the algorithm as written in dsmc.md §4);
     # the default chunks answer hundreds at once and recompute those a newer sample changed.
-    seq, s_seq = learned(learner, 400, batch=1)
+    seq, s_seq = learned(learner, 400, chunk_max=1)
     chunked, s_ch = learned(learner, 400)
     assert s_seq["recomputed"] == 0 and s_ch["recomputed"] > 0
     assert s_seq["candidates"] == s_ch["candidates"]
@@ -174,9 +173,9 @@ def test_active_gives_up_with_a_warning_when_acceptance_is_too_rare(paper):
 
 def test_bad_settings_are_one_line_config_errors(paper):
     with pytest.raises(ConfigError, match="learn.samples"):
-        check_config(paper, LearnConfig(samples=0))
+        LearnConfig(samples=0)
     with pytest.raises(ConfigError, match="learn.eps_sensory_deg"):
-        learn_map(paper, LearnConfig(eps_sensory_deg=0.0))
+        LearnConfig(eps_sensory_deg=0.0)
 
 
 def test_learning_leaves_the_characters_state_alone(paper):
@@ -272,12 +271,15 @@ def test_every_setting_that_changes_the_map_changes_the_key(paper, default):
     assert len(keys) == len(changed) and k0 not in keys
     assert model_key(default, base) != k0
     assert model_key(Character.load("paper6dof", height_m=1.6), base) != k0
-    assert model_key(paper, dataclasses.replace(base, batch=7)) == k0  # speed only: the map is the same
 
 
-def test_the_code_version_is_in_the_key(paper, monkeypatch):
+def test_the_code_version_of_the_map_sources_is_in_the_key(paper, monkeypatch):
+    # tests/test_provenance.py edits a copy of the package for real; here: the key follows that hash alone.
+    from pipeline.provenance import PACKAGE_DIR
+
+    assert all((PACKAGE_DIR / part).exists() for part in learn.MAP_SOURCES)
     k0 = model_key(paper, LearnConfig())
-    monkeypatch.setattr(learn, "LEARN_ALGO_VERSION", learn.LEARN_ALGO_VERSION + 1)
+    monkeypatch.setattr(learn, "code_version", lambda parts: "0" * 16)
     assert model_key(paper, LearnConfig()) != k0
 
 

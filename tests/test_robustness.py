@@ -263,7 +263,7 @@ def test_out_that_is_a_file_is_a_one_line_error(tmp_path, models):
 
 @pytest.mark.parametrize("override", ["track.dt=0", "track.kin_every=0", "subsample.tolerance_rel=-0.1",
                                       "retarget.reach_fraction=1.5", "learn.samples=0", "run.record_hz=1e9",
-                                      "video.fps=0", "track.v_max=.nan"])
+                                      "video.fps=0", "track.tracking.v_max=.nan"])
 def test_bad_config_is_a_one_line_error_before_any_work(override, tmp_path):
     out = tmp_path / "out"
     proc = dsmc("run", str(TRC), "--out", str(out), "--models", str(tmp_path / "m"), *RUN, "--set", override)

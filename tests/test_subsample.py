@@ -16,6 +16,7 @@ from scipy import signal
 
 from pipeline import subsample as subsample_module
 from pipeline.config import IngestConfig, SubsampleConfig
+from pipeline.errors import ConfigError
 from pipeline.formats import read_capture
 from pipeline.subsample import Targets, dppla, lowpass, reconstruct, subsample
 
@@ -346,10 +347,14 @@ def _bad_inputs() -> list[tuple[str, object, object, dict]]:
         ("one sample", t[:1], y[:1], {}),
         ("text", "abc", y, {}),
         ("zero arm length", t, y, {"arm_length_m": 0.0}),
-        ("negative tolerance", t, y, {"cfg": SubsampleConfig(tolerance_rel=-0.01)}),
-        ("zero max segment", t, y, {"cfg": SubsampleConfig(max_segment_s=0.0)}),
-        ("NaN cutoff", t, y, {"cfg": SubsampleConfig(lowpass_hz=float("nan"))}),
     ]
+
+
+@pytest.mark.parametrize("bad", [{"tolerance_rel": -0.01}, {"max_segment_s": 0.0}, {"lowpass_hz": float("nan")}])
+def test_bad_settings_cannot_reach_subsample(bad: dict) -> None:
+    # A negative tolerance, a zero segment bound, a NaN cutoff: the config refuses them when it is made.
+    with pytest.raises(ConfigError, match=f"subsample.{next(iter(bad))}"):
+        SubsampleConfig(**bad)
 
 
 @pytest.mark.parametrize(("why", "times", "points", "kw"), _bad_inputs(), ids=[b[0] for b in _bad_inputs()])

@@ -30,8 +30,7 @@ def _circle(ch: Character, side: str, duration: float = 2.0, rate: float = 100.0
 
 def _jacobian_cfg() -> tuple[Config, object]:
     cfg = Config()
-    tc = dataclasses.replace(cfg.track, controller="jacobian")
-    return dataclasses.replace(cfg, track=tc), make_provider(tc)
+    return cfg, make_provider("jacobian", jacobian=cfg.track.jacobian)
 
 
 def test_tracks_a_slow_circle_with_both_arms(paper6dof):
@@ -59,7 +58,7 @@ def test_character_state_untouched_and_deterministic(paper6dof):
     t, p = _circle(paper6dof, "right", duration=0.5)
     plans = {"right": Plan("right", [(t[::5], p[::5])])}
     a = track(paper6dof, provider, plans, cfg, "jacobian")
-    b = track(paper6dof, make_provider(cfg.track), plans, cfg, "jacobian")
+    b = track(paper6dof, make_provider("jacobian", jacobian=cfg.track.jacobian), plans, cfg, "jacobian")
     np.testing.assert_array_equal(paper6dof.positions(), q0)
     np.testing.assert_array_equal(a.q, b.q)
     # The arm without a plan holds its neutral posture.
@@ -122,11 +121,11 @@ def small_map(tmp_path_factory, paper6dof):
 def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper6dof):
     from pipeline.sim.plan import plan_arm
 
-    tc = dataclasses.replace(Config().track, controller="jacobian")
+    tc = Config().track
     t, p = _fast_circle(paper6dof, "right", duration=1.0)
     kin = paper6dof.clone()
     q0 = paper6dof.ik("right", p[0])
-    path = plan_arm(kin, make_provider(tc), "right", t[::6], p[::6], q0, tc)
+    path = plan_arm(kin, make_provider("jacobian"), "right", t[::6], p[::6], q0, tc.plan, tc.tracking, tc.kin_every)
     arm = paper6dof.arms["right"]
     L = arm.length
     assert np.allclose(np.diff(path.times)[:-1], 0.01) and 0 < np.diff(path.times)[-1] <= 0.01 + 1e-12
@@ -142,15 +141,14 @@ def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper6dof):
 @pytest.mark.parametrize("method", ["dsmc", "jacobian"])
 def test_planned_loop_tracks_a_fast_circle_the_sensory_loop_lags_behind(paper6dof, small_map, method):
     cfg = Config()
-    tc = dataclasses.replace(cfg.track, controller=method)
-    cfg = dataclasses.replace(cfg, track=tc)
+    tc = cfg.track
     t, p = _fast_circle(paper6dof, "right")
     plans = {"right": Plan("right", [(t[::4], p[::4])])}
     L = paper6dof.arms["right"].length
     out = {}
     for loop in ("planned", "sensory"):
         c = dataclasses.replace(cfg, track=dataclasses.replace(tc, loop=loop))
-        res = track(paper6dof, make_provider(c.track, small_map), plans, c, method)
+        res = track(paper6dof, make_provider(method, model=small_map), plans, c, method)
         assert res.status == "ok" and res.loop == loop
         out[loop] = metrics.arm_metrics(res.times, res.end_points["right"], [(t, p)], res.arms["right"].targets, L)
     planned, sensory = out["planned"], out["sensory"]
@@ -173,8 +171,8 @@ def test_the_dsmc_tracks_the_bundled_traffic_wave(tmp_path):
     ch = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
     model, _ = load_or_learn(ch, cfg.learn, models_dir=tmp_path)
     prep = prepare(SAMPLES / "cmu_13_26_direct_traffic_wave.bvh", cfg, ch)
-    tc = dataclasses.replace(cfg.track, controller="dsmc")
-    res = track(ch, provider_for(tc, model, model_side=cfg.learn.side), prep.plans, cfg, "dsmc")
+    provider = provider_for("dsmc", dsmc=cfg.track.dsmc, model=model, model_side=cfg.learn.side)
+    res = track(ch, provider, prep.plans, cfg, "dsmc")
     assert res.status == "ok" and res.loop == "planned"
     m = metrics.arm_metrics(res.times, res.end_points["right"], prep.captured["right"], res.arms["right"].targets,
                             ch.arms["right"].length)

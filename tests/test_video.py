@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -12,11 +13,12 @@ import numpy as np
 import pytest
 from dsmc_testutil import ROOT, SAMPLES
 
+from pipeline.config import VideoConfig
 from pipeline.errors import ConfigError, InputError
 from pipeline.types import load_npz_safe
-from pipeline.viz.video import VideoSettings, check_settings, load_track, render_frame, render_video
+from pipeline.viz.video import load_track, render_frame, render_video
 
-SMALL = VideoSettings(width=640, height=360)
+SMALL = VideoConfig(width=640, height=360)
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +36,7 @@ def capture_folder(tmp_path_factory) -> Path:
     return folder
 
 
-def _expected_frames(folder: Path, s: VideoSettings) -> int:
+def _expected_frames(folder: Path, s: VideoConfig) -> int:
     bt = load_npz_safe(folder / "track.npz")[f"{s.method}/body_times"]
     return int(np.floor((bt[-1] - bt[0]) * s.fps + 1e-6)) + 1
 
@@ -76,7 +78,7 @@ def test_render_video_writes_both_readable_files(capture_folder):
 
 def test_render_frame_shows_motion_in_the_simulated_panel(capture_folder):
     data = load_track(capture_folder)
-    s = VideoSettings()
+    s = VideoConfig()
     times = data.frame_times(s)
     a = render_frame(data, s, float(times[0]))
     b = render_frame(data, s, float(times[len(times) // 2]))
@@ -99,9 +101,16 @@ def test_missing_or_bad_track_is_an_input_error(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["track.npz"]
 
 
-def test_unknown_method_is_an_input_error(capture_folder):
-    with pytest.raises(InputError, match="no method 'nope'"):
-        render_video(capture_folder, VideoSettings(width=320, height=180, method="nope"))
+def test_a_method_the_run_did_not_track_is_an_input_error(capture_folder, tmp_path):
+    # The same recording with the DSMC's arrays taken out, as a run with run.methods = [jacobian] writes it.
+    arrays = dict(load_npz_safe(capture_folder / "track.npz"))
+    meta = json.loads(bytes(arrays.pop("meta")).decode())
+    del meta["methods"]["dsmc"]
+    arrays = {k: v for k, v in arrays.items() if not k.startswith("dsmc/")}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    np.savez(tmp_path / "track.npz", **arrays)
+    with pytest.raises(InputError, match="no method 'dsmc'"):
+        render_video(tmp_path, VideoConfig(width=320, height=180, method="dsmc"))
 
 
 def test_a_failed_render_leaves_no_temporary_file(tmp_path, capture_folder):
@@ -113,14 +122,14 @@ def test_a_failed_render_leaves_no_temporary_file(tmp_path, capture_folder):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        render_video(folder, VideoSettings(width=320, height=180), progress=stop)
+        render_video(folder, VideoConfig(width=320, height=180), progress=stop)
     assert sorted(p.name for p in folder.iterdir()) == ["track.npz"]
 
 
 def test_settings_are_checked():
     with pytest.raises(ConfigError, match="video.fps"):
-        check_settings(VideoSettings(fps=0))
+        VideoConfig(fps=0)
     with pytest.raises(ConfigError, match="video.formats"):
-        check_settings(VideoSettings(formats=("avi",)))
+        VideoConfig(formats=("avi",))
     with pytest.raises(ConfigError, match="video.width"):
-        check_settings(VideoSettings(width=641))
+        VideoConfig(width=641)

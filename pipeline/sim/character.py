@@ -6,17 +6,18 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
 import dartpy as dart
 import numpy as np
 
-from pipeline.config import build_section, read_yaml
+from pipeline.config import build_dataclass, read_yaml
 from pipeline.errors import ConfigError, SimulationDiverged
 
-CHARACTERS_DIR = Path(__file__).resolve().parent.parent.parent / "configs" / "characters"
-"""Where ``Character.load("name")`` looks for ``name.yaml`` (the source tree's configs/characters)."""
+BUILTIN_CHARACTERS = "characters"
+"""The package-data folder (``pipeline/characters``) holding the built-in characters' ``<name>.yaml``."""
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 """World gravity, m/s^2 (Z up: the pipeline's canonical frame, see pipeline/types.py)."""
@@ -298,22 +299,26 @@ _BUILTIN_ONLY = ("height_m", "mass_kg", "sex", "arm", "hand")
 _MODEL_ONLY = ("skeleton", "base_position", "base_rpy_deg", "arms")
 
 
+def _builtin_dir() -> Path:
+    # Package data, read where the package is installed (a checkout, a wheel, a cluster worker).
+    return Path(str(resources.files("pipeline") / BUILTIN_CHARACTERS))
+
+
 def available_characters() -> tuple[str, ...]:
-    """Names of the character files in configs/characters (file stems), sorted."""
-    if not CHARACTERS_DIR.is_dir():
-        return ()
-    return tuple(sorted(p.stem for p in CHARACTERS_DIR.glob("*.yaml")))
+    """Names of the built-in characters (the package's ``characters/*.yaml`` stems), sorted."""
+    d = _builtin_dir()
+    return tuple(sorted(p.stem for p in d.glob("*.yaml"))) if d.is_dir() else ()
 
 
 def resolve_character_path(name_or_path: str | Path) -> Path:
-    """A character name (a stem in configs/characters) or a path to a YAML file -> the file's path."""
+    """A built-in character's name or a path to a character YAML -> the file's path."""
     text = str(name_or_path)
     p = Path(text)
     if p.suffix.lower() in (".yaml", ".yml") or p.parent != Path("."):
         if not p.is_file():
             raise ConfigError(p, "no such character file")
         return p
-    cand = CHARACTERS_DIR / f"{text}.yaml"
+    cand = _builtin_dir() / f"{text}.yaml"
     if cand.is_file():
         return cand
     if p.is_file():
@@ -336,13 +341,13 @@ def load_spec(path: str | Path, *, height_m: float | None = None) -> CharacterSp
     data = _read_yaml(path)
     where = str(path)
     top = {k: v for k, v in data.items() if k not in _NESTED and k != "arms"}
-    spec = build_section(CharacterSpec, top, where, "character")
+    spec = build_dataclass(CharacterSpec, top, where, "character")
     nested: dict[str, Any] = {}
     for key, cls in _NESTED.items():
         values = data.get(key) or {}
         if not isinstance(values, dict):
             raise ConfigError(where, f"{key}: expected a mapping, got {values!r}")
-        sec = build_section(cls, values, where, key)
+        sec = build_dataclass(cls, values, where, key)
         # Partial tables merge over the built-in ones, so a file may change one range only.
         for name in ("limits_deg", "neutral_deg", "torque_limits"):
             if name in values:
@@ -359,7 +364,7 @@ def load_spec(path: str | Path, *, height_m: float | None = None) -> CharacterSp
             raise ConfigError(where, f"arms: unknown side {side!r}; valid sides: {', '.join(SIDES)}")
         if not isinstance(values, dict):
             raise ConfigError(where, f"arms.{side}: expected a mapping, got {values!r}")
-        arms[side] = build_section(ModelArmSpec, values, where, f"arms.{side}")
+        arms[side] = build_dataclass(ModelArmSpec, values, where, f"arms.{side}")
     spec = dataclasses.replace(spec, arms=arms, **nested)
     if spec.model is None:
         for key in _MODEL_ONLY:
@@ -1393,10 +1398,10 @@ class Character:
     # -- loading ------------------------------------------------------------------------------
     @classmethod
     def load(cls, name_or_path: str | Path, *, dt: float | None = None, height_m: float | None = None) -> Character:
-        """Build a character from ``configs/characters/<name>.yaml`` or a YAML path.
+        """Build a built-in character (``pipeline/characters/<name>.yaml``) or one from a YAML path.
 
         Args:
-            name_or_path: a file stem in configs/characters (``"default"``, ``"paper6dof"``) or a path.
+            name_or_path: a built-in character's name (``"default"``, ``"paper6dof"``) or a path.
             dt: physics time step, s; None: the file's ``dt`` (default 0.001).
             height_m: built-in characters only: stature, m, replacing the file's (mass keeps the
                 file's BMI).

@@ -21,7 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pipeline.config import TrackConfig
+from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
 from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Arm, Character
 
@@ -316,15 +316,32 @@ class _ArmLoop:
     q_prev_meas: np.ndarray | None = None
 
 
+LoopSettings = ReachConfig | TrackingConfig
+"""The outer loop's step law and PID bandwidth: the reach benchmark's (``track.reach``, which has the
+reaching gain ``k_e``) or tracking's (``track.tracking``, whose targets are due at a time)."""
+
+
 class Controller:
     """Both arms under one PID at the physics rate, each arm with its outer loop at the tick rate.
 
     An arm with no target holds its reference (so the other arm's reach does not disturb it).
+
+    Args:
+        character: the character it drives.
+        provider: the outer loop's direction provider.
+        loop: the step law and bandwidth (:data:`LoopSettings`); reaching a target with no due time
+            (``set_target(..., arrive_at=None)``) takes ``loop.k_e``, so it needs ``track.reach``.
+        pid: the PID design.
+        kin_every: physics steps per kinematic tick.
+        max_joint_velocity: rad/s beyond which the simulation counts as diverged.
     """
 
-    def __init__(self, character: Character, cfg: TrackConfig, provider: DirectionProvider):
+    def __init__(self, character: Character, provider: DirectionProvider, loop: LoopSettings, pid: PIDConfig,
+                 *, kin_every: int, max_joint_velocity: float):
         self.ch = character
-        self.cfg = cfg
+        self.loop = loop
+        self.pid_cfg = pid
+        self.max_joint_velocity = float(max_joint_velocity)
         self.provider = provider
         self.sides = tuple(character.sides)
         self.dofs = np.concatenate([character.arms[s].dofs for s in self.sides])
@@ -341,7 +358,7 @@ class Controller:
         self._q_step = np.zeros(n)
         self._qd_ref = np.zeros(n)
         self._bias: np.ndarray | None = None
-        self._kin_every = int(cfg.kin_every)
+        self.kin_every = self._kin_every = int(kin_every)
         self._actuated = np.zeros(n)
         self._actuated[self.dofs] = 1.0
         # Read-only zeros: an arm that does not move this tick has no reference velocity.
@@ -396,7 +413,7 @@ class Controller:
         """PID gains for the current posture: the triple-pole design on the mass matrix's diagonal,
         zero outside the arms (``tau_max == 0``)."""
         inertia = np.diag(self.ch.mass_matrix())
-        gains = PIDGains.from_inertia(inertia, self.cfg.bandwidth_hz, tau_max, self.cfg.inertia_floor)
+        gains = PIDGains.from_inertia(inertia, self.loop.bandwidth_hz, tau_max, self.pid_cfg.inertia_floor)
         off = tau_max == 0.0
         gains.kp[off] = gains.kd[off] = gains.ki[off] = 0.0
         return gains
@@ -437,15 +454,15 @@ class Controller:
         return self.k * self.ch.dt
 
     def _update_gravity(self) -> None:
-        if self.cfg.gravity_compensation:
+        if self.pid_cfg.gravity_compensation:
             # Only the arms are servoed: the rest of the body gets no compensation either.
             self._grav = self.ch.skeleton.getGravityForces() * self._actuated
 
     # -- the loop ----------------------------------------------------------------------------------
     def _tick(self, q_all: np.ndarray) -> None:
         t0 = time.process_time()
-        cfg, ch = self.cfg, self.ch
-        dt_k = cfg.kin_every * ch.dt
+        ch = self.ch
+        dt_k = self._kin_every * ch.dt
         active: list[tuple[_ArmLoop, np.ndarray, np.ndarray, float]] = []
         for loop in self.loops.values():
             arm = loop.arm
@@ -477,7 +494,7 @@ class Controller:
 
     def _advance(self, loop: _ArmLoop, q_arm: np.ndarray, u: np.ndarray, gain: float | None, r: float, dt_k: float) -> None:
         """Steps 5-6 of dsmc.md 2.2: the step size from the task-space law, the reference on its leash."""
-        cfg, arm = self.cfg, loop.arm
+        cfg, arm = self.loop, loop.arm
         # Joints at a limit: drop the components that push outward, then renormalise.
         if loop.at_limit:
             out = ((loop.q_ref <= arm.lower) & (u < 0)) | ((loop.q_ref >= arm.upper) & (u > 0))
@@ -525,7 +542,7 @@ class Controller:
             self._tick(q_all)
             # After the outer loop, which reads no PID gain: the 54-DoF mass matrix behind the gains would
             # otherwise leave the tick's caches colder still than the physics does. _pack uses the new ones.
-            every = self.cfg.gain_schedule_every
+            every = self.pid_cfg.gain_schedule_every
             if every and (self.ticks - 1) % every == 0:  # from the first tick on (_tick counted it)
                 self._schedule_gains()
             self._pack()
@@ -539,7 +556,7 @@ class Controller:
         self.k += 1
 
     def _check(self, q_all: np.ndarray, qd_all: np.ndarray) -> None:
-        check_state(q_all, qd_all, self.cfg.max_joint_velocity)
+        check_state(q_all, qd_all, self.max_joint_velocity)
 
     def _pack(self) -> None:
         """This tick's reference, through the setpoint-weighting prefilter, as whole-skeleton vectors.
@@ -569,7 +586,7 @@ class Controller:
         rf0 = self._q_d
         self._q_step = (rf1 - rf0) / self._kin_every
         self._qd_ref = (rf1 - rf0) / dt_k
-        self._bias = self._grav if self.cfg.gravity_compensation else None
+        self._bias = self._grav if self.pid_cfg.gravity_compensation else None
         ff = self.pid.gains.kd * self._qd_ref
         if self._bias is not None:
             ff += self._bias
@@ -580,8 +597,8 @@ class Controller:
         gains scale with the joint's inertia: ``F = (beta s + 1) / (alpha s^2 + gamma s + 1)``."""
         from scipy.linalg import expm
 
-        w = 2.0 * math.pi * self.cfg.bandwidth_hz
-        alpha, gamma, beta = 3.0 / w**2, 3.0 / w, 3.0 * self.cfg.reference_weight / w
+        w = 2.0 * math.pi * self.loop.bandwidth_hz
+        alpha, gamma, beta = 3.0 / w**2, 3.0 / w, 3.0 * self.pid_cfg.reference_weight / w
         a = np.array([[0.0, 1.0], [-1.0 / alpha, -gamma / alpha]])
         m = np.zeros((4, 4))
         m[:2, :2] = a
@@ -628,7 +645,7 @@ def reach(
     controller: Controller,
     side: str,
     target: np.ndarray,
-    cfg: TrackConfig,
+    cfg: ReachConfig,
 ) -> ReachResult:
     """Drive one arm's end point to ``target`` (``(3,)`` m, world) from the controller's current state.
 
@@ -637,16 +654,17 @@ def reach(
     """
     ch = controller.ch
     arm = ch.arms[side]
+    kin_every = controller.kin_every
     tol = cfg.success_tol * arm.length
     controller.set_target(side, target)
     n_max = int(round(cfg.time_limit_s / ch.dt))
-    window = max(1, int(round(cfg.stagnation_s / (cfg.kin_every * ch.dt))))
+    window = max(1, int(round(cfg.stagnation_s / (kin_every * ch.dt))))
     history: list[float] = []
     reason = "timeout"
     try:
         for _ in range(n_max):
             controller.step()
-            if controller.k % cfg.kin_every == 1 or cfg.kin_every == 1:
+            if controller.k % kin_every == 1 or kin_every == 1:
                 r = controller.loops[side].distance
                 if r < tol:
                     return ReachResult(True, controller.k * ch.dt, r, "", _at_limits(ch, arm), controller.ticks)
@@ -665,19 +683,23 @@ def _at_limits(ch: Character, arm: Arm, margin: float = 0.02) -> int:
     return int(np.sum((q <= arm.lower + margin) | (q >= arm.upper - margin)))
 
 
-def make_provider(cfg: TrackConfig, model=None, model_side: str = "right") -> DirectionProvider:
-    """The direction provider named by ``cfg.controller``; ``dsmc`` needs the learned ``model``."""
-    if cfg.controller == "jacobian":
-        return JacobianDirection(cfg.dls_lambda, cfg.nullspace_k)
-    if cfg.controller == "dsmc":
+def make_provider(
+    method: str, *, jacobian: JacobianConfig | None = None, dsmc: DSMCConfig | None = None, model=None,
+    model_side: str = "right", map_gain: bool = False,
+) -> DirectionProvider:
+    """The direction provider of ``method`` (``jacobian`` or ``dsmc``, with its section's settings);
+    ``dsmc`` needs the learned ``model`` (learned on the ``model_side`` arm); ``map_gain`` steps with the
+    map's stored gains (``experiment.dsmc_gain = map``)."""
+    if method == "jacobian":
+        j = jacobian or JacobianConfig()
+        return JacobianDirection(j.dls_lambda, j.nullspace_k)
+    if method == "dsmc":
         if model is None:
             raise ValueError("the dsmc controller needs a learned map")
         from pipeline.sim.dsmc import DSMCDirection
 
-        return DSMCDirection(
-            model, side=model_side, use_map_gain=cfg.dsmc_gain == "map", search_eps=cfg.dsmc_search_eps
-        )
-    raise ValueError(f"unknown controller {cfg.controller!r}")
+        return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=(dsmc or DSMCConfig()).search_eps)
+    raise ValueError(f"unknown controller {method!r}")
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ null-space noise from step to step, and the simulated body follows it with compu
 
 clipped at the torque limits, where M and h are DART's mass matrix (refreshed at the kinematic rate)
 and Coriolis and gravity forces (the arm block: the fingers are passive springs): the feed-forward a
-motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking_bandwidth_hz``.
+motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking.bandwidth_hz``.
 
 Arrays: times ``(T,)`` s on the capture's clock; points ``(T, 3)`` m, world frame; joint paths
 ``(T, n_arm)`` rad in the arm's DoF order. Ball-joint coordinates (model-file characters) are
@@ -36,7 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import TrackConfig
+from pipeline.config import PlanConfig, TrackingConfig
 from pipeline.sim.character import Character
 from pipeline.sim.control import check_state
 
@@ -85,7 +85,9 @@ def plan_arm(
     times: np.ndarray,
     points: np.ndarray,
     q_start: np.ndarray,
-    tc: TrackConfig,
+    plan: PlanConfig,
+    loop: TrackingConfig,
+    kin_every: int,
 ) -> JointPath:
     """Run the outer loop on ``character``'s kinematics along one arm's targets.
 
@@ -97,14 +99,15 @@ def plan_arm(
         times: ``(K,)`` s, increasing: the via-points' times (all segments of the arm, in order).
         points: ``(K, 3)`` m, world: the via-points; between two the path is a straight line.
         q_start: ``(n_arm,)`` rad, the posture at the first target.
-        tc: the tracking config: ``kin_every`` sets the sampling (every ``kin_every`` physics steps),
-            ``tracking_eta_max`` the largest step, ``gain_floor`` the step law's floor, and ``plan_*``.
+        plan: the planned loop's settings (``track.plan``).
+        loop: the tracking loop's step law: ``eta_max`` the largest step, ``gain_floor`` its floor.
+        kin_every: the path is sampled every ``kin_every`` physics steps (the kinematic rate).
     """
     arm = character.arms[side]
     idx = arm.dofs.tolist()
     skel = character.skeleton
     L = arm.length
-    rate = 1.0 / (tc.kin_every * character.dt)
+    rate = 1.0 / (kin_every * character.dt)
     n = max(1, int(math.floor((times[-1] - times[0]) * rate + 1e-9)) + 1)
     grid = times[0] + np.arange(n) / rate
     # The path ends on the last target: its time is the last sample (a sliver of a step is merged into it).
@@ -116,8 +119,8 @@ def plan_arm(
     ref = np.stack([np.interp(grid, times, points[:, j]) for j in range(3)], axis=1)
     mid = 0.5 * (arm.lower + arm.upper)
     inv_half2 = 1.0 / np.maximum(0.5 * (arm.upper - arm.lower), 1e-6) ** 2
-    tol = tc.plan_tol_rel * L
-    g_floor = tc.gain_floor * L
+    tol = plan.tol_rel * L
+    g_floor = loop.gain_floor * L
     if hasattr(provider, "reset"):
         provider.reset()
 
@@ -130,11 +133,11 @@ def plan_arm(
     Q = np.empty((n, arm.n))
     steps = 0
     for i in range(n):
-        if tc.plan_posture_k > 0.0 and i > 0:
+        if plan.posture_k > 0.0 and i > 0:
             grad = -2.0 * (q - mid) * inv_half2
-            q = np.clip(q + tc.plan_posture_k * grad / max(1.0, math.sqrt(grad @ grad)), arm.lower, arm.upper)
+            q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), arm.lower, arm.upper)
         s = end_point(q)
-        for _ in range(tc.plan_iters):
+        for _ in range(plan.iters):
             e = ref[i] - s
             r = math.sqrt(e @ e)
             if r <= tol:
@@ -144,7 +147,7 @@ def plan_arm(
             nu = math.sqrt(u @ u)
             if nu < 1e-12:
                 break
-            eta = min(tc.tracking_eta_max, r / max(g if g is not None else gain, g_floor))
+            eta = min(loop.eta_max, r / max(g if g is not None else gain, g_floor))
             q_new = np.clip(q + (eta / nu) * u, arm.lower, arm.upper)
             s_new = end_point(q_new)
             dq = math.sqrt(float((q_new - q) @ (q_new - q)))
@@ -153,10 +156,10 @@ def plan_arm(
                 gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / dq
             q, s = q_new, s_new
         Q[i] = q
-    if tc.plan_cutoff_hz > 0.0 and n > 12 and tc.plan_cutoff_hz < 0.5 * rate:
+    if plan.cutoff_hz > 0.0 and n > 12 and plan.cutoff_hz < 0.5 * rate:
         from scipy.signal import butter, filtfilt
 
-        b, a = butter(2, tc.plan_cutoff_hz / (0.5 * rate))
+        b, a = butter(2, plan.cutoff_hz / (0.5 * rate))
         Q = np.clip(filtfilt(b, a, Q, axis=0), arm.lower, arm.upper)
     err = np.array([math.sqrt(float(((end_point(qq) - p) ** 2).sum())) for qq, p in zip(Q, ref, strict=True)])
     return JointPath(side, grid, Q, err, steps)
@@ -174,10 +177,11 @@ class PathFollower:
     """
 
     def __init__(
-        self, character: Character, tc: TrackConfig, paths: Mapping[str, JointPath], t0: float, n_steps: int
+        self, character: Character, paths: Mapping[str, JointPath], t0: float, n_steps: int, *,
+        bandwidth_hz: float, kin_every: int, max_joint_velocity: float,
     ):
         self.ch = character
-        self.cfg = tc
+        self.max_joint_velocity = float(max_joint_velocity)
         skel = character.skeleton
         q_now = np.asarray(skel.getPositions(), dtype=np.float64)
         t = t0 + np.arange(n_steps + 1) * character.dt
@@ -192,13 +196,13 @@ class PathFollower:
                 parts.append((hold, np.zeros_like(hold), np.zeros_like(hold)))
         self._q_d, self._qd_d, self._qdd_d = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
         self._tau_max = np.concatenate([character.arms[s].torque_limits for s in character.sides])
-        w = 2.0 * math.pi * tc.tracking_bandwidth_hz
+        w = 2.0 * math.pi * bandwidth_hz
         self._kp, self._kd, self._ki = 3.0 * w * w, 3.0 * w, w**3
         # Anti-windup: the integral may ask for at most this much acceleration (rad/s^2).
         self._i_max = w * w
         self._integral = np.zeros(len(self.dofs))
         self._ix = np.ix_(self.dofs, self.dofs)
-        self._m_every = max(1, int(tc.kin_every))
+        self._m_every = max(1, int(kin_every))
         self._m = np.zeros((len(self.dofs), len(self.dofs)))
         self.tau = np.zeros(character.n_dofs)
         self.k = 0
@@ -209,7 +213,7 @@ class PathFollower:
         skel = ch.skeleton
         q_all = skel.getPositions()
         qd_all = skel.getVelocities()
-        check_state(q_all, qd_all, self.cfg.max_joint_velocity)
+        check_state(q_all, qd_all, self.max_joint_velocity)
         dofs = self.dofs
         e = self._q_d[k] - q_all[dofs]
         ed = self._qd_d[k] - qd_all[dofs]

@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import VideoConfig as VideoSettings
-from pipeline.errors import ConfigError, InputError
+from pipeline.config import VideoConfig
+from pipeline.errors import InputError
 
 # Container -> (fourcc, codec name for messages).
 _CODECS = {"webm": ("VP90", "VP9"), "mp4": ("mp4v", "MPEG-4 part 2 (mp4v)")}
@@ -72,24 +72,6 @@ _MARKER = (175, 140, 105)
 _BONE = (70, 62, 56)
 
 
-def check_settings(s: VideoSettings) -> None:
-    """Raise ConfigError (one line naming the ``video`` key) for settings no video can be made with."""
-    rules = [
-        ("fps", math.isfinite(s.fps) and 0 < s.fps <= 240, f"must be in (0, 240], got {s.fps}"),
-        ("width", 160 <= s.width <= 7680 and s.width % 2 == 0, f"must be even, 160..7680 (4:2:0 video), got {s.width}"),
-        ("height", 120 <= s.height <= 4320 and s.height % 2 == 0, f"must be even, 120..4320, got {s.height}"),
-        ("fov_deg", math.isfinite(s.fov_deg) and 5 <= s.fov_deg <= 120, f"must be in [5, 120], got {s.fov_deg}"),
-        ("elevation_deg", math.isfinite(s.elevation_deg) and -80 <= s.elevation_deg <= 80,
-         f"must be in [-80, 80], got {s.elevation_deg}"),
-        ("azimuth_deg", math.isfinite(s.azimuth_deg), f"must be finite, got {s.azimuth_deg}"),
-        ("formats", all(f in _CODECS for f in s.formats) and len(set(s.formats)) == len(s.formats) > 0,
-         f"must be distinct names from {', '.join(_CODECS)}; got {list(s.formats)}"),
-    ]
-    for key, ok, why in rules:
-        if not ok:
-            raise ConfigError(f"video.{key}", why)
-
-
 @dataclass(frozen=True, eq=False)
 class _Shape:
     body: int
@@ -117,9 +99,9 @@ class TrackData:
     capture_landmarks: np.ndarray
     landmark_names: list[str]
     landmark_bones: list[tuple[int, int]]
-    _renderers: dict[VideoSettings, _Renderer] = field(default_factory=dict, repr=False)
+    _renderers: dict[VideoConfig, _Renderer] = field(default_factory=dict, repr=False)
 
-    def frame_times(self, settings: VideoSettings) -> np.ndarray:
+    def frame_times(self, settings: VideoConfig) -> np.ndarray:
         """The capture times of the video's frames: ``t0 + k / fps`` over the method's body times."""
         bt = self._method(settings.method)["body_times"]
         t0, t1 = float(bt[0]), float(bt[-1])
@@ -236,7 +218,7 @@ class _Camera:
     h: int
 
     @staticmethod
-    def framing(points: np.ndarray, w: int, h: int, s: VideoSettings, pad: float | np.ndarray = 0.1,
+    def framing(points: np.ndarray, w: int, h: int, s: VideoConfig, pad: float | np.ndarray = 0.1,
                 margin: float = 0.92, heading: float = 0.0) -> _Camera:
         """Look at the centre of the points' bounding box from azimuth/elevation (azimuth from
         ``heading``, the yaw of the figure's front), as near as lets every point (with ``pad`` metres
@@ -343,7 +325,7 @@ class _Renderer:
     """Everything that does not change between frames (cameras, backgrounds, projected static
     overlays), made once per (track, settings)."""
 
-    def __init__(self, data: TrackData, s: VideoSettings):
+    def __init__(self, data: TrackData, s: VideoConfig):
         import cv2
 
         self.cv2 = cv2
@@ -852,20 +834,19 @@ def _open_writer(cv2, path: Path, fmt: str, fps: float, size: tuple[int, int], f
                        f"this cv2 build lacks it")
 
 
-def _renderer(data: TrackData, settings: VideoSettings) -> _Renderer:
+def _renderer(data: TrackData, settings: VideoConfig) -> _Renderer:
     r = data._renderers.get(settings)
     if r is None:
-        check_settings(settings)
         r = data._renderers[settings] = _Renderer(data, settings)
     return r
 
 
-def render_frame(data: TrackData, settings: VideoSettings, t: float) -> np.ndarray:
+def render_frame(data: TrackData, settings: VideoConfig, t: float) -> np.ndarray:
     """The video's frame at capture time ``t``: ``(height, width, 3)`` uint8, BGR."""
     return _renderer(data, settings).frame(float(t))
 
 
-def render_video(folder: str | Path, settings: VideoSettings | None = None,
+def render_video(folder: str | Path, settings: VideoConfig | None = None,
                  progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
     """Render ``folder/video.<fmt>`` for each of ``settings.formats`` (webm: VP9, mp4: mp4v) from
     ``folder/track.npz``, atomically (a temporary name in the same folder, then a rename).
@@ -874,7 +855,7 @@ def render_video(folder: str | Path, settings: VideoSettings | None = None,
     RuntimeError naming the codec where OpenCV cannot open its encoder. ``progress(done, total)``
     is called every few frames and at the end.
     """
-    settings = VideoSettings() if settings is None else settings
+    settings = VideoConfig() if settings is None else settings
     import cv2
 
     folder = Path(folder)
