@@ -52,7 +52,7 @@ def body_csv(path: Path, scale: float = 1.0, t_n: int = 4, header_unit: str = ""
 
 
 def test_module_uses_the_standard_library_csv() -> None:
-    import pipeline.formats.csv as reader
+    import pipeline.formats.delimited as reader
 
     assert reader._stdcsv.__name__ == "csv" and hasattr(reader._stdcsv, "reader")
 

@@ -19,7 +19,7 @@ READERS: dict[str, str] = {
     ".bvh": "pipeline.formats.bvh",
     ".c3d": "pipeline.formats.c3d",
     ".trc": "pipeline.formats.trc",
-    ".csv": "pipeline.formats.csv",
+    ".csv": "pipeline.formats.delimited",
     ".mcap": "pipeline.formats.mcap",
 }
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import csv as _stdcsv  # the standard library's csv (absolute import), not this module
+import csv as _stdcsv  # the standard library's csv
 import math
 import re
 from collections.abc import Sequence
