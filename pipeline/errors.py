@@ -1,4 +1,4 @@
-"""Error hierarchy: what the CLI reports as bad input (exit 2) versus an internal bug (exit 1)."""
+"""Error hierarchy: bad input (exit 2) versus an internal bug (exit 1); reasons put on one line."""
 
 from __future__ import annotations
 
@@ -43,3 +43,20 @@ class SchemaError(InputError):
 
 class SimulationDiverged(PipelineError):
     """The physics went non-finite or ran away; the capture is marked failed, the batch goes on."""
+
+
+#: Most items :func:`listing` names before it says how many more there are.
+MAX_LISTED = 12
+
+
+def one_line(exc: BaseException | str, limit: int = 200) -> str:
+    """``exc`` (an exception as ``Type: message``, or a text) on one line of at most ``limit`` characters."""
+    text = exc if isinstance(exc, str) else (f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__)
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def listing(items: list[str]) -> str:
+    """The first :data:`MAX_LISTED` of ``items`` joined by commas, and how many more there are."""
+    shown = ", ".join(items[:MAX_LISTED])
+    return shown + (f", ... ({len(items) - MAX_LISTED} more)" if len(items) > MAX_LISTED else "")

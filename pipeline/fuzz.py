@@ -86,7 +86,7 @@ def crop_text(data: bytes, fmt: str, frames: int) -> bytes:
 
 def mcap_seeds(capture: Any, stem: str) -> list[Seed]:
     """Our own capture MCAP of ``capture``, and a foreign one (its Foxglove ``/tf`` channel only)."""
-    from pipeline.formats.mcap import FRAME_TOPIC, write_capture_mcap
+    from pipeline.formats.mcapfile import FRAME_TOPIC, write_capture_mcap
 
     with tempfile.TemporaryDirectory() as tmp:
         p = Path(tmp) / f"{stem}.mcap"

@@ -176,7 +176,7 @@ def ingest_batch(
             capture, lm = ingest_one(path, cfg)
             if save_as == "mcap":
                 # Imported here: only this output form needs the MCAP writer and its compressors.
-                from pipeline.formats.mcap import write_capture_mcap
+                from pipeline.formats.mcapfile import write_capture_mcap
 
                 write_capture_mcap(capture, target)
             else:

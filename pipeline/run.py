@@ -303,7 +303,7 @@ def _capture_figure(capture, lm) -> tuple[dict[str, np.ndarray], dict[str, Any]]
 def _write_track(folder: Path, name: str, tracks: dict, captured: dict, plans: dict, cfg: Config, ch, capture,
                  lm) -> None:
     """``track.npz`` (everything the plots, videos and report are drawn from) and ``track.mcap``."""
-    from pipeline.formats.mcap import write_track_mcap
+    from pipeline.export.foxglove import write_track_mcap
 
     fig_arrays, fig_meta = _capture_figure(capture, lm)
     arrays: dict[str, np.ndarray] = dict(fig_arrays)

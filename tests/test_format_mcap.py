@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, SchemaError
-from pipeline.formats import mcap as fmt
+from pipeline.formats import mcapfile as fmt
 from pipeline.formats import read_capture
 from pipeline.types import Capture, Source
 
@@ -493,7 +493,9 @@ def test_own_format_overwrites_atomically_and_ignores_ingest_overrides(tmp_path,
 
 
 def test_own_format_version_is_checked(tmp_path, trc, cfg, monkeypatch):
-    monkeypatch.setattr(fmt, "MCAP_SCHEMA_VERSION", 2)
+    from pipeline.formats.mcapfile import capture_channel
+
+    monkeypatch.setattr(capture_channel, "MCAP_SCHEMA_VERSION", 2)
     path = fmt.write_capture_mcap(trc, tmp_path / "future.mcap")
     monkeypatch.undo()
     with pytest.raises(SchemaError, match="version '2' is not supported"):
@@ -661,5 +663,33 @@ def test_scattered_samples_cannot_ask_for_a_huge_dense_capture(tmp_path):
 def test_module_imports_the_mcap_library_not_itself():
     import mcap.stream_reader
 
-    assert fmt.__name__ == "pipeline.formats.mcap"
-    assert fmt.StreamReader is mcap.stream_reader.StreamReader
+    from pipeline.formats.mcapfile import records
+
+    assert fmt.__name__ == "pipeline.formats.mcapfile"
+    assert records.StreamReader is mcap.stream_reader.StreamReader
+
+
+def test_decoders_plug_into_the_mcap_reader(tf_file, trc):
+    """Our DecoderFactory plug-ins decode through mcap's own reader: ROS 2 /tf and poses -> samples."""
+    from mcap.records import Schema
+
+    from pipeline.formats.mcapfile.decoders import FACTORIES, Ros2DecoderFactory
+
+    firsts: dict[str, list] = {}
+    with open(tf_file, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=list(FACTORIES))
+        n = sum(reader.get_summary().statistics.channel_message_counts.values())
+        decoded = 0
+        for _, channel, _, samples in reader.iter_decoded_messages():
+            decoded += 1
+            firsts.setdefault(channel.topic, samples)
+    assert decoded == n  # every channel found its decoder
+    ns, names = _stamp(trc.time[0]), trc.point_names
+    want_tf = [("T", m, "world", ns, *trc.points[0, j].tolist(), 0.0, 0.0, 0.0, 1.0) for j, m in enumerate(names[:10])]
+    assert np.array_equal(np.array([s[3:] for s in firsts["/tf"]]), np.array([s[3:] for s in want_tf]), equal_nan=True)
+    assert [s[:3] for s in firsts["/tf"]] == [s[:3] for s in want_tf]
+    (pose,) = firsts[f"/pose/{names[0]}"]
+    assert pose[:4] == ("P", None, "world", ns) and np.array_equal(pose[4:], trc.points[0, 0])
+    other = Schema(id=1, name="std_msgs/msg/String", encoding="ros2msg", data=b"string data")
+    assert Ros2DecoderFactory().decoder_for("cdr", other) is None
+    assert Ros2DecoderFactory().explain("cdr", other) == "std_msgs/msg/String (cdr)"

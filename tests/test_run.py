@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from dsmc_testutil import ROOT, SAMPLES
 
-from pipeline.formats.mcap import read_track_mcap_summary
+from pipeline.export.foxglove import read_track_mcap_summary
 from pipeline.types import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, load_npz_safe, read_meta
 from pipeline.viz.plots import PLOT_FILES
 

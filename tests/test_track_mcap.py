@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from pipeline.formats.mcap import read_track_mcap_summary, write_track_mcap
+from pipeline.export.foxglove import read_track_mcap_summary, write_track_mcap
 
 S, BODIES, METHODS, SIDES = 50, ("torso", "upper_arm", "forearm"), ("dsmc", "jacobian"), ("left", "right")
 N_TARGETS = 4
@@ -217,7 +217,7 @@ def test_bad_structure(tmp_path):
 
 
 def test_failed_write_keeps_previous_file(tmp_path, monkeypatch):
-    from pipeline.formats import mcap as fmt
+    from pipeline.export import foxglove as fmt
 
     path = write_track_mcap(tmp_path / "t.mcap", _track(seed=1))
     before = path.read_bytes()

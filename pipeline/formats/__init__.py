@@ -1,4 +1,4 @@
-"""Capture readers, one module per format; the only importers of ezc3d and mcap.
+"""Capture readers, one module (or package) per format; the only importers of ezc3d.
 
 ``read_capture(path, cfg)`` picks the reader from the file's extension and returns the canonical
 :class:`pipeline.types.Capture`. Every reader raises :class:`pipeline.errors.CaptureFormatError`
@@ -20,7 +20,7 @@ READERS: dict[str, str] = {
     ".c3d": "pipeline.formats.c3d",
     ".trc": "pipeline.formats.trc",
     ".csv": "pipeline.formats.delimited",
-    ".mcap": "pipeline.formats.mcap",
+    ".mcap": "pipeline.formats.mcapfile",
 }
 
 FORMATS = tuple(ext.lstrip(".") for ext in READERS)

@@ -1,0 +1,1 @@
+"""Exporters: pipeline results written out for other tools (Foxglove MCAP in :mod:`.foxglove`)."""
