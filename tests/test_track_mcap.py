@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import copy
 import json
 from collections import defaultdict
@@ -9,12 +10,24 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.schema import build_file_descriptor_set
 
+import pipeline
 from pipeline.export.foxglove import read_track_mcap_summary, write_track_mcap
 
 S, BODIES, METHODS, SIDES = 50, ("torso", "upper_arm", "forearm"), ("dsmc", "jacobian"), ("left", "right")
 N_TARGETS = 4
+#: The official Foxglove types of the channels a track file holds.
+FOXGLOVE_TYPES = {
+    "foxglove.FrameTransforms": FrameTransforms,
+    "foxglove.PoseInFrame": PoseInFrame,
+    "foxglove.SceneUpdate": SceneUpdate,
+}
 
 
 def _track(seed: int = 0) -> dict:
@@ -35,15 +48,32 @@ def _track(seed: int = 0) -> dict:
     return {"name": "synthetic", "meta": meta, "methods": methods, "captured": captured, "targets": targets}
 
 
+def _as_dict(m) -> dict:
+    """A decoded protobuf message as Foxglove's JSON form: every field (defaults too), enums as ints,
+    Timestamp and Duration as ``{sec, nsec}``."""
+    if m.DESCRIPTOR.full_name in ("google.protobuf.Timestamp", "google.protobuf.Duration"):
+        return {"sec": m.seconds, "nsec": m.nanos}
+    out = {}
+    for f in m.DESCRIPTOR.fields:
+        v = getattr(m, f.name)
+        if f.message_type is not None:
+            out[f.name] = [_as_dict(x) for x in v] if f.is_repeated else _as_dict(v)
+        else:
+            out[f.name] = list(v) if f.is_repeated else v
+    return out
+
+
 def _messages(path: Path) -> dict[str, list[tuple[int, str, dict]]]:
-    """topic -> [(log time, schema name, decoded JSON)] in file order."""
+    """topic -> [(log time, schema name, message as a dict)] in file order, decoded by mcap-protobuf-support
+    from the schemas in the file."""
     out: dict[str, list] = defaultdict(list)
     with open(path, "rb") as fh:
-        for schema, channel, msg in make_reader(fh).iter_messages(log_time_order=False):
-            assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
-            assert json.loads(schema.data)["title"] == schema.name
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for schema, channel, msg, decoded in reader.iter_decoded_messages(log_time_order=False):
+            assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
+            assert decoded.DESCRIPTOR.full_name == schema.name
             assert msg.publish_time == msg.log_time
-            out[channel.topic].append((msg.log_time, schema.name, json.loads(msg.data)))
+            out[channel.topic].append((msg.log_time, schema.name, _as_dict(decoded)))
     return out
 
 
@@ -249,63 +279,24 @@ def test_optional_sides_and_empty_targets(tmp_path):
     assert ents["targets/right"]["spheres"] == [] and "targets/left" not in ents
 
 
-def _fits(value, schema: dict, where: str = "") -> None:
-    """``value`` holds every ``required`` key of ``schema`` and no key it does not list (recursively)."""
-    if "properties" in schema:
-        assert isinstance(value, dict), where
-        assert set(schema.get("required", ())) <= set(value), where
-        assert set(value) <= set(schema["properties"]), (where, set(value) - set(schema["properties"]))
-        for k, v in value.items():
-            _fits(v, schema["properties"][k], f"{where}.{k}")
-    elif schema.get("type") == "array":
-        assert isinstance(value, list), where
-        for i, v in enumerate(value):
-            _fits(v, schema["items"], f"{where}[{i}]")
-    elif "oneOf" in schema:
-        assert value in [c["const"] for c in schema["oneOf"]], where
-    else:
-        kinds = {"number": (int, float), "integer": int, "string": str, "boolean": bool, "object": dict}
-        assert isinstance(value, kinds[schema["type"]]), where
-
-
-def test_messages_fit_their_channel_schemas(written):
+def test_channel_schemas_are_the_official_foxglove_ones(written):
+    """Each schema is the official type's FileDescriptorSet, and each message is that type and nothing more."""
     _, path = written
+    want = {name: build_file_descriptor_set(cls).SerializeToString() for name, cls in FOXGLOVE_TYPES.items()}
     with open(path, "rb") as fh:
         for schema, channel, msg in make_reader(fh).iter_messages():
-            _fits(json.loads(msg.data), json.loads(schema.data), channel.topic)
+            assert schema.data == want[schema.name], channel.topic
+            # re-encoded by the official class, byte for byte: no field it does not know
+            assert FOXGLOVE_TYPES[schema.name].FromString(msg.data).SerializeToString() == msg.data, channel.topic
 
 
 def test_messages_parse_as_foxglove_protobuf(written):
-    """Field names and types checked against Foxglove's own descriptors (the dev-only protobuf package)."""
+    """Every message parses with Foxglove's own classes (foxglove-schemas-protobuf)."""
     _, path = written
-    pytest.importorskip("foxglove_schemas_protobuf")
-    from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
-    from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-    from google.protobuf.json_format import ParseDict
-
-    def proto_json(v, key=""):
-        # Foxglove JSON time / duration {sec, nsec} -> protobuf JSON Timestamp / Duration strings.
-        if isinstance(v, dict) and set(v) == {"sec", "nsec"}:
-            if key == "lifetime":
-                return f"{v['sec']}.{v['nsec']:09d}s"
-            return np.datetime_as_string(np.datetime64(v["sec"] * 10**9 + v["nsec"], "ns")) + "Z"
-        if isinstance(v, dict):
-            return {k: proto_json(x, k) for k, x in v.items()}
-        if isinstance(v, list):
-            return [proto_json(x, key) for x in v]
-        return v
-
-    types = {
-        "foxglove.FrameTransforms": FrameTransforms,
-        "foxglove.PoseInFrame": PoseInFrame,
-        "foxglove.SceneUpdate": SceneUpdate,
-    }
     parsed = defaultdict(list)
     with open(path, "rb") as fh:
         for schema, _, msg in make_reader(fh).iter_messages():
-            p = ParseDict(proto_json(json.loads(msg.data)), types[schema.name]())  # unknown field names raise
-            parsed[schema.name].append(p)
+            parsed[schema.name].append(FOXGLOVE_TYPES[schema.name].FromString(msg.data))
     assert {k: len(v) for k, v in parsed.items()} == {
         "foxglove.FrameTransforms": S, "foxglove.PoseInFrame": 6 * S, "foxglove.SceneUpdate": 1,
     }
@@ -330,3 +321,21 @@ def test_methods_on_different_timelines_share_tf(tmp_path):
     for _, _, d in tf:
         methods = {x["child_frame_id"].split("/")[0] for x in d["transforms"]}
         assert len(methods) == 1 and len(d["transforms"]) == len(BODIES)
+
+
+def _pipeline_imports(folder: Path) -> set[str]:
+    """The ``pipeline.*`` modules that the modules under ``folder`` import."""
+    found = set()
+    for f in folder.rglob("*.py"):
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            )
+            found |= {n for n in names if n.split(".")[0] == "pipeline"}
+    return found
+
+
+def test_export_and_formats_do_not_import_each_other():
+    root = Path(pipeline.__file__).parent
+    assert _pipeline_imports(root / "export") == {"pipeline.errors", "pipeline.mcap_common", "pipeline.types"}
+    assert not {m for m in _pipeline_imports(root / "formats") if m.startswith("pipeline.export")}

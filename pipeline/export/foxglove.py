@@ -1,19 +1,38 @@
-"""Tracking results out to Foxglove: simulated bodies, paths and targets as an MCAP that Foxglove Studio opens."""
+"""Tracking results out to Foxglove: an MCAP of protobuf messages with Foxglove's official schemas.
+
+Simulated bodies (``/tf``), the captured and simulated end-point paths and the targets
+(``/paths``), and the end points per method and arm, for Foxglove's 3D panel, plots and raw
+messages; :func:`read_track_mcap_summary` tells what such a file holds.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import heapq
-import io
 import json
 import re
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms
+from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
+from google.protobuf.duration_pb2 import Duration
+from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.reader import make_reader
+from mcap_protobuf.schema import register_schema
 
 from pipeline.errors import listing, one_line
 from pipeline.mcap_common import NS, TF_TOPIC, start_writer
@@ -40,7 +59,7 @@ _PATH_KEYS = ("times", "points")
 _RESERVED_META = ("schema", "schema_version", "name")
 #: A method name goes into topics and frame ids: no slash, no space.
 _METHOD_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
-#: Foxglove time ``sec`` is a uint32; log times are ``round(t * 1e9)`` ns.
+#: Foxglove time's ``sec`` is a uint32 (its JSON and ROS forms); log times are ``round(t * 1e9)`` ns.
 _MAX_TRACK_SECONDS = float(1 << 32)
 #: Largest accepted deviation of a body quaternion's norm from 1 (it is normalised on write).
 _QUAT_TOLERANCE = 1e-3
@@ -62,172 +81,9 @@ _METHOD_COLORS = (
 _LINE_THICKNESS = 0.006
 _TARGET_DIAMETER = 0.03
 
-_NUMBER = {"type": "number"}
-# Foxglove's own jsonschema for FrameTransforms (same structure; descriptions shortened).
-_FRAME_TRANSFORMS_JSON_SCHEMA = {
-    "title": "foxglove.FrameTransforms",
-    "description": "An array of FrameTransform messages",
-    "type": "object",
-    "properties": {
-        "transforms": {
-            "type": "array",
-            "items": {
-                "title": "foxglove.FrameTransform",
-                "description": "A transform between two reference frames in 3D space",
-                "type": "object",
-                "properties": {
-                    "timestamp": {
-                        "type": "object",
-                        "title": "time",
-                        "properties": {
-                            "sec": {"type": "integer", "minimum": 0},
-                            "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999},
-                        },
-                    },
-                    "parent_frame_id": {"type": "string"},
-                    "child_frame_id": {"type": "string"},
-                    "translation": {
-                        "title": "foxglove.Vector3",
-                        "type": "object",
-                        "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER},
-                    },
-                    "rotation": {
-                        "title": "foxglove.Quaternion",
-                        "type": "object",
-                        "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER, "w": _NUMBER},
-                    },
-                },
-            },
-        }
-    },
-}
-
-# Foxglove's own jsonschemas of the types we write, cut to the fields we fill (structure, titles and
-# enum constants as in foxglove/schemas; descriptions left out).
-_INT = {"type": "integer"}
-_STRING = {"type": "string"}
-_TIME_JSON = {
-    "type": "object",
-    "title": "time",
-    "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
-}
-_DURATION_JSON = {
-    "type": "object",
-    "title": "duration",
-    "properties": {"sec": _INT, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
-}
-
-
-def _xyz_json(title: str) -> dict[str, Any]:
-    return {
-        "title": title, "type": "object",
-        "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER}, "required": ["x", "y", "z"],
-    }
-
-
-_QUATERNION_JSON = {
-    "title": "foxglove.Quaternion", "type": "object",
-    "properties": {"x": _NUMBER, "y": _NUMBER, "z": _NUMBER, "w": _NUMBER}, "required": ["x", "y", "z", "w"],
-}
-_POSE_JSON = {
-    "title": "foxglove.Pose", "type": "object",
-    "properties": {"position": _xyz_json("foxglove.Vector3"), "orientation": _QUATERNION_JSON},
-    "required": ["position", "orientation"],
-}
-_COLOR_JSON = {
-    "title": "foxglove.Color", "type": "object",
-    "properties": {"r": _NUMBER, "g": _NUMBER, "b": _NUMBER, "a": _NUMBER}, "required": ["r", "g", "b", "a"],
-}
-_POSE_IN_FRAME_JSON_SCHEMA = {
-    "title": "foxglove.PoseInFrame",
-    "description": "A timestamped pose for an object or reference frame in 3D space",
-    "type": "object",
-    "properties": {"timestamp": _TIME_JSON, "frame_id": _STRING, "pose": _POSE_JSON},
-    "required": ["timestamp", "frame_id", "pose"],
-}
-_LINE_JSON = {
-    "title": "foxglove.LinePrimitive", "type": "object",
-    "properties": {
-        "type": {
-            "title": "foxglove.LineType",
-            "oneOf": [
-                {"title": "LINE_STRIP", "const": 0},
-                {"title": "LINE_LOOP", "const": 1},
-                {"title": "LINE_LIST", "const": 2},
-            ],
-        },
-        "pose": _POSE_JSON,
-        "thickness": _NUMBER,
-        "scale_invariant": {"type": "boolean"},
-        "points": {"type": "array", "items": _xyz_json("foxglove.Point3")},
-        "color": _COLOR_JSON,
-        "colors": {"type": "array", "items": _COLOR_JSON},
-        "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
-    },
-    "required": ["type", "pose", "thickness", "scale_invariant", "points", "color", "colors", "indices"],
-}
-_SPHERE_JSON = {
-    "title": "foxglove.SpherePrimitive", "type": "object",
-    "properties": {"pose": _POSE_JSON, "size": _xyz_json("foxglove.Vector3"), "color": _COLOR_JSON},
-    "required": ["pose", "size", "color"],
-}
-#: The primitive arrays of a SceneEntity that we always leave empty.
-_UNUSED_PRIMITIVES = ("arrows", "cubes", "cylinders", "triangles", "texts", "models")
-_SCENE_UPDATE_JSON_SCHEMA = {
-    "title": "foxglove.SceneUpdate",
-    "description": "An update to the entities displayed in a 3D scene",
-    "type": "object",
-    "properties": {
-        "deletions": {
-            "type": "array",
-            "items": {
-                "title": "foxglove.SceneEntityDeletion", "type": "object",
-                "properties": {
-                    "timestamp": _TIME_JSON,
-                    "type": {
-                        "title": "foxglove.SceneEntityDeletionType",
-                        "oneOf": [{"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}],
-                    },
-                    "id": _STRING,
-                },
-                "required": ["timestamp", "type", "id"],
-            },
-        },
-        "entities": {
-            "type": "array",
-            "items": {
-                "title": "foxglove.SceneEntity", "type": "object",
-                "properties": {
-                    "timestamp": _TIME_JSON,
-                    "frame_id": _STRING,
-                    "id": _STRING,
-                    "lifetime": _DURATION_JSON,
-                    "frame_locked": {"type": "boolean"},
-                    "metadata": {
-                        "type": "array",
-                        "items": {
-                            "title": "foxglove.KeyValuePair", "type": "object",
-                            "properties": {"key": _STRING, "value": _STRING}, "required": ["key", "value"],
-                        },
-                    },
-                    "spheres": {"type": "array", "items": _SPHERE_JSON},
-                    "lines": {"type": "array", "items": _LINE_JSON},
-                    # Always empty here: left as plain arrays of objects.
-                    **{k: {"type": "array", "items": {"type": "object"}} for k in _UNUSED_PRIMITIVES},
-                },
-                "required": [
-                    "timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata",
-                    "arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models",
-                ],
-            },
-        },
-    },
-    "required": ["deletions", "entities"],
-}
-
 
 @dataclasses.dataclass
-class _TrackPath:
+class TrackPath:
     """A checked end-point path (or target set): times in s and in ns, (N, 3) points in metres."""
 
     times: list[float]
@@ -236,14 +92,14 @@ class _TrackPath:
 
 
 @dataclasses.dataclass
-class _TrackMethod:
+class TrackMethod:
     """A checked simulated character: body names, sample times (s, ns), poses, end-point paths."""
 
     name: str
     bodies: tuple[str, ...]
     ns: list[int]
     poses: list[list[list[float]]]  # (S, B, 7), quaternions normalised
-    paths: dict[str, _TrackPath]
+    paths: dict[str, TrackPath]
 
 
 def _keys(value: Any, key: str, allowed: tuple[str, ...], hint: str = "") -> dict:
@@ -296,7 +152,7 @@ def _track_times(value: Any, key: str) -> tuple[list[float], list[int]]:
     return secs, ns
 
 
-def _track_path(value: Any, key: str, allow_empty: bool) -> _TrackPath:
+def _track_path(value: Any, key: str, allow_empty: bool) -> TrackPath:
     d = _keys(value, key, _PATH_KEYS)
     secs, ns = _track_times(d["times"], f"{key}.times")
     if not secs and not allow_empty:
@@ -304,10 +160,10 @@ def _track_path(value: Any, key: str, allow_empty: bool) -> _TrackPath:
     pts = _track_floats(d["points"], f"{key}.points", (None, 3))
     if len(pts) != len(secs):
         raise ValueError(f"track {key}.points: {len(pts)} points for {len(secs)} times (lengths must match)")
-    return _TrackPath(secs, ns, pts.tolist())
+    return TrackPath(secs, ns, pts.tolist())
 
 
-def _track_sides(value: Any, key: str, allow_empty: bool) -> dict[str, _TrackPath]:
+def _track_sides(value: Any, key: str, allow_empty: bool) -> dict[str, TrackPath]:
     """A dict side -> path, in :data:`TRACK_SIDES` order."""
     if not isinstance(value, dict):
         raise ValueError(f"track {key}: expected a dict side -> {{times, points}}, got {type(value).__name__}")
@@ -317,7 +173,7 @@ def _track_sides(value: Any, key: str, allow_empty: bool) -> dict[str, _TrackPat
     return {s: _track_path(value[s], f"{key}.{s}", allow_empty) for s in TRACK_SIDES if s in value}
 
 
-def _track_method(name: Any, value: Any) -> _TrackMethod:
+def _track_method(name: Any, value: Any) -> TrackMethod:
     if not isinstance(name, str) or not _METHOD_NAME.fullmatch(name) or name in (TRACK_CAPTURED, TRACK_TARGETS):
         raise ValueError(
             f"track methods: method name {name!r} must be a non-empty string of letters, digits, _ . + - "
@@ -347,10 +203,28 @@ def _track_method(name: Any, value: Any) -> _TrackMethod:
         )
     poses[..., 3:] /= norm[..., None]
     paths = _track_sides(d["paths"], f"{key}.paths", allow_empty=False)
-    return _TrackMethod(name, tuple(bodies), ns, poses.tolist(), paths)
+    return TrackMethod(name, tuple(bodies), ns, poses.tolist(), paths)
 
 
-def _check_track(track: Any) -> tuple[str, dict, list[_TrackMethod], dict[str, _TrackPath], dict[str, _TrackPath]]:
+@dataclasses.dataclass
+class CheckedTrack:
+    """Everything a track MCAP holds, checked: the capture's name, the meta to store (with ``schema``,
+    ``schema_version`` and ``name``), the methods in their order, and the captured paths and targets
+    per side in :data:`TRACK_SIDES` order."""
+
+    name: str
+    meta: dict
+    methods: list[TrackMethod]
+    captured: dict[str, TrackPath]
+    targets: dict[str, TrackPath]
+
+
+def check_track_doc(track: Any) -> CheckedTrack:
+    """The ``track`` dict that :func:`write_track_mcap` takes, checked and normalised (see there).
+
+    The writer's only input check: a bad dict raises ValueError naming the key (e.g.
+    ``methods.dsmc.body_poses``). Whatever replaces the dict needs only to give a CheckedTrack.
+    """
     hint = (
         " (bodies, body_times and body_poses belong to each methods[<name>])"
         if isinstance(track, dict) and any(k in track for k in ("bodies", "body_times", "body_poses"))
@@ -378,26 +252,31 @@ def _check_track(track: Any) -> tuple[str, dict, list[_TrackMethod], dict[str, _
     methods = [_track_method(k, v) for k, v in methods_in.items()]
     captured = _track_sides(d["captured"], "captured", allow_empty=False)
     targets = _track_sides(d["targets"], "targets", allow_empty=True)
-    return name, meta, methods, captured, targets
+    return CheckedTrack(name, meta, methods, captured, targets)
 
 
-def _stamp(ns: int) -> dict[str, int]:
-    return {"sec": ns // NS, "nsec": ns % NS}
+# ---------------------------------------------------------------------------------------------
+# Messages (foxglove protobuf)
+# ---------------------------------------------------------------------------------------------
+def _stamp(ns: int) -> Timestamp:
+    return Timestamp(seconds=ns // NS, nanos=ns % NS)
 
 
-def _dumps(obj: Any) -> bytes:
-    # json writes floats with repr(), which round-trips every float64 exactly.
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+def _color(c: tuple[float, float, float, float]) -> Color:
+    return Color(r=c[0], g=c[1], b=c[2], a=c[3])
 
 
-def _color(c: tuple[float, float, float, float]) -> dict[str, float]:
-    return dict(zip("rgba", c, strict=True))
+def _at(p: list[float]) -> Pose:
+    """The pose at point ``p`` (metres, world frame) with the identity orientation."""
+    return Pose(position=Vector3(x=p[0], y=p[1], z=p[2]), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
 
 
-_IDENTITY_POSE = {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}}
+_IDENTITY_POSE = _at([0.0, 0.0, 0.0])
+#: Zero lifetime: an entity is shown until it is replaced.
+_FOREVER = Duration(seconds=0, nanos=0)
 
 
-def _tf_stream(methods: list[_TrackMethod]) -> Iterator[tuple[int, bytes]]:
+def _tf_stream(methods: list[TrackMethod]) -> Iterator[tuple[int, bytes]]:
     """One ``FrameTransforms`` per distinct sample time: every body of every method sampled then."""
     order = sorted((ns, k, i) for k, m in enumerate(methods) for i, ns in enumerate(m.ns))
     start = 0
@@ -406,57 +285,55 @@ def _tf_stream(methods: list[_TrackMethod]) -> Iterator[tuple[int, bytes]]:
         stop = start
         while stop < len(order) and order[stop][0] == ns:
             stop += 1
-        stamp = _stamp(ns)
-        tfs = []
+        sec, nsec = divmod(ns, NS)
+        msg = FrameTransforms()
         for _, k, i in order[start:stop]:
             m = methods[k]
             for body, p in zip(m.bodies, m.poses[i], strict=True):
-                tfs.append({
-                    "timestamp": stamp,
-                    "parent_frame_id": TRACK_WORLD_FRAME,
-                    "child_frame_id": f"{m.name}/{body}",
-                    "translation": {"x": p[0], "y": p[1], "z": p[2]},
-                    "rotation": {"x": p[3], "y": p[4], "z": p[5], "w": p[6]},
-                })
-        yield ns, _dumps({"transforms": tfs})
+                # Fields set in place: about twice as fast as building each sub-message and copying it in.
+                tf = msg.transforms.add(parent_frame_id=TRACK_WORLD_FRAME, child_frame_id=f"{m.name}/{body}")
+                tf.timestamp.seconds, tf.timestamp.nanos = sec, nsec
+                tr, rot = tf.translation, tf.rotation
+                tr.x, tr.y, tr.z = p[0], p[1], p[2]
+                rot.x, rot.y, rot.z, rot.w = p[3], p[4], p[5], p[6]
+        yield ns, msg.SerializeToString()
         start = stop
 
 
-def _end_point_stream(path: _TrackPath) -> Iterator[tuple[int, bytes]]:
+def _end_point_stream(path: TrackPath) -> Iterator[tuple[int, bytes]]:
     for ns, p in zip(path.ns, path.points, strict=True):
-        pose = {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": _IDENTITY_POSE["orientation"]}
-        yield ns, _dumps({"timestamp": _stamp(ns), "frame_id": TRACK_WORLD_FRAME, "pose": pose})
+        yield ns, PoseInFrame(timestamp=_stamp(ns), frame_id=TRACK_WORLD_FRAME, pose=_at(p)).SerializeToString()
 
 
-def _entity(stamp: dict, eid: str, info: dict[str, str], lines: list | None = None, spheres: list | None = None) -> dict:
-    return {
-        "timestamp": stamp,
-        "frame_id": TRACK_WORLD_FRAME,
-        "id": eid,
-        "lifetime": {"sec": 0, "nsec": 0},  # zero: shown until replaced
-        "frame_locked": False,
-        "metadata": [{"key": k, "value": v} for k, v in info.items()],
-        "lines": lines or [],
-        "spheres": spheres or [],
-        **{k: [] for k in _UNUSED_PRIMITIVES},
-    }
+def _entity(
+    stamp: Timestamp, eid: str, info: dict[str, str], lines: list[LinePrimitive] | None = None,
+    spheres: list[SpherePrimitive] | None = None,
+) -> SceneEntity:
+    return SceneEntity(
+        timestamp=stamp,
+        frame_id=TRACK_WORLD_FRAME,
+        id=eid,
+        lifetime=_FOREVER,
+        frame_locked=False,
+        metadata=[KeyValuePair(key=k, value=v) for k, v in info.items()],
+        lines=lines or [],
+        spheres=spheres or [],
+    )
 
 
-def _line(path: _TrackPath, color: tuple[float, float, float, float]) -> dict:
-    return {
-        "type": 0,  # LINE_STRIP
-        "pose": _IDENTITY_POSE,
-        "thickness": _LINE_THICKNESS,
-        "scale_invariant": False,
-        "points": [{"x": p[0], "y": p[1], "z": p[2]} for p in path.points],
-        "color": _color(color),
-        "colors": [],
-        "indices": [],
-    }
+def _line(path: TrackPath, color: tuple[float, float, float, float]) -> LinePrimitive:
+    return LinePrimitive(
+        type=LinePrimitive.LINE_STRIP,
+        pose=_IDENTITY_POSE,
+        thickness=_LINE_THICKNESS,
+        scale_invariant=False,
+        points=[Point3(x=p[0], y=p[1], z=p[2]) for p in path.points],
+        color=_color(color),
+    )
 
 
 def _scene_update(
-    ns: int, methods: list[_TrackMethod], captured: dict[str, _TrackPath], targets: dict[str, _TrackPath]
+    ns: int, methods: list[TrackMethod], captured: dict[str, TrackPath], targets: dict[str, TrackPath]
 ) -> bytes:
     stamp = _stamp(ns)
     entities = [
@@ -471,46 +348,39 @@ def _scene_update(
                     lines=[_line(p, color)])
             for side, p in m.paths.items()
         ]
-    size = {"x": _TARGET_DIAMETER, "y": _TARGET_DIAMETER, "z": _TARGET_DIAMETER}
+    size = Vector3(x=_TARGET_DIAMETER, y=_TARGET_DIAMETER, z=_TARGET_DIAMETER)
     for side, tg in targets.items():
-        spheres = [
-            {
-                "pose": {"position": {"x": p[0], "y": p[1], "z": p[2]}, "orientation": _IDENTITY_POSE["orientation"]},
-                "size": size,
-                "color": _color(_TARGET_COLOR),
-            }
-            for p in tg.points
-        ]
+        spheres = [SpherePrimitive(pose=_at(p), size=size, color=_color(_TARGET_COLOR)) for p in tg.points]
         info = {"kind": TRACK_TARGETS, "side": side, "times": json.dumps(tg.times)}
         entities.append(_entity(stamp, f"{TRACK_TARGETS}/{side}", info, spheres=spheres))
-    return _dumps({"deletions": [], "entities": entities})
+    return SceneUpdate(deletions=[], entities=entities).SerializeToString()
 
 
+# ---------------------------------------------------------------------------------------------
+# The file
+# ---------------------------------------------------------------------------------------------
 def _tagged(k: int, channel: int, stream: Iterator[tuple[int, bytes]]) -> Iterator[tuple[int, int, int, bytes]]:
     return ((ns, k, channel, data) for ns, data in stream)
 
 
-def _write_track(
-    name: str, meta: dict, methods: list[_TrackMethod], captured: dict[str, _TrackPath],
-    targets: dict[str, _TrackPath], fh: io.BufferedWriter,
-) -> None:
+def _write_track(track: CheckedTrack, fh: BinaryIO) -> None:
+    methods, captured, targets = track.methods, track.captured, track.targets
     w = start_writer(fh)
     w.add_metadata(
         TRACK_META_RECORD,
         {
             "schema": TRACK_SCHEMA,
             "schema_version": str(TRACK_SCHEMA_VERSION),
-            "name": name,
-            "meta": json.dumps(meta, allow_nan=False),
+            "name": track.name,
+            "meta": json.dumps(track.meta, allow_nan=False),
         },
     )
-    tf_schema = w.register_schema(
-        "foxglove.FrameTransforms", "jsonschema", json.dumps(_FRAME_TRANSFORMS_JSON_SCHEMA).encode()
-    )
-    scene_schema = w.register_schema("foxglove.SceneUpdate", "jsonschema", json.dumps(_SCENE_UPDATE_JSON_SCHEMA).encode())
-    pose_schema = w.register_schema("foxglove.PoseInFrame", "jsonschema", json.dumps(_POSE_IN_FRAME_JSON_SCHEMA).encode())
-    streams = [(w.register_channel(TF_TOPIC, "json", tf_schema), _tf_stream(methods))]
-    paths_ch = w.register_channel(PATHS_TOPIC, "json", scene_schema)
+    # Each schema is the FileDescriptorSet of the official type and everything it uses.
+    tf_schema = register_schema(w, FrameTransforms)
+    scene_schema = register_schema(w, SceneUpdate)
+    pose_schema = register_schema(w, PoseInFrame)
+    streams = [(w.register_channel(TF_TOPIC, "protobuf", tf_schema), _tf_stream(methods))]
+    paths_ch = w.register_channel(PATHS_TOPIC, "protobuf", scene_schema)
     firsts = [m.ns[0] for m in methods] + [p.ns[0] for p in captured.values()]
     firsts += [p.ns[0] for m in methods for p in m.paths.values()] + [p.ns[0] for p in targets.values() if p.ns]
     start = min(firsts)
@@ -518,7 +388,7 @@ def _write_track(
     end_points = [(m.name, m.paths) for m in methods] + [(TRACK_CAPTURED, captured)]
     for source, paths in end_points:
         for side, p in paths.items():
-            ch = w.register_channel(f"/{source}/{side}/end_point", "json", pose_schema)
+            ch = w.register_channel(f"/{source}/{side}/end_point", "protobuf", pose_schema)
             streams.append((ch, _end_point_stream(p)))
     # Every stream is in time order: merged, the file is too (equal times keep the channel order above).
     for ns, _, ch, data in heapq.merge(*(_tagged(k, ch, it) for k, (ch, it) in enumerate(streams))):
@@ -551,9 +421,10 @@ def write_track_mcap(path: str | Path, track: dict) -> Path:
     * ``"targets"``: dict side -> ``{"times": (K,), "points": (K, 3)}``, K >= 0: the targets.
 
     A bad dict raises ValueError naming the key (e.g. ``methods.dsmc.body_poses``) before anything is
-    written. Atomic: a temporary file beside ``path``, then a rename. The file holds (JSON messages
-    with Foxglove's jsonschemas; log time = publish time = ``round(t * 1e9)`` ns, and every
-    ``timestamp`` the same time as ``{sec, nsec}``):
+    written (:func:`check_track_doc`). Atomic: a temporary file beside ``path``, then a rename. The
+    file holds protobuf messages of Foxglove's official schemas (foxglove-schemas-protobuf; each
+    channel's schema is the type's ``FileDescriptorSet``); log time = publish time = ``round(t * 1e9)``
+    ns, and every ``timestamp`` the same time as a ``google.protobuf.Timestamp``:
 
     * metadata record ``dsmc.track``: ``schema``, ``schema_version`` (``"1"``), ``name`` and ``meta``
       (the meta dict above as JSON);
@@ -567,8 +438,8 @@ def write_track_mcap(path: str | Path, track: dict) -> Path:
     * ``/<method>/<side>/end_point`` and ``/captured/<side>/end_point`` (``foxglove.PoseInFrame``,
       frame ``world``, identity orientation): one message per path sample.
     """
-    checked = _check_track(track)
-    return write_atomic(path, lambda fh: _write_track(*checked, fh))
+    checked = check_track_doc(track)
+    return write_atomic(path, lambda fh: _write_track(checked, fh))
 
 
 def read_track_mcap_summary(path: str | Path) -> dict[str, Any]:
@@ -602,6 +473,10 @@ __all__ = [
     "PATHS_TOPIC",
     "TRACK_SCHEMA",
     "TRACK_SCHEMA_VERSION",
+    "CheckedTrack",
+    "TrackMethod",
+    "TrackPath",
+    "check_track_doc",
     "read_track_mcap_summary",
     "write_track_mcap",
 ]
