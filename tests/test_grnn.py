@@ -13,9 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
-from pipeline import grnn
+from pipeline import grnn, neighbours
 from pipeline.errors import SchemaError
-from pipeline.grnn import GRNNRegressor, IncrementalKNN, NotFittedError, synthetic_samples
+from pipeline.grnn import GRNNRegressor, NotFittedError, synthetic_samples
+from pipeline.neighbours import IncrementalKNN
 
 
 def _unit(a: np.ndarray) -> np.ndarray:
@@ -46,9 +47,9 @@ def _reference(X, Y, G, w_s, Xq, k, taper, floor, scale):
 @pytest.fixture
 def small_buffers(monkeypatch):
     """Tiny insertion buffers, so a few hundred points cross many tree rebuilds."""
-    monkeypatch.setattr(grnn, "BUFFER_MIN", 4)
-    monkeypatch.setattr(grnn, "BUFFER_MAX", 16)
-    monkeypatch.setattr(grnn, "BUFFER_FRACTION", 0.25)
+    monkeypatch.setattr(neighbours, "BUFFER_MIN", 4)
+    monkeypatch.setattr(neighbours, "BUFFER_MAX", 16)
+    monkeypatch.setattr(neighbours, "BUFFER_FRACTION", 0.25)
 
 
 # -- the estimator against its oracles ---------------------------------------------------------
@@ -238,7 +239,7 @@ def test_index_is_exact_for_any_chunking(cuts, k):
 def test_large_buffer_and_large_batches_stay_exact(monkeypatch):
     # A buffer bigger than K + margin (ranked by the matrix-product formula), split into row blocks,
     # and queries split into blocks by predict_full.
-    monkeypatch.setattr(grnn, "_BRUTE_CELLS", 1000)
+    monkeypatch.setattr(neighbours, "_BRUTE_CELLS", 1000)
     monkeypatch.setattr(grnn, "_QUERY_CHUNK", 64)
     X, Y, G = synthetic_samples(900, 3, seed=40)
     Q, _, _ = synthetic_samples(300, 3, seed=41)
@@ -602,8 +603,9 @@ def test_corrupt_and_hostile_files_are_refused(tmp_path):
 
 
 # -- layering and speed ------------------------------------------------------------------------
-def test_grnn_imports_only_numpy_scipy_and_the_base_modules():
-    tree = ast.parse(Path(grnn.__file__).read_text(encoding="utf-8"))
+def _imports(module) -> set[str]:
+    """The modules ``module``'s source imports, outside the standard library."""
+    tree = ast.parse(Path(module.__file__).read_text(encoding="utf-8"))
     roots = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -611,8 +613,12 @@ def test_grnn_imports_only_numpy_scipy_and_the_base_modules():
         elif isinstance(node, ast.ImportFrom):
             roots.add(node.module or "")
     stdlib = {"__future__", "json", "math", "numbers", "time", "collections", "dataclasses", "pathlib", "typing"}
-    third = {r for r in roots if r.split(".")[0] not in stdlib}
-    assert third == {"numpy", "scipy.spatial", "pipeline.errors", "pipeline.types"}
+    return {r for r in roots if r.split(".")[0] not in stdlib}
+
+
+def test_grnn_imports_only_numpy_scipy_and_the_base_modules():
+    assert _imports(grnn) == {"numpy", "pipeline.errors", "pipeline.neighbours", "pipeline.types"}
+    assert _imports(neighbours) == {"numpy", "scipy.spatial"}
 
 
 def test_benchmark_reports_latency_and_throughput():
