@@ -387,11 +387,109 @@ def bench_step(
     return out
 
 
+def synthetic_samples(n: int, n_state: int, n_out: int | None = None, seed: int = 0) -> tuple[Any, Any, Any]:
+    """Random map samples shaped like the DSMC's (the GRNN's benchmarks and tests): joints uniform in [-1, 1] rad,
+    directions and outputs uniform on their unit spheres, gains uniform in [0.1, 0.7] m/rad.
+
+    Returns:
+        ``X (n, n_state + 3)``, ``Y (n, n_out)``, ``G (n,)``, float64; ``n_out`` defaults to ``n_state``.
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    n_out = n_state if n_out is None else n_out
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    X = np.hstack([rng.uniform(-1.0, 1.0, (n, n_state)), d])
+    Y = rng.normal(size=(n, n_out))
+    Y /= np.linalg.norm(Y, axis=1, keepdims=True)
+    return X, Y, rng.uniform(0.1, 0.7, n)
+
+
+def benchmark_query(
+    n_samples: int = 60_000, n_state: int = 7, n_neighbors: int = 40, n_queries: int = 2, repeats: int = 2000,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Latency of ``GRNNRegressor.predict_full`` on ``n_queries`` rows (2: both arms) over a fitted synthetic map.
+
+    Returns:
+        ``median_us``, ``p99_us`` (per call, microseconds), ``kneighbors_median_us`` (the search alone),
+        ``fit_s`` (one tree over all samples, seconds) and ``bytes_per_sample``, with the sizes.
+    """
+    import numpy as np
+
+    from pipeline.grnn import GRNNRegressor
+
+    X, Y, G = synthetic_samples(n_samples, n_state, seed=seed)
+    Q, _, _ = synthetic_samples(n_queries * repeats, n_state, seed=seed + 1)
+    est = GRNNRegressor(n_neighbors=n_neighbors)
+    t0 = time.perf_counter()
+    est.fit(X, Y, G)
+    fit_s = time.perf_counter() - t0
+    for i in range(min(50, repeats)):  # warm the caches
+        est.predict_full(Q[i * n_queries : (i + 1) * n_queries])
+
+    def timed(fn) -> np.ndarray:
+        out = np.empty(repeats)
+        for i in range(repeats):
+            q = Q[i * n_queries : (i + 1) * n_queries]
+            t = time.perf_counter()
+            fn(q)
+            out[i] = time.perf_counter() - t
+        return out
+
+    lat = timed(est.predict_full)
+    knn = timed(est.kneighbors)
+    return {
+        "n_samples": n_samples,
+        "n_state": n_state,
+        "n_neighbors": n_neighbors,
+        "rows": n_queries,
+        "median_us": float(np.median(lat) * 1e6),
+        "p99_us": float(np.percentile(lat, 99) * 1e6),
+        "kneighbors_median_us": float(np.median(knn) * 1e6),
+        "fit_s": fit_s,
+        "bytes_per_sample": est.nbytes_per_sample(),
+    }
+
+
+def benchmark_insert(n_samples: int = 60_000, n_state: int = 7, chunk: int = 1, seed: int = 0) -> dict[str, Any]:
+    """Throughput of growing a synthetic map from empty: ``insert`` per sample (``chunk=1``), or ``partial_fit``
+    in chunks.
+
+    Returns:
+        ``points_per_s``, ``seconds``, ``rebuilds`` (of the kd-tree) and ``bytes_per_sample`` (before
+        ``compact``), with the sizes.
+    """
+    from pipeline.grnn import GRNNRegressor
+
+    X, Y, G = synthetic_samples(n_samples, n_state, seed=seed)
+    est = GRNNRegressor()
+    t0 = time.perf_counter()
+    if chunk == 1:
+        for i in range(n_samples):
+            est.insert(X[i], Y[i], G[i])
+    else:
+        for s in range(0, n_samples, chunk):
+            est.partial_fit(X[s : s + chunk], Y[s : s + chunk], G[s : s + chunk])
+    dt = time.perf_counter() - t0
+    return {
+        "n_samples": n_samples,
+        "n_state": n_state,
+        "chunk": chunk,
+        "seconds": dt,
+        "points_per_s": n_samples / dt,
+        "rebuilds": est.tree_.n_rebuilds,
+        "bytes_per_sample": est.nbytes_per_sample(),
+    }
+
+
 def bench_map(
     cfg: Config, *, character: str | None = None, samples: int = 60000, queries: int = 2000,
     learn_samples: int = 10000, models: str | None = None,
 ) -> dict[str, Any]:
-    """The learned map's costs on a real character: query latency, learning throughput, memory.
+    """The learned map's costs on a real character: query latency, learning throughput, memory; and the
+    GRNN's own on a synthetic map.
 
     * ``query``: one ``predict_full`` for both arms (a 2-row batch, as the controller asks it) over the
       cached naive map of ``samples`` samples, at random postures within the limits and random
@@ -403,6 +501,10 @@ def bench_map(
       its answer with the direction asked (see :func:`_direction_quality`): how much a faster, approximate
       search costs in pointing.
     * ``memory``: bytes per stored sample held in memory (arrays and index) and on disk (the ``.npz``).
+    * ``synthetic``: the GRNN alone, on random samples (:func:`synthetic_samples`) of ``samples`` samples
+      (what the index's tuning in pipeline.neighbours was measured with): ``query``, :func:`benchmark_query`
+      for 6 and 7 joints (``queries`` calls each); ``insert``, :func:`benchmark_insert` one by one and in
+      chunks of 256.
     """
     import dataclasses
 
@@ -465,6 +567,10 @@ def bench_map(
     out["memory"] = {
         "bytes_per_sample": model.nbytes_per_sample(),
         "file_bytes_per_sample": Path(info["path"]).stat().st_size / model.n_samples_,
+    }
+    out["synthetic"] = {
+        "query": [benchmark_query(samples, n_state, lc.n_neighbors, repeats=queries) for n_state in (6, 7)],
+        "insert": [benchmark_insert(samples, chunk=chunk) for chunk in (1, 256)],
     }
     out["machine"] = _machine()
     return out

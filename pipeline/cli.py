@@ -141,7 +141,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("map", parents=[common], help="learned map: query latency, learning throughput, memory")
     b.add_argument("--character", metavar="NAME")
-    b.add_argument("--samples", type=int, default=60000, help="size of the (cached) naive map that is queried")
+    b.add_argument(
+        "--samples", type=int, default=60000, help="size of the (cached) naive map that is queried, and of the synthetic map"
+    )
     b.add_argument("--queries", type=int, default=2000, help="timed queries (each: both arms)")
     b.add_argument("--learn-samples", type=int, default=10000, help="samples learned afresh per learner, timed")
     b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
@@ -386,6 +388,14 @@ def cmd_bench(args: argparse.Namespace) -> int:
             )
         for learner, r in result["learn"].items():
             print(f"learning ({learner}): {r['samples_per_s']:.0f} samples/s, {r['candidates_per_s']:.0f} candidates/s")
+        for r in result["synthetic"]["query"]:
+            print(
+                f"GRNN alone, synthetic map ({r['n_samples']} samples, {r['n_state']} joints): predict_full median "
+                f"{r['median_us']:.0f} us, p99 {r['p99_us']:.0f} us, search {r['kneighbors_median_us']:.0f} us; "
+                f"{r['bytes_per_sample']:.0f} B/sample"
+            )
+        for r in result["synthetic"]["insert"]:
+            print(f"GRNN alone, growing a synthetic map in chunks of {r['chunk']}: {r['points_per_s']:.0f} samples/s")
     else:
         raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track, batch")
     if args.json:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import math
 import numbers
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -864,95 +863,3 @@ def _unit_rows(A: np.ndarray) -> np.ndarray:
     """Rows scaled to unit length; all-zero rows stay zero."""
     nrm = np.sqrt(np.einsum("mn,mn->m", A, A))[:, None]
     return np.divide(A, nrm, out=np.zeros_like(A), where=nrm > 0)
-
-
-# -- benchmarks ------------------------------------------------------------------------------
-def synthetic_samples(
-    n: int, n_state: int, n_out: int | None = None, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Random samples shaped like the DSMC's: joints uniform in [-1, 1] rad, directions and outputs uniform
-    on their unit spheres, gains uniform in [0.1, 0.7] m/rad. Returns ``X (n, n_state + 3)``, ``Y (n, n_out)``,
-    ``G (n,)``; ``n_out`` defaults to ``n_state``."""
-    rng = np.random.default_rng(seed)
-    n_out = n_state if n_out is None else n_out
-    d = rng.normal(size=(n, SENSORY_DIM))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    X = np.hstack([rng.uniform(-1.0, 1.0, (n, n_state)), d])
-    Y = rng.normal(size=(n, n_out))
-    Y /= np.linalg.norm(Y, axis=1, keepdims=True)
-    return X, Y, rng.uniform(0.1, 0.7, n)
-
-
-def benchmark_query(
-    n_samples: int = 60_000,
-    n_state: int = 7,
-    n_neighbors: int = 40,
-    n_queries: int = 2,
-    repeats: int = 2000,
-    seed: int = 0,
-) -> dict[str, float]:
-    """Latency of ``predict_full`` on ``n_queries`` rows (2: both arms) over a fitted synthetic map.
-
-    Returns ``median_us``, ``p99_us`` (per call), ``kneighbors_median_us`` (the search alone), ``fit_s``
-    (one tree over all samples) and ``bytes_per_sample``.
-    """
-    X, Y, G = synthetic_samples(n_samples, n_state, seed=seed)
-    Q, _, _ = synthetic_samples(n_queries * repeats, n_state, seed=seed + 1)
-    est = GRNNRegressor(n_neighbors=n_neighbors)
-    t0 = time.perf_counter()
-    est.fit(X, Y, G)
-    fit_s = time.perf_counter() - t0
-    for i in range(min(50, repeats)):  # warm the caches
-        est.predict_full(Q[i * n_queries : (i + 1) * n_queries])
-    def timed(fn) -> np.ndarray:
-        out = np.empty(repeats)
-        for i in range(repeats):
-            q = Q[i * n_queries : (i + 1) * n_queries]
-            t = time.perf_counter()
-            fn(q)
-            out[i] = time.perf_counter() - t
-        return out
-
-    lat = timed(est.predict_full)
-    knn = timed(est.kneighbors)
-    return {
-        "n_samples": float(n_samples),
-        "n_state": float(n_state),
-        "median_us": float(np.median(lat) * 1e6),
-        "p99_us": float(np.percentile(lat, 99) * 1e6),
-        "kneighbors_median_us": float(np.median(knn) * 1e6),
-        "fit_s": fit_s,
-        "bytes_per_sample": est.nbytes_per_sample(),
-    }
-
-
-def benchmark_insert(n_samples: int = 60_000, n_state: int = 7, chunk: int = 1, seed: int = 0) -> dict[str, float]:
-    """Throughput of growing a map from empty: ``insert`` per sample (``chunk=1``), or ``partial_fit`` in chunks.
-
-    Returns ``points_per_s``, ``seconds``, ``rebuilds`` and ``bytes_per_sample`` (before ``compact``).
-    """
-    X, Y, G = synthetic_samples(n_samples, n_state, seed=seed)
-    est = GRNNRegressor()
-    t0 = time.perf_counter()
-    if chunk == 1:
-        for i in range(n_samples):
-            est.insert(X[i], Y[i], G[i])
-    else:
-        for s in range(0, n_samples, chunk):
-            est.partial_fit(X[s : s + chunk], Y[s : s + chunk], G[s : s + chunk])
-    dt = time.perf_counter() - t0
-    return {
-        "n_samples": float(n_samples),
-        "chunk": float(chunk),
-        "seconds": dt,
-        "points_per_s": n_samples / dt,
-        "rebuilds": float(est.tree_.n_rebuilds),
-        "bytes_per_sample": est.nbytes_per_sample(),
-    }
-
-
-if __name__ == "__main__":
-    for ns in (6, 7):
-        print(benchmark_query(n_state=ns))
-    print(benchmark_insert(chunk=1))
-    print(benchmark_insert(chunk=256))

@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
-# kd-tree and buffer tuning, measured at N = 60k in 9-10 D with K = 40 (pipeline.grnn.benchmark_query).
-# With the points in leaf order (IncrementalKNN), a leaf of 64 queries about
+# kd-tree and buffer tuning, measured at N = 60k in 9-10 D with K = 40 (``dsmc bench map``'s synthetic map,
+# pipeline.bench.benchmark_query). With the points in leaf order (IncrementalKNN), a leaf of 64 queries about
 # 35% faster than scipy's default 16 (and 10-15% faster than 32; 96-192 is no better); sliding-midpoint
 # builds are about 30% faster than balanced ones and query as fast or faster. The newest points wait in a
 # brute-force buffer of at most BUFFER_MAX rows (about 30 us for a 2-row query at 2048 rows) and the tree is

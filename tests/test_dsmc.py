@@ -107,3 +107,10 @@ def test_bench_step_and_map_json(tmp_path):
     assert by_eps[0.0]["alignment_mean"] > 0.5
     for r in by_eps.values():
         assert r["median_us"] > 0 and abs(r["alignment_mean"] - by_eps[0.0]["alignment_mean"]) < 0.05
+    # The GRNN alone on a synthetic map of the same size (what the index's tuning was measured with).
+    assert [(q["n_samples"], q["n_state"]) for q in d["synthetic"]["query"]] == [(500, 6), (500, 7)]
+    for q in d["synthetic"]["query"]:
+        assert q["median_us"] > 0 and q["p99_us"] >= q["median_us"] and q["bytes_per_sample"] > 0
+    assert [i["chunk"] for i in d["synthetic"]["insert"]] == [1, 256]
+    for i in d["synthetic"]["insert"]:
+        assert i["rebuilds"] >= 1 and i["points_per_s"] > 0

@@ -14,8 +14,9 @@ from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
 from pipeline import grnn, neighbours
+from pipeline.bench import synthetic_samples
 from pipeline.errors import SchemaError
-from pipeline.grnn import GRNNRegressor, NotFittedError, synthetic_samples
+from pipeline.grnn import GRNNRegressor, NotFittedError
 from pipeline.neighbours import IncrementalKNN
 
 
@@ -602,7 +603,7 @@ def test_corrupt_and_hostile_files_are_refused(tmp_path):
         GRNNRegressor().save(tmp_path / "empty.npz")
 
 
-# -- layering and speed ------------------------------------------------------------------------
+# -- layering ----------------------------------------------------------------------------------
 def _imports(module) -> set[str]:
     """The modules ``module``'s source imports, outside the standard library."""
     tree = ast.parse(Path(module.__file__).read_text(encoding="utf-8"))
@@ -620,13 +621,3 @@ def test_grnn_imports_only_numpy_scipy_and_the_base_modules():
     assert _imports(grnn) == {"numpy", "pipeline.errors", "pipeline.neighbours", "pipeline.types"}
     assert _imports(neighbours) == {"numpy", "scipy.spatial"}
 
-
-def test_benchmark_reports_latency_and_throughput():
-    for n_state in (6, 7):
-        q = grnn.benchmark_query(n_samples=60_000, n_state=n_state, repeats=300)
-        print(f"\nGRNN 2-row query, N=60k, n_state={n_state}, K=40: median {q['median_us']:.0f} us, "
-              f"p99 {q['p99_us']:.0f} us, {q['bytes_per_sample']:.0f} B/sample")
-        assert q["median_us"] > 0 and q["p99_us"] >= q["median_us"]
-    ins = grnn.benchmark_insert(n_samples=5000, n_state=7, chunk=1)
-    print(f"GRNN insert one by one: {ins['points_per_s']:.0f} points/s")
-    assert ins["rebuilds"] >= 1
