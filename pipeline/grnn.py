@@ -1,7 +1,8 @@
-"""The GRNN sensory-motor map (dsmc.md §3): K-NN-truncated Nadaraya–Watson regression, exact incremental k-NN."""
+"""The GRNN sensory-motor map (dsmc.md §3): K-NN-truncated Nadaraya–Watson regression over exact k-NN."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import numbers
@@ -38,16 +39,6 @@ PARAM_NAMES = (
     "confidence_min",
     "normalize_output",
 )
-_DEFAULTS: dict[str, Any] = {
-    "n_neighbors": 40,
-    "taper": 2.0,
-    "sigma_floor": 1e-6,
-    "state_scale": 1.0,
-    "sensory_scale": 1.0,
-    "n_state": None,
-    "confidence_min": 0.05,
-    "normalize_output": True,
-}
 
 
 class NotFittedError(ValueError, AttributeError):
@@ -94,12 +85,31 @@ class _Resolved:
 
 @dataclass(frozen=True)
 class _LeafOutputs:
-    """Per-sample arrays reordered as the tree's points (row p is tree point p), for :meth:`GRNNRegressor.predict_direction`."""
+    """Per-sample arrays in tree point order (row p is tree point p), for :meth:`GRNNRegressor.predict_direction`."""
 
     index: IncrementalKNN  # the index they were taken from (held, so that identity cannot be reused)
     n_rebuilds: int  # ... at this rebuild of it
     #: ``(n_tree, n_out + 2 [+ 1])``: ``[pi y, pi, pi |y|]`` and, with gains, ``pi g``
     table: np.ndarray
+
+
+def kernel_weights(d2: np.ndarray, taper: float, sigma_floor: float) -> np.ndarray:
+    """The §3.2 kernel's weights of each query's K nearest samples, before their π_i (see :class:`GRNNRegressor`):
+    ``exp(taper (d_(1)^2 - d_i^2) / max(d_(K)^2, sigma_floor))``: the nearest weighs 1, the K-th e^-taper or more.
+
+    Args:
+        d2: ``(M, K)`` float64 squared W-distances of each row's K nearest, ascending along a row; or one
+            row ``(K,)`` (its bandwidth then in Python floats: the same operations, fewer array calls).
+        taper: c >= 0. sigma_floor: > 0, a squared W-distance.
+
+    Returns:
+        a new float64 array of ``d2``'s shape, in ``(0, 1]``.
+    """
+    if d2.ndim == 1:
+        t = d2[0] - d2
+        t *= taper / max(float(d2[-1]), sigma_floor)
+        return np.exp(t, out=t)
+    return np.exp((d2[:, :1] - d2) * (taper / np.maximum(d2[:, -1:], sigma_floor)))
 
 
 class GRNNRegressor:
@@ -373,12 +383,25 @@ class GRNNRegressor:
         if not (isinstance(eps, numbers.Real) and math.isfinite(eps) and eps >= 0):
             raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
         r = self._resolved()
-        Zq = self._check_query(Xq, r)
-        m = Zq.shape[0]
-        if m <= _QUERY_CHUNK:
-            return self._predict_block(Zq, r, eps)
-        blocks = [self._predict_block(Zq[s : s + _QUERY_CHUNK], r, eps) for s in range(0, m, _QUERY_CHUNK)]
-        return Prediction(*(np.concatenate(parts) for parts in zip(*blocks, strict=True)))
+        return self._predict_scaled(self._check_query(Xq, r), r, eps)[0]
+
+    def predict_scaled(self, Z: np.ndarray) -> tuple[Prediction, np.ndarray]:
+        """The learners' query: :meth:`predict_full` (exact search) of scaled queries, and each row's K-th radius.
+
+        A learner answers a chunk of candidates in one search, then stores some of them; it needs each
+        answer's K-th-neighbour radius to tell which answers a newly stored sample can have changed.
+
+        Args:
+            Z: ``(M, n_features)`` float64, C-contiguous, finite (trusted: not checked): queries ξ = [joint
+                state (rad), unit direction] times ``scale_`` (the index's coordinates). ``Z = Xq * scale_``
+                gives ``predict_full(Xq)`` bit for bit (the same product).
+
+        Returns:
+            ``(prediction, r2)``: the :class:`Prediction` of the M rows, and ``(M,)`` float64 squared
+            W-distances of each row's K-th nearest sample (K = ``min(n_neighbors, n_samples_)``).
+        """
+        self._check_fitted()
+        return self._predict_scaled(Z, self._resolved(), 0.0)
 
     def predict_direction(
         self, Xq: np.ndarray, eps: float = 0.0, *, gain: bool = False
@@ -390,8 +413,8 @@ class GRNNRegressor:
         :meth:`predict_full` spends more on checks, exact re-ranking and outputs the controller never reads
         than on the search. Here the inputs are trusted (the controller builds them: finite joint angles
         and a unit direction), the tree is searched once, and the outputs are read from copies stored in
-        the tree's leaf order. The answer is :meth:`predict_full`'s (up to which of several samples tied at
-        the same distance is kept).
+        the tree's leaf order. The answer is :meth:`predict_full`'s up to rounding (about 1e-15) and to
+        which of several samples tied at the same distance is kept.
 
         Args:
             Xq: ``(M, n_features)`` float64 queries ξ = [joint state (rad), unit direction]; M = 1 or 2.
@@ -409,84 +432,30 @@ class GRNNRegressor:
             return p.y, p.fallback, (p.gain if gain else None)
         leaf = self._leaf_outputs()
         Z = Xq if r.identity else Xq * r.scale
-        n_out = self.n_outputs_
-        if Z.shape[0] == 1:
-            return self._direction_one(Z[0], r, leaf, eps, gain)
-        d, pos = index.tree.query(Z, k=r.k, eps=eps)  # type: ignore[union-attr]
-        d2 = d * d
-        h = np.maximum(d2[:, -1:], r.sigma_floor)
-        w = np.exp((d2[:, :1] - d2) * (r.taper / h))
-        sums = np.matmul(w[:, None, :], leaf.table[pos])[:, 0]
-        num = sums[:, :n_out]
-        norm = np.sqrt(np.einsum("mn,mn->m", num, num))
-        # conf = norm / den_abs < confidence_min, without dividing (den_abs > 0: the nearest weighs its pi)
-        fallback = norm < r.confidence_min * sums[:, n_out + 1]
-        if r.normalize_output:
-            y = num / np.where(norm > 0, norm, 1.0)[:, None]
-        else:
-            y = num / sums[:, n_out, None]
-        for i in np.flatnonzero(fallback):
-            y[i] = self._nearest_output(int(pos[i, 0]), r)
-        g = None
-        if gain:
-            g = sums[:, n_out + 2] / sums[:, n_out] if self._g is not None else np.full(Z.shape[0], np.nan)
-        return y, fallback, g
+        d, pos = index.tree.query(Z[0] if Z.shape[0] == 1 else Z, k=r.k, eps=eps)  # type: ignore[union-attr]
+        return self._estimate_leaf(d * d, pos, r, leaf, gain)
 
-    def _direction_one(
-        self, z: np.ndarray, r: _Resolved, leaf: _LeafOutputs, eps: float, gain: bool
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """:meth:`predict_direction` for one row ``z`` (scaled): the fewest array operations, the rest in floats."""
-        n_out = self.n_outputs_
-        d, pos = self._index.tree.query(z, k=r.k, eps=eps)  # type: ignore[union-attr]
-        d2 = d * d
-        t = d2[0] - d2
-        t *= r.taper / max(float(d2[-1]), r.sigma_floor)
-        sums = np.exp(t, out=t) @ leaf.table[pos]
-        s = sums.tolist()
-        norm = math.sqrt(math.fsum(v * v for v in s[:n_out]))
-        fallback = norm < r.confidence_min * s[n_out + 1]
-        if fallback:
-            y = self._nearest_output(int(pos[0]), r)[None]
-        else:
-            y = sums[None, :n_out] / (norm if r.normalize_output else s[n_out])
-        g = None
-        if gain:
-            g = np.array([s[n_out + 2] / s[n_out] if self._g is not None else math.nan])
-        return y, np.array([fallback]), g
+    def _predict_scaled(self, Zq: np.ndarray, r: _Resolved, eps: float) -> tuple[Prediction, np.ndarray]:
+        """Search and estimate scaled queries ``Zq`` ``(M, n_features)``, in blocks of at most _QUERY_CHUNK rows;
+        the :class:`Prediction` and ``(M,)`` squared K-th distances."""
+        m = Zq.shape[0]
+        if m <= _QUERY_CHUNK:
+            d2, idx = self._index.query(Zq, min(r.k, self.n_samples_), eps)
+            return self._estimate(d2, idx, r), d2[:, -1]
+        blocks = [self._predict_scaled(Zq[s : s + _QUERY_CHUNK], r, eps) for s in range(0, m, _QUERY_CHUNK)]
+        parts = zip(*(p for p, _ in blocks), strict=True)
+        return Prediction(*(np.concatenate(c) for c in parts)), np.concatenate([r2 for _, r2 in blocks])
 
-    def _nearest_output(self, p: int, r: _Resolved) -> np.ndarray:
-        """The output of tree point ``p`` (unit length if ``normalize_output``): a fallback row's answer."""
-        y = self._y.buf[self._index.leaf_ids()[p]][None]
-        return (_unit_rows(y) if r.normalize_output else y.copy())[0]
-
-    def _leaf_outputs(self) -> _LeafOutputs:
-        """Outputs, weights and gains in the tree's leaf order (rebuilt after the tree is)."""
-        index = self._index
-        cached = getattr(self, "_leaf_cache", None)
-        if cached is not None and cached.index is index and cached.n_rebuilds == index.n_rebuilds:
-            return cached
-        ids = index.leaf_ids()
-        # One weighted row per sample, [pi y, pi, pi |y|, pi g], so that one product with the kernel
-        # weights gives every sum the estimate needs: sum w pi y, sum w pi, sum w pi |y|, sum w pi g.
-        Y = self._y.buf[ids]
-        pi = self._w.buf[ids]
-        cols = [Y * pi[:, None], pi[:, None], (np.sqrt(np.einsum("ij,ij->i", Y, Y)) * pi)[:, None]]
-        if self._g is not None:
-            cols.append((self._g.buf[ids] * pi)[:, None])
-        cached = _LeafOutputs(index=index, n_rebuilds=index.n_rebuilds, table=np.ascontiguousarray(np.hstack(cols)))
-        self._leaf_cache = cached
-        return cached
-
-    def _predict_block(self, Zq: np.ndarray, r: _Resolved, eps: float = 0.0) -> Prediction:
-        k = min(r.k, self.n_samples_)
-        d2, idx = self._index.query(Zq, k, eps)
-        return self._kernel(d2, idx, r)
-
-    def _kernel(self, d2: np.ndarray, idx: np.ndarray, r: _Resolved) -> Prediction:
-        """The estimate from each row's K nearest samples: ``d2``, ``idx`` ``(M, K)`` ascending."""
+    # -- the kernel (dsmc.md §3.2) -------------------------------------------------------------
+    # One weight function (kernel_weights), summed over the gathered neighbours (predict_full, the learners)
+    # or with one product with the leaf-ordered table (the controller). The sums round differently (and one
+    # row's norm is an fsum), so the answers agree to about 1e-15, not bit for bit; each form keeps its own
+    # arithmetic, so that learned maps and tracked motions stay as they are.
+    def _estimate(self, d2: np.ndarray, idx: np.ndarray, r: _Resolved) -> Prediction:
+        """The estimate from each row's K nearest samples: ``d2`` (squared W-distances, ascending) and ``idx``
+        (sample indices), ``(M, K)`` each."""
         m = d2.shape[0]
-        h = np.maximum(d2[:, -1:], r.sigma_floor)
-        w = np.exp((d2[:, :1] - d2) * (r.taper / h))
+        w = kernel_weights(d2, r.taper, r.sigma_floor)
         if not self._unit_weights:
             w *= self._w.buf[idx]
         Yk = self._y.buf[idx]  # (M, k, n_out)
@@ -514,8 +483,65 @@ class GRNNRegressor:
             y = y_raw.copy()
         if fallback.any():
             nearest = self._y.buf[idx[fallback, 0]]
-            y[fallback] = _unit_rows(nearest) if r.normalize_output else nearest
+            y[fallback] = unit_rows(nearest) if r.normalize_output else nearest
         return Prediction(y, y_raw, conf, gain, fallback)
+
+    def _estimate_leaf(
+        self, d2: np.ndarray, pos: np.ndarray, r: _Resolved, leaf: _LeafOutputs, gain: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`predict_direction`'s answer from the tree's search: ``d2`` and tree points ``pos``, ``(M, K)``;
+        or ``(K,)`` for one row, the controller's usual query (the fewest array operations, the rest in floats)."""
+        n_out = self.n_outputs_
+        w = kernel_weights(d2, r.taper, r.sigma_floor)
+        if d2.ndim == 1:
+            sums = w @ leaf.table[pos]
+            s = sums.tolist()
+            norm = math.sqrt(math.fsum(v * v for v in s[:n_out]))
+            fallback = norm < r.confidence_min * s[n_out + 1]
+            if fallback:
+                y = self._nearest_output(int(pos[0]), r)[None]
+            else:
+                y = sums[None, :n_out] / (norm if r.normalize_output else s[n_out])
+            g = np.array([s[n_out + 2] / s[n_out] if self._g is not None else math.nan]) if gain else None
+            return y, np.array([fallback]), g
+        sums = np.matmul(w[:, None, :], leaf.table[pos])[:, 0]
+        num = sums[:, :n_out]
+        norm = np.sqrt(np.einsum("mn,mn->m", num, num))
+        # conf = norm / den_abs < confidence_min, without dividing (den_abs > 0: the nearest weighs its pi)
+        fallback = norm < r.confidence_min * sums[:, n_out + 1]
+        if r.normalize_output:
+            y = num / np.where(norm > 0, norm, 1.0)[:, None]
+        else:
+            y = num / sums[:, n_out, None]
+        for i in np.flatnonzero(fallback):
+            y[i] = self._nearest_output(int(pos[i, 0]), r)
+        g = None
+        if gain:
+            g = sums[:, n_out + 2] / sums[:, n_out] if self._g is not None else np.full(len(y), np.nan)
+        return y, fallback, g
+
+    def _nearest_output(self, p: int, r: _Resolved) -> np.ndarray:
+        """The output of tree point ``p`` (unit length if ``normalize_output``): a fallback row's answer."""
+        y = self._y.buf[self._index.leaf_ids()[p]][None]
+        return (unit_rows(y) if r.normalize_output else y.copy())[0]
+
+    def _leaf_outputs(self) -> _LeafOutputs:
+        """Outputs, weights and gains in the tree's leaf order (rebuilt after the tree is)."""
+        index = self._index
+        cached = getattr(self, "_leaf_cache", None)
+        if cached is not None and cached.index is index and cached.n_rebuilds == index.n_rebuilds:
+            return cached
+        ids = index.leaf_ids()
+        # One weighted row per sample, [pi y, pi, pi |y|, pi g], so that one product with the kernel
+        # weights gives every sum the estimate needs: sum w pi y, sum w pi, sum w pi |y|, sum w pi g.
+        Y = self._y.buf[ids]
+        pi = self._w.buf[ids]
+        cols = [Y * pi[:, None], pi[:, None], (np.sqrt(np.einsum("ij,ij->i", Y, Y)) * pi)[:, None]]
+        if self._g is not None:
+            cols.append((self._g.buf[ids] * pi)[:, None])
+        cached = _LeafOutputs(index=index, n_rebuilds=index.n_rebuilds, table=np.ascontiguousarray(np.hstack(cols)))
+        self._leaf_cache = cached
+        return cached
 
     # -- memory ------------------------------------------------------------------------------
     def nbytes(self) -> int:
@@ -734,6 +760,9 @@ class GRNNRegressor:
         self._index.add(X if r.identity else X * r.scale)
 
 
+# The constructor's defaults: __repr__ shows only the parameters that differ from them.
+_DEFAULTS: dict[str, Any] = {name: p.default for name, p in inspect.signature(GRNNRegressor).parameters.items()}
+
 
 # -- validation helpers ----------------------------------------------------------------------
 def _as_matrix(A: Any, name: str) -> np.ndarray:
@@ -859,7 +888,9 @@ def _params_json(params: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _unit_rows(A: np.ndarray) -> np.ndarray:
-    """Rows scaled to unit length; all-zero rows stay zero."""
+def unit_rows(A: np.ndarray) -> np.ndarray:
+    """``A`` ``(M, n)`` float64 with its rows scaled to unit length (a new array); all-zero rows stay zero."""
     nrm = np.sqrt(np.einsum("mn,mn->m", A, A))[:, None]
     return np.divide(A, nrm, out=np.zeros_like(A), where=nrm > 0)
+
+

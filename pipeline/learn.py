@@ -17,7 +17,7 @@ import numpy as np
 import pipeline
 from pipeline.config import LearnConfig, learn_rules
 from pipeline.errors import ConfigError, InputError, SchemaError
-from pipeline.grnn import GRNNRegressor
+from pipeline.grnn import GRNNRegressor, unit_rows
 from pipeline.sim.character import SIDES, Character
 from pipeline.types import write_bytes_atomic
 
@@ -92,42 +92,6 @@ def mirror_direction(side_from: str, side_to: str, d: np.ndarray) -> np.ndarray:
     return d * MIRROR if side_from != side_to else d
 
 
-def _unit_rows(A: np.ndarray) -> np.ndarray:
-    """Rows scaled to unit length; all-zero rows stay zero (the same arithmetic as pipeline.grnn's)."""
-    nrm = np.sqrt(np.einsum("mn,mn->m", A, A))[:, None]
-    return np.divide(A, nrm, out=np.zeros_like(A), where=nrm > 0)
-
-
-def _answers(model: GRNNRegressor, Z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The map's unit answers for scaled queries, and each query's squared K-th-neighbour distance.
-
-    This is ``model.predict(Z / model.scale_)``, bit for bit (the same arithmetic as
-    ``GRNNRegressor._predict_block``, for unit sample weights), from one index search: the learners need
-    the K-th-neighbour radius as well, to tell which batched answers a newly stored sample has changed.
-
-    Args:
-        Z: ``(M, n + 3)`` float64, C-contiguous: queries [q (rad), unit ds] times ``model.scale_``.
-
-    Returns:
-        ``(u, r2)``: ``(M, n)`` unit joint directions and ``(M,)`` squared W-distances of the K-th neighbour.
-    """
-    d2, idx = model.tree_.query(Z, min(model.n_neighbors, model.n_samples_))
-    h = np.maximum(d2[:, -1:], model.sigma_floor)
-    w = np.exp((d2[:, :1] - d2) * (model.taper / h))
-    Yk = model.Y_[idx]
-    num = np.einsum("mk,mkn->mn", w, Yk)
-    den = w.sum(axis=1)
-    num_norm = np.sqrt(np.einsum("mn,mn->m", num, num))
-    conf = np.divide(num_norm, den, out=np.zeros(Z.shape[0]), where=den > 0)
-    np.minimum(conf, 1.0, out=conf)
-    nz = num_norm[:, None]
-    u = np.divide(num, nz, out=np.zeros_like(num), where=nz > 0)
-    fallback = conf < model.confidence_min
-    if fallback.any():
-        u[fallback] = _unit_rows(Yk[fallback, 0])
-    return u, d2[:, -1]
-
-
 def _cos_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise cosine of the angle between ``a`` and unit ``b`` ``(M, 3)``; -1 where ``a`` is shorter than _TINY."""
     na = np.sqrt(np.einsum("mi,mi->m", a, a))
@@ -170,7 +134,7 @@ def _draw_block(body: Character, cfg: LearnConfig, rng: np.random.Generator) -> 
         # dsmc.md §4.2: a step covariance shrinking near the limits makes the map's conditional mean
         # a weighted pseudo-inverse that keeps away from them (§3.7).
         z *= np.minimum(y - lo, hi - y) / (0.5 * (hi - lo)) + 0.05
-    step = cfg.step_rad * _unit_rows(z)
+    step = cfg.step_rad * unit_rows(z)
     # Clipped, not redrawn: near a limit the samples only hold inward motion of that joint (§4.1).
     dy = np.clip(y + step, lo, hi) - y
     s = body.fk_many(cfg.side, np.vstack([y, y + dy]))
@@ -277,7 +241,8 @@ def learn_map(
             if scale is None:
                 scale = np.asarray(model.scale_)
             Z = X * scale  # what the index stores for X (the same product, so the same bits)
-            uhat, r2 = _answers(model, Z)
+            pred, r2 = model.predict_scaled(Z)  # r2: each answer's squared K-th-neighbour radius
+            uhat = pred.y
             if active:
                 probe = np.clip(block.y[sl] + cfg.step_rad * uhat, arm.lower, arm.upper)
                 score = _cos_rows(body.fk_many(cfg.side, probe) - block.s0[sl], X[:, arm.n :])
@@ -305,7 +270,7 @@ def learn_map(
                 s = score[j]
                 if stale[j]:
                     recomputed += 1
-                    uh, _ = _answers(model, Z[j : j + 1])
+                    uh = model.predict_scaled(Z[j : j + 1])[0].y
                     if active:
                         q1 = np.clip(block.y[pos + j] + cfg.step_rad * uh[0], arm.lower, arm.upper)
                         s = _cos_rows((body.fk(cfg.side, q1) - block.s0[pos + j])[None], X[j : j + 1, arm.n :])[0]
@@ -404,7 +369,7 @@ def map_quality(
     arm = character.arm(side)
     rng = np.random.default_rng(seed)
     q = rng.uniform(arm.lower, arm.upper, (pairs, arm.n))
-    d = _unit_rows(rng.standard_normal((pairs, 3)))
+    d = unit_rows(rng.standard_normal((pairs, 3)))
     pred = model.predict_full(np.hstack([q, mirror_direction(side, map_side or side, d)]))
     q1 = np.clip(q + step * pred.y, arm.lower, arm.upper)
     s = character.fk_many(side, np.vstack([q, q1]))

@@ -16,7 +16,7 @@ from numpy.testing import assert_allclose, assert_array_equal
 from pipeline import grnn, neighbours
 from pipeline.bench import synthetic_samples
 from pipeline.errors import SchemaError
-from pipeline.grnn import GRNNRegressor, NotFittedError
+from pipeline.grnn import GRNNRegressor, NotFittedError, kernel_weights
 from pipeline.neighbours import IncrementalKNN
 
 
@@ -328,6 +328,45 @@ def test_the_controllers_query_falls_back_to_the_nearest_output():
         assert_allclose(np.abs(y), np.abs(U[: len(rows)]), atol=1e-15)
 
 
+def test_the_learners_query_is_predict_full_with_the_kth_radius(monkeypatch):
+    # Bit for bit: the learners decide what to store from these answers, and must learn the map that
+    # predict_full then answers with. A map still growing, fallback rows, weights and outputs not 1.
+    rng = np.random.default_rng(90)
+    X, Y, G = synthetic_samples(700, 5, seed=90)
+    Y = Y * rng.uniform(0.5, 2.0, (len(Y), 1))
+    w = rng.uniform(0.5, 3.0, len(X))
+    est = GRNNRegressor(n_neighbors=12, state_scale=[1, 2, 0.5, 1, 1], sensory_scale=1.5, confidence_min=0.3)
+    for s in range(0, 700, 100):
+        est.partial_fit(X[s : s + 100], Y[s : s + 100], G[s : s + 100], sample_weight=w[s : s + 100])
+    assert 0 < est.tree_.n_tree < est.n_samples_
+    Q, _, _ = synthetic_samples(80, 5, seed=91)
+    Z = Q * est.scale_
+    full = est.predict_full(Q)
+    assert full.fallback.any() and not full.fallback.all()
+    pred, r2 = est.predict_scaled(Z)
+    for a, b in zip(full, pred, strict=True):
+        assert_array_equal(a, b)
+    assert_array_equal(r2, est.tree_.query(Z, 12)[0][:, -1])
+    monkeypatch.setattr(grnn, "_QUERY_CHUNK", 16)  # ... and in blocks
+    blocked, r2_blocked = est.predict_scaled(Z)
+    for a, b in zip(pred, blocked, strict=True):
+        assert_array_equal(a, b)
+    assert_array_equal(r2, r2_blocked)
+
+
+def test_kernel_weights_of_one_row_are_those_of_a_batch():
+    # The controller's lone row takes the bandwidth in Python floats: the same weights, bit for bit.
+    d2 = np.sort(np.random.default_rng(92).uniform(0.0, 2.0, (50, 40)), axis=1)
+    d2[:, 0] = 0.0
+    d2[1] = 0.0  # every neighbour on the query: the floor keeps the bandwidth positive
+    for taper in (0.0, 2.0, 37.0):
+        W = kernel_weights(d2, taper, 1e-6)
+        assert_array_equal(np.vstack([kernel_weights(row, taper, 1e-6) for row in d2]), W)
+        assert_array_equal(W[:, 0], 1.0)  # the nearest weighs 1 ...
+        assert_allclose(W[2:, -1], np.exp(-taper), rtol=1e-13)  # ... and the K-th exp(-taper)
+        assert_array_equal(W[1], 1.0)
+
+
 def test_confidence_is_a_resultant_length():
     X, Y, G = synthetic_samples(2000, 4, seed=53)
     Q, _, _ = synthetic_samples(200, 4, seed=54)
@@ -613,11 +652,10 @@ def _imports(module) -> set[str]:
             roots |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
             roots.add(node.module or "")
-    stdlib = {"__future__", "json", "math", "numbers", "time", "collections", "dataclasses", "pathlib", "typing"}
+    stdlib = {"__future__", "json", "inspect", "math", "numbers", "collections", "dataclasses", "pathlib", "typing"}
     return {r for r in roots if r.split(".")[0] not in stdlib}
 
 
 def test_grnn_imports_only_numpy_scipy_and_the_base_modules():
     assert _imports(grnn) == {"numpy", "pipeline.errors", "pipeline.neighbours", "pipeline.types"}
     assert _imports(neighbours) == {"numpy", "scipy.spatial"}
-

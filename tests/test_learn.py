@@ -148,8 +148,8 @@ def test_batched_answers_are_the_maps_predictions(learned):
     rng = np.random.default_rng(5)
     X = model.X_[rng.integers(0, 1500, 300)].copy()
     X[:, :6] += rng.normal(0, 0.05, (300, 6))
-    u, r2 = learn._answers(model, X * model.scale_)
-    assert np.array_equal(u, model.predict(X))
+    pred, r2 = model.predict_scaled(X * model.scale_)  # the learners' query
+    assert np.array_equal(pred.y, model.predict(X))
     dist, _ = model.kneighbors(X)
     assert np.allclose(np.sqrt(r2), dist[:, -1], rtol=1e-12)
 
