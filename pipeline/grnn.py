@@ -1,20 +1,20 @@
-"""The GRNN sensory-motor map (dsmc.md §3): K-NN-truncated Nadaraya–Watson regression, exact incremental k-NN."""
+"""The GRNN sensory-motor map (dsmc.md §3): K-NN-truncated Nadaraya–Watson regression over exact k-NN."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import numbers
-import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from pipeline.errors import SchemaError
+from pipeline.neighbours import IncrementalKNN, Rows
 from pipeline.types import load_npz_safe, read_meta, save_npz_atomic
 
 GRNN_SCHEMA = "dsmc.grnn"
@@ -26,28 +26,8 @@ SENSORY_DIM = 3
 UNIT_TOL = 1e-6
 """How far from 1 the norm of an input's direction may be before it is refused."""
 
-# kd-tree and buffer tuning, measured at N = 60k in 9-10 D with K = 40 (see benchmark_query). With the points
-# in leaf order (IncrementalKNN), a leaf of 64 queries about 35% faster than scipy's default 16 (and 10-15%
-# faster than 32; 96-192 is no better); sliding-midpoint builds are about 30% faster than balanced ones and
-# query as fast or faster. The newest points wait in a brute-force buffer of at most BUFFER_MAX rows
-# (about 30 us for a 2-row query at 2048 rows) and the tree is rebuilt when the buffer reaches
-# BUFFER_FRACTION of the tree (or BUFFER_MIN rows while the tree is small), so each point is rebuilt into
-# a tree about 20 times on its way to 60k: well under a second of builds in all.
-LEAF_SIZE = 64
-BUFFER_MIN = 256
-BUFFER_MAX = 2048
-BUFFER_FRACTION = 0.05
-
-# The buffer ranks its points with |b|^2 - 2 q.b + |q|^2 (one matrix product), whose rounding can swap
-# near-equal distances; it hands over this many extra candidates, and every candidate's distance is then
-# recomputed exactly, so the final K are the exact K nearest.
-_BUFFER_MARGIN = 8
 # Rows per block of a large batched query: bounds the (rows, K, features) temporaries to a few MB.
 _QUERY_CHUNK = 2048
-# Cells (query rows x buffer points) per block of the buffer's distance matrix: 8 MB.
-_BRUTE_CELLS = 1 << 20
-# Bytes of one node of scipy's cKDTree (nine 8-byte fields, scipy/spatial/ckdtree/src/ckdtree_decl.h).
-_CKDTREE_NODE_BYTES = 72
 
 PARAM_NAMES = (
     "n_neighbors",
@@ -59,16 +39,6 @@ PARAM_NAMES = (
     "confidence_min",
     "normalize_output",
 )
-_DEFAULTS: dict[str, Any] = {
-    "n_neighbors": 40,
-    "taper": 2.0,
-    "sigma_floor": 1e-6,
-    "state_scale": 1.0,
-    "sensory_scale": 1.0,
-    "n_state": None,
-    "confidence_min": 0.05,
-    "normalize_output": True,
-}
 
 
 class NotFittedError(ValueError, AttributeError):
@@ -115,7 +85,7 @@ class _Resolved:
 
 @dataclass(frozen=True)
 class _LeafOutputs:
-    """Per-sample arrays reordered as the tree's points (row p is tree point p), for :meth:`GRNNRegressor.predict_direction`."""
+    """Per-sample arrays in tree point order (row p is tree point p), for :meth:`GRNNRegressor.predict_direction`."""
 
     index: IncrementalKNN  # the index they were taken from (held, so that identity cannot be reused)
     n_rebuilds: int  # ... at this rebuild of it
@@ -123,216 +93,23 @@ class _LeafOutputs:
     table: np.ndarray
 
 
-class _Rows:
-    """A capacity-doubling array of rows (or scalars): amortised O(1) appends, read-only views."""
+def kernel_weights(d2: np.ndarray, taper: float, sigma_floor: float) -> np.ndarray:
+    """The §3.2 kernel's weights of each query's K nearest samples, before their π_i (see :class:`GRNNRegressor`):
+    ``exp(taper (d_(1)^2 - d_i^2) / max(d_(K)^2, sigma_floor))``: the nearest weighs 1, the K-th e^-taper or more.
 
-    __slots__ = ("buf", "n")
+    Args:
+        d2: ``(M, K)`` float64 squared W-distances of each row's K nearest, ascending along a row; or one
+            row ``(K,)`` (its bandwidth then in Python floats: the same operations, fewer array calls).
+        taper: c >= 0. sigma_floor: > 0, a squared W-distance.
 
-    def __init__(self, width: int | None, capacity: int = 0):
-        shape = (max(capacity, 1),) if width is None else (max(capacity, 1), width)
-        self.buf = np.empty(shape, dtype=np.float64)
-        self.n = 0
-
-    def extend(self, rows: np.ndarray) -> None:
-        m = rows.shape[0]
-        if self.n + m > self.buf.shape[0]:
-            cap = max(2 * self.buf.shape[0], self.n + m)
-            new = np.empty((cap, *self.buf.shape[1:]), dtype=np.float64)
-            new[: self.n] = self.buf[: self.n]
-            self.buf = new
-        self.buf[self.n : self.n + m] = rows
-        self.n += m
-
-    def append(self, row: Any) -> None:
-        if self.n == self.buf.shape[0]:
-            new = np.empty((2 * self.n, *self.buf.shape[1:]), dtype=np.float64)
-            new[: self.n] = self.buf
-            self.buf = new
-        self.buf[self.n] = row
-        self.n += 1
-
-    def view(self) -> np.ndarray:
-        v = self.buf[: self.n]
-        v.flags.writeable = False
-        return v
-
-    def trim(self) -> None:
-        if self.buf.shape[0] > max(self.n, 1):
-            self.buf = self.buf[: max(self.n, 1)].copy()
-
-    @property
-    def nbytes(self) -> int:
-        return int(self.buf[: self.n].nbytes)
-
-
-class IncrementalKNN:
-    """Exact Euclidean k-nearest-neighbour search over a growing point set.
-
-    One static scipy ``cKDTree`` holds the first ``n_tree`` points; the newest points wait in a small
-    brute-force buffer, and the tree is rebuilt over everything when the buffer reaches
-    ``clip(buffer_fraction * n_tree, buffer_min, buffer_max)`` rows (dsmc.md §3.8's "rebuild when the memory
-    has grown by about 5%"). A query takes the tree's K best and the buffer's K best, recomputes their
-    squared distances with one formula, and keeps the K smallest, equal distances in index order, so the
-    answer does not depend on where a point happens to sit (except which of several points tied exactly
-    at the K-th distance is kept, which is unspecified, as in scipy and scikit-learn).
-
-    This beats a logarithmic forest (nanoflann's dynamic adaptor) for our use: the learners query far more
-    often than they insert (about 14 candidate queries per stored sample, dsmc.md §4.2 A), a forest of
-    log2(N / buffer) trees costs one tree query each, and rebuilding costs only about 20 builds per point.
-
-    The tree's points are stored in the tree's own leaf order, so a search reads memory that lies together:
-    at N = 60k in 10-D that makes a K = 40 query about 25% faster than over points in insertion order.
-
-    Indices (what :meth:`query` returns) are insertion order, stable for the life of the index.
+    Returns:
+        a new float64 array of ``d2``'s shape, in ``(0, 1]``.
     """
-
-    def __init__(
-        self,
-        dim: int,
-        *,
-        leaf_size: int = LEAF_SIZE,
-        buffer_min: int = BUFFER_MIN,
-        buffer_max: int = BUFFER_MAX,
-        buffer_fraction: float = BUFFER_FRACTION,
-        capacity: int = 0,
-    ):
-        if dim < 1:
-            raise ValueError(f"dim must be >= 1, got {dim}")
-        if not 1 <= buffer_min <= buffer_max:
-            raise ValueError(f"need 1 <= buffer_min <= buffer_max, got {buffer_min}, {buffer_max}")
-        self.dim = int(dim)
-        self.leaf_size = int(leaf_size)
-        self.buffer_min = int(buffer_min)
-        self.buffer_max = int(buffer_max)
-        self.buffer_fraction = float(buffer_fraction)
-        # Rows [0, n_tree) are the tree's points in leaf order, _ids[p] the insertion index of row p; rows
-        # [n_tree, n) are the buffer, in insertion order, so that row p there is point p.
-        self._pts = _Rows(self.dim, capacity)
-        self._ids = np.empty(0, dtype=np.int64)
-        self.tree: cKDTree | None = None
-        self.n_tree = 0
-        self.n_rebuilds = 0
-        self._sq_key = (-1, -1)
-        self._sq = np.empty(0)
-
-    @property
-    def n(self) -> int:
-        return self._pts.n
-
-    def add(self, Z: np.ndarray) -> None:
-        """Append ``Z`` ``(m, dim)`` float64 (finite: the caller checks); rebuild the tree if the buffer is full."""
-        self._pts.extend(Z)
-        self._maybe_rebuild()
-
-    def add_one(self, z: np.ndarray) -> None:
-        """Append one point ``(dim,)`` (the same as ``add(z[None])``, with less overhead)."""
-        self._pts.append(z)
-        self._maybe_rebuild()
-
-    def _limit(self, n_tree: int) -> int:
-        return min(self.buffer_max, max(self.buffer_min, int(self.buffer_fraction * n_tree)))
-
-    def _maybe_rebuild(self) -> None:
-        if self.n - self.n_tree >= self._limit(self.n_tree):
-            self.rebuild()
-
-    def rebuild(self, *, spare: bool = True) -> None:
-        """Put every point into one tree (after this the buffer is empty and queries are cheapest).
-
-        ``spare`` leaves room for a full buffer, so that no append reallocates before the next rebuild.
-        """
-        n, nt = self.n, self.n_tree
-        if n == 0:
-            self.tree, self.n_tree = None, 0
-            return
-        pts = self._pts.buf[:n]
-        ids = np.concatenate([self._ids, np.arange(nt, n, dtype=np.int64)])
-        # A first build gives the leaf order; the tree built over the points in that order is the same tree
-        # with its points side by side in memory. Two builds cost 30 ms at 60k, a few times per 2048 inserts.
-        order = cKDTree(pts, leafsize=self.leaf_size, balanced_tree=False, copy_data=False).indices
-        buf = np.empty((n + (self._limit(n) if spare else 0), self.dim), dtype=np.float64)
-        np.take(pts, order, axis=0, out=buf[:n])
-        self._ids = ids[order]
-        # copy_data=False: the tree reads buf in place. Its rows are never written again: appends go beyond
-        # them, and a reallocation (a chunk larger than the spare room) leaves buf alive under the tree.
-        self.tree = cKDTree(buf[:n], leafsize=self.leaf_size, balanced_tree=False, copy_data=False)
-        self._pts.buf = buf
-        self.n_tree = n
-        self.n_rebuilds += 1
-
-    def compact(self) -> None:
-        """Rebuild into one tree, with no spare capacity."""
-        self.rebuild(spare=False)
-
-    def query(self, Zq: np.ndarray, k: int, eps: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """The ``k`` nearest points of each query row.
-
-        Args:
-            Zq: ``(M, dim)`` float64, C-contiguous, finite.
-            k: neighbours per row, ``1 <= k <= n``.
-            eps: the tree's approximate search (0: exact; the buffer is always searched exactly).
-
-        Returns:
-            ``(d2, idx)``, each ``(M, k)``: squared distances (ascending, equal ones in index order) and
-            insertion indices (int64).
-        """
-        n, nt = self.n, self.n_tree
-        if not 1 <= k <= n:
-            raise ValueError(f"k must be in [1, {n}], got {k}")
-        m = Zq.shape[0]
-        rows, ids = [], []
-        if nt:
-            kt = min(k, nt)
-            dt, it = self.tree.query(Zq, k=kt, eps=eps)  # type: ignore[union-attr]
-            it = it.reshape(m, kt)
-            if eps > 0 and nt == n:
-                # Approximate anyway: the tree's own distances and order will do (no exact re-ranking).
-                return dt.reshape(m, kt) ** 2, self._ids[it]
-            rows.append(it)
-            ids.append(self._ids[it])
-        nb = n - nt
-        if nb:
-            kb = min(nb, k + _BUFFER_MARGIN)
-            if kb == nb:
-                ib = np.broadcast_to(np.arange(nt, n, dtype=np.int64), (m, nb))
-            else:
-                ib = self._brute(Zq, kb) + nt
-            rows.append(ib)
-            ids.append(ib)
-        if len(rows) == 1:
-            pos, idx = rows[0], ids[0]
-        else:
-            pos, idx = np.concatenate(rows, axis=1), np.concatenate(ids, axis=1)
-        diff = self._pts.buf[pos] - Zq[:, None, :]
-        d2 = np.einsum("mcd,mcd->mc", diff, diff)
-        order = np.lexsort((idx, d2), axis=1)[:, :k]
-        return np.take_along_axis(d2, order, axis=1), np.take_along_axis(idx, order, axis=1)
-
-    def _brute(self, Zq: np.ndarray, kb: int) -> np.ndarray:
-        """Buffer-relative indices of the ``kb`` nearest buffer points of each row, ``(M, kb)``."""
-        nt, n = self.n_tree, self.n
-        B = self._pts.buf[nt:n]
-        if self._sq_key != (nt, n):
-            self._sq = np.einsum("ij,ij->i", B, B)
-            self._sq_key = (nt, n)
-        rows = max(1, _BRUTE_CELLS // B.shape[0])
-        out = np.empty((Zq.shape[0], kb), dtype=np.int64)
-        for s in range(0, Zq.shape[0], rows):
-            q = Zq[s : s + rows]
-            d2 = self._sq[None, :] - 2.0 * (q @ B.T)  # + |q|^2, which does not change the ranking
-            out[s : s + rows] = np.argpartition(d2, kb - 1, axis=1)[:, :kb]
-        return out
-
-    def leaf_ids(self) -> np.ndarray:
-        """``(n_tree,)`` int64: the insertion index of each tree point, in the tree's (leaf) order."""
-        return self._ids
-
-    def nbytes(self) -> int:
-        """Bytes held: the points, their insertion indices, the tree's permutation and its nodes."""
-        b = self._pts.nbytes + int(self._ids.nbytes)
-        if self.tree is not None:
-            b += int(self.tree.indices.nbytes) + _CKDTREE_NODE_BYTES * int(self.tree.size)
-        return b
+    if d2.ndim == 1:
+        t = d2[0] - d2
+        t *= taper / max(float(d2[-1]), sigma_floor)
+        return np.exp(t, out=t)
+    return np.exp((d2[:, :1] - d2) * (taper / np.maximum(d2[:, -1:], sigma_floor)))
 
 
 class GRNNRegressor:
@@ -606,12 +383,25 @@ class GRNNRegressor:
         if not (isinstance(eps, numbers.Real) and math.isfinite(eps) and eps >= 0):
             raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
         r = self._resolved()
-        Zq = self._check_query(Xq, r)
-        m = Zq.shape[0]
-        if m <= _QUERY_CHUNK:
-            return self._predict_block(Zq, r, eps)
-        blocks = [self._predict_block(Zq[s : s + _QUERY_CHUNK], r, eps) for s in range(0, m, _QUERY_CHUNK)]
-        return Prediction(*(np.concatenate(parts) for parts in zip(*blocks, strict=True)))
+        return self._predict_scaled(self._check_query(Xq, r), r, eps)[0]
+
+    def predict_scaled(self, Z: np.ndarray) -> tuple[Prediction, np.ndarray]:
+        """The learners' query: :meth:`predict_full` (exact search) of scaled queries, and each row's K-th radius.
+
+        A learner answers a chunk of candidates in one search, then stores some of them; it needs each
+        answer's K-th-neighbour radius to tell which answers a newly stored sample can have changed.
+
+        Args:
+            Z: ``(M, n_features)`` float64, C-contiguous, finite (trusted: not checked): queries ξ = [joint
+                state (rad), unit direction] times ``scale_`` (the index's coordinates). ``Z = Xq * scale_``
+                gives ``predict_full(Xq)`` bit for bit (the same product).
+
+        Returns:
+            ``(prediction, r2)``: the :class:`Prediction` of the M rows, and ``(M,)`` float64 squared
+            W-distances of each row's K-th nearest sample (K = ``min(n_neighbors, n_samples_)``).
+        """
+        self._check_fitted()
+        return self._predict_scaled(Z, self._resolved(), 0.0)
 
     def predict_direction(
         self, Xq: np.ndarray, eps: float = 0.0, *, gain: bool = False
@@ -623,8 +413,8 @@ class GRNNRegressor:
         :meth:`predict_full` spends more on checks, exact re-ranking and outputs the controller never reads
         than on the search. Here the inputs are trusted (the controller builds them: finite joint angles
         and a unit direction), the tree is searched once, and the outputs are read from copies stored in
-        the tree's leaf order. The answer is :meth:`predict_full`'s (up to which of several samples tied at
-        the same distance is kept).
+        the tree's leaf order. The answer is :meth:`predict_full`'s up to rounding (about 1e-15) and to
+        which of several samples tied at the same distance is kept.
 
         Args:
             Xq: ``(M, n_features)`` float64 queries ξ = [joint state (rad), unit direction]; M = 1 or 2.
@@ -642,84 +432,30 @@ class GRNNRegressor:
             return p.y, p.fallback, (p.gain if gain else None)
         leaf = self._leaf_outputs()
         Z = Xq if r.identity else Xq * r.scale
-        n_out = self.n_outputs_
-        if Z.shape[0] == 1:
-            return self._direction_one(Z[0], r, leaf, eps, gain)
-        d, pos = index.tree.query(Z, k=r.k, eps=eps)  # type: ignore[union-attr]
-        d2 = d * d
-        h = np.maximum(d2[:, -1:], r.sigma_floor)
-        w = np.exp((d2[:, :1] - d2) * (r.taper / h))
-        sums = np.matmul(w[:, None, :], leaf.table[pos])[:, 0]
-        num = sums[:, :n_out]
-        norm = np.sqrt(np.einsum("mn,mn->m", num, num))
-        # conf = norm / den_abs < confidence_min, without dividing (den_abs > 0: the nearest weighs its pi)
-        fallback = norm < r.confidence_min * sums[:, n_out + 1]
-        if r.normalize_output:
-            y = num / np.where(norm > 0, norm, 1.0)[:, None]
-        else:
-            y = num / sums[:, n_out, None]
-        for i in np.flatnonzero(fallback):
-            y[i] = self._nearest_output(int(pos[i, 0]), r)
-        g = None
-        if gain:
-            g = sums[:, n_out + 2] / sums[:, n_out] if self._g is not None else np.full(Z.shape[0], np.nan)
-        return y, fallback, g
+        d, pos = index.tree.query(Z[0] if Z.shape[0] == 1 else Z, k=r.k, eps=eps)  # type: ignore[union-attr]
+        return self._estimate_leaf(d * d, pos, r, leaf, gain)
 
-    def _direction_one(
-        self, z: np.ndarray, r: _Resolved, leaf: _LeafOutputs, eps: float, gain: bool
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-        """:meth:`predict_direction` for one row ``z`` (scaled): the fewest array operations, the rest in floats."""
-        n_out = self.n_outputs_
-        d, pos = self._index.tree.query(z, k=r.k, eps=eps)  # type: ignore[union-attr]
-        d2 = d * d
-        t = d2[0] - d2
-        t *= r.taper / max(float(d2[-1]), r.sigma_floor)
-        sums = np.exp(t, out=t) @ leaf.table[pos]
-        s = sums.tolist()
-        norm = math.sqrt(math.fsum(v * v for v in s[:n_out]))
-        fallback = norm < r.confidence_min * s[n_out + 1]
-        if fallback:
-            y = self._nearest_output(int(pos[0]), r)[None]
-        else:
-            y = sums[None, :n_out] / (norm if r.normalize_output else s[n_out])
-        g = None
-        if gain:
-            g = np.array([s[n_out + 2] / s[n_out] if self._g is not None else math.nan])
-        return y, np.array([fallback]), g
+    def _predict_scaled(self, Zq: np.ndarray, r: _Resolved, eps: float) -> tuple[Prediction, np.ndarray]:
+        """Search and estimate scaled queries ``Zq`` ``(M, n_features)``, in blocks of at most _QUERY_CHUNK rows;
+        the :class:`Prediction` and ``(M,)`` squared K-th distances."""
+        m = Zq.shape[0]
+        if m <= _QUERY_CHUNK:
+            d2, idx = self._index.query(Zq, min(r.k, self.n_samples_), eps)
+            return self._estimate(d2, idx, r), d2[:, -1]
+        blocks = [self._predict_scaled(Zq[s : s + _QUERY_CHUNK], r, eps) for s in range(0, m, _QUERY_CHUNK)]
+        parts = zip(*(p for p, _ in blocks), strict=True)
+        return Prediction(*(np.concatenate(c) for c in parts)), np.concatenate([r2 for _, r2 in blocks])
 
-    def _nearest_output(self, p: int, r: _Resolved) -> np.ndarray:
-        """The output of tree point ``p`` (unit length if ``normalize_output``): a fallback row's answer."""
-        y = self._y.buf[self._index.leaf_ids()[p]][None]
-        return (_unit_rows(y) if r.normalize_output else y.copy())[0]
-
-    def _leaf_outputs(self) -> _LeafOutputs:
-        """Outputs, weights and gains in the tree's leaf order (rebuilt after the tree is)."""
-        index = self._index
-        cached = getattr(self, "_leaf_cache", None)
-        if cached is not None and cached.index is index and cached.n_rebuilds == index.n_rebuilds:
-            return cached
-        ids = index.leaf_ids()
-        # One weighted row per sample, [pi y, pi, pi |y|, pi g], so that one product with the kernel
-        # weights gives every sum the estimate needs: sum w pi y, sum w pi, sum w pi |y|, sum w pi g.
-        Y = self._y.buf[ids]
-        pi = self._w.buf[ids]
-        cols = [Y * pi[:, None], pi[:, None], (np.sqrt(np.einsum("ij,ij->i", Y, Y)) * pi)[:, None]]
-        if self._g is not None:
-            cols.append((self._g.buf[ids] * pi)[:, None])
-        cached = _LeafOutputs(index=index, n_rebuilds=index.n_rebuilds, table=np.ascontiguousarray(np.hstack(cols)))
-        self._leaf_cache = cached
-        return cached
-
-    def _predict_block(self, Zq: np.ndarray, r: _Resolved, eps: float = 0.0) -> Prediction:
-        k = min(r.k, self.n_samples_)
-        d2, idx = self._index.query(Zq, k, eps)
-        return self._kernel(d2, idx, r)
-
-    def _kernel(self, d2: np.ndarray, idx: np.ndarray, r: _Resolved) -> Prediction:
-        """The estimate from each row's K nearest samples: ``d2``, ``idx`` ``(M, K)`` ascending."""
+    # -- the kernel (dsmc.md §3.2) -------------------------------------------------------------
+    # One weight function (kernel_weights), summed over the gathered neighbours (predict_full, the learners)
+    # or with one product with the leaf-ordered table (the controller). The sums round differently (and one
+    # row's norm is an fsum), so the answers agree to about 1e-15, not bit for bit; each form keeps its own
+    # arithmetic, so that learned maps and tracked motions stay as they are.
+    def _estimate(self, d2: np.ndarray, idx: np.ndarray, r: _Resolved) -> Prediction:
+        """The estimate from each row's K nearest samples: ``d2`` (squared W-distances, ascending) and ``idx``
+        (sample indices), ``(M, K)`` each."""
         m = d2.shape[0]
-        h = np.maximum(d2[:, -1:], r.sigma_floor)
-        w = np.exp((d2[:, :1] - d2) * (r.taper / h))
+        w = kernel_weights(d2, r.taper, r.sigma_floor)
         if not self._unit_weights:
             w *= self._w.buf[idx]
         Yk = self._y.buf[idx]  # (M, k, n_out)
@@ -747,8 +483,65 @@ class GRNNRegressor:
             y = y_raw.copy()
         if fallback.any():
             nearest = self._y.buf[idx[fallback, 0]]
-            y[fallback] = _unit_rows(nearest) if r.normalize_output else nearest
+            y[fallback] = unit_rows(nearest) if r.normalize_output else nearest
         return Prediction(y, y_raw, conf, gain, fallback)
+
+    def _estimate_leaf(
+        self, d2: np.ndarray, pos: np.ndarray, r: _Resolved, leaf: _LeafOutputs, gain: bool
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """:meth:`predict_direction`'s answer from the tree's search: ``d2`` and tree points ``pos``, ``(M, K)``;
+        or ``(K,)`` for one row, the controller's usual query (the fewest array operations, the rest in floats)."""
+        n_out = self.n_outputs_
+        w = kernel_weights(d2, r.taper, r.sigma_floor)
+        if d2.ndim == 1:
+            sums = w @ leaf.table[pos]
+            s = sums.tolist()
+            norm = math.sqrt(math.fsum(v * v for v in s[:n_out]))
+            fallback = norm < r.confidence_min * s[n_out + 1]
+            if fallback:
+                y = self._nearest_output(int(pos[0]), r)[None]
+            else:
+                y = sums[None, :n_out] / (norm if r.normalize_output else s[n_out])
+            g = np.array([s[n_out + 2] / s[n_out] if self._g is not None else math.nan]) if gain else None
+            return y, np.array([fallback]), g
+        sums = np.matmul(w[:, None, :], leaf.table[pos])[:, 0]
+        num = sums[:, :n_out]
+        norm = np.sqrt(np.einsum("mn,mn->m", num, num))
+        # conf = norm / den_abs < confidence_min, without dividing (den_abs > 0: the nearest weighs its pi)
+        fallback = norm < r.confidence_min * sums[:, n_out + 1]
+        if r.normalize_output:
+            y = num / np.where(norm > 0, norm, 1.0)[:, None]
+        else:
+            y = num / sums[:, n_out, None]
+        for i in np.flatnonzero(fallback):
+            y[i] = self._nearest_output(int(pos[i, 0]), r)
+        g = None
+        if gain:
+            g = sums[:, n_out + 2] / sums[:, n_out] if self._g is not None else np.full(len(y), np.nan)
+        return y, fallback, g
+
+    def _nearest_output(self, p: int, r: _Resolved) -> np.ndarray:
+        """The output of tree point ``p`` (unit length if ``normalize_output``): a fallback row's answer."""
+        y = self._y.buf[self._index.leaf_ids()[p]][None]
+        return (unit_rows(y) if r.normalize_output else y.copy())[0]
+
+    def _leaf_outputs(self) -> _LeafOutputs:
+        """Outputs, weights and gains in the tree's leaf order (rebuilt after the tree is)."""
+        index = self._index
+        cached = getattr(self, "_leaf_cache", None)
+        if cached is not None and cached.index is index and cached.n_rebuilds == index.n_rebuilds:
+            return cached
+        ids = index.leaf_ids()
+        # One weighted row per sample, [pi y, pi, pi |y|, pi g], so that one product with the kernel
+        # weights gives every sum the estimate needs: sum w pi y, sum w pi, sum w pi |y|, sum w pi g.
+        Y = self._y.buf[ids]
+        pi = self._w.buf[ids]
+        cols = [Y * pi[:, None], pi[:, None], (np.sqrt(np.einsum("ij,ij->i", Y, Y)) * pi)[:, None]]
+        if self._g is not None:
+            cols.append((self._g.buf[ids] * pi)[:, None])
+        cached = _LeafOutputs(index=index, n_rebuilds=index.n_rebuilds, table=np.ascontiguousarray(np.hstack(cols)))
+        self._leaf_cache = cached
+        return cached
 
     # -- memory ------------------------------------------------------------------------------
     def nbytes(self) -> int:
@@ -935,14 +728,11 @@ class GRNNRegressor:
         """(Re)build every store and the index from validated samples; ``raw``/``r``: the parameters used."""
         n, d = X.shape
         cap = n if compact else 0
-        self._index = IncrementalKNN(
-            d, leaf_size=LEAF_SIZE, buffer_min=BUFFER_MIN, buffer_max=BUFFER_MAX, buffer_fraction=BUFFER_FRACTION,
-            capacity=cap,
-        )
-        self._x = _Rows(d, cap)
-        self._y = _Rows(Y.shape[1], cap)
-        self._g = None if G is None else _Rows(None, cap)
-        self._w = _Rows(None, cap)
+        self._index = IncrementalKNN(d, capacity=cap)
+        self._x = Rows(d, cap)
+        self._y = Rows(Y.shape[1], cap)
+        self._g = None if G is None else Rows(None, cap)
+        self._w = Rows(None, cap)
         self._unit_weights = True
         self._unit_outputs = True
         self.n_features_in_ = d
@@ -969,6 +759,9 @@ class GRNNRegressor:
             self._unit_outputs = bool(np.all(np.abs(np.einsum("ij,ij->i", Y, Y) - 1.0) <= 2.0 * UNIT_TOL))
         self._index.add(X if r.identity else X * r.scale)
 
+
+# The constructor's defaults: __repr__ shows only the parameters that differ from them.
+_DEFAULTS: dict[str, Any] = {name: p.default for name, p in inspect.signature(GRNNRegressor).parameters.items()}
 
 
 # -- validation helpers ----------------------------------------------------------------------
@@ -1095,99 +888,9 @@ def _params_json(params: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _unit_rows(A: np.ndarray) -> np.ndarray:
-    """Rows scaled to unit length; all-zero rows stay zero."""
+def unit_rows(A: np.ndarray) -> np.ndarray:
+    """``A`` ``(M, n)`` float64 with its rows scaled to unit length (a new array); all-zero rows stay zero."""
     nrm = np.sqrt(np.einsum("mn,mn->m", A, A))[:, None]
     return np.divide(A, nrm, out=np.zeros_like(A), where=nrm > 0)
 
 
-# -- benchmarks ------------------------------------------------------------------------------
-def synthetic_samples(
-    n: int, n_state: int, n_out: int | None = None, seed: int = 0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Random samples shaped like the DSMC's: joints uniform in [-1, 1] rad, directions and outputs uniform
-    on their unit spheres, gains uniform in [0.1, 0.7] m/rad. Returns ``X (n, n_state + 3)``, ``Y (n, n_out)``,
-    ``G (n,)``; ``n_out`` defaults to ``n_state``."""
-    rng = np.random.default_rng(seed)
-    n_out = n_state if n_out is None else n_out
-    d = rng.normal(size=(n, SENSORY_DIM))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    X = np.hstack([rng.uniform(-1.0, 1.0, (n, n_state)), d])
-    Y = rng.normal(size=(n, n_out))
-    Y /= np.linalg.norm(Y, axis=1, keepdims=True)
-    return X, Y, rng.uniform(0.1, 0.7, n)
-
-
-def benchmark_query(
-    n_samples: int = 60_000,
-    n_state: int = 7,
-    n_neighbors: int = 40,
-    n_queries: int = 2,
-    repeats: int = 2000,
-    seed: int = 0,
-) -> dict[str, float]:
-    """Latency of ``predict_full`` on ``n_queries`` rows (2: both arms) over a fitted synthetic map.
-
-    Returns ``median_us``, ``p99_us`` (per call), ``kneighbors_median_us`` (the search alone), ``fit_s``
-    (one tree over all samples) and ``bytes_per_sample``.
-    """
-    X, Y, G = synthetic_samples(n_samples, n_state, seed=seed)
-    Q, _, _ = synthetic_samples(n_queries * repeats, n_state, seed=seed + 1)
-    est = GRNNRegressor(n_neighbors=n_neighbors)
-    t0 = time.perf_counter()
-    est.fit(X, Y, G)
-    fit_s = time.perf_counter() - t0
-    for i in range(min(50, repeats)):  # warm the caches
-        est.predict_full(Q[i * n_queries : (i + 1) * n_queries])
-    def timed(fn) -> np.ndarray:
-        out = np.empty(repeats)
-        for i in range(repeats):
-            q = Q[i * n_queries : (i + 1) * n_queries]
-            t = time.perf_counter()
-            fn(q)
-            out[i] = time.perf_counter() - t
-        return out
-
-    lat = timed(est.predict_full)
-    knn = timed(est.kneighbors)
-    return {
-        "n_samples": float(n_samples),
-        "n_state": float(n_state),
-        "median_us": float(np.median(lat) * 1e6),
-        "p99_us": float(np.percentile(lat, 99) * 1e6),
-        "kneighbors_median_us": float(np.median(knn) * 1e6),
-        "fit_s": fit_s,
-        "bytes_per_sample": est.nbytes_per_sample(),
-    }
-
-
-def benchmark_insert(n_samples: int = 60_000, n_state: int = 7, chunk: int = 1, seed: int = 0) -> dict[str, float]:
-    """Throughput of growing a map from empty: ``insert`` per sample (``chunk=1``), or ``partial_fit`` in chunks.
-
-    Returns ``points_per_s``, ``seconds``, ``rebuilds`` and ``bytes_per_sample`` (before ``compact``).
-    """
-    X, Y, G = synthetic_samples(n_samples, n_state, seed=seed)
-    est = GRNNRegressor()
-    t0 = time.perf_counter()
-    if chunk == 1:
-        for i in range(n_samples):
-            est.insert(X[i], Y[i], G[i])
-    else:
-        for s in range(0, n_samples, chunk):
-            est.partial_fit(X[s : s + chunk], Y[s : s + chunk], G[s : s + chunk])
-    dt = time.perf_counter() - t0
-    return {
-        "n_samples": float(n_samples),
-        "chunk": float(chunk),
-        "seconds": dt,
-        "points_per_s": n_samples / dt,
-        "rebuilds": float(est.tree_.n_rebuilds),
-        "bytes_per_sample": est.nbytes_per_sample(),
-    }
-
-
-if __name__ == "__main__":
-    for ns in (6, 7):
-        print(benchmark_query(n_state=ns))
-    print(benchmark_insert(chunk=1))
-    print(benchmark_insert(chunk=256))

@@ -13,9 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_allclose, assert_array_equal
 
-from pipeline import grnn
+from pipeline import grnn, neighbours
+from pipeline.bench import synthetic_samples
 from pipeline.errors import SchemaError
-from pipeline.grnn import GRNNRegressor, IncrementalKNN, NotFittedError, synthetic_samples
+from pipeline.grnn import GRNNRegressor, NotFittedError, kernel_weights
+from pipeline.neighbours import IncrementalKNN
 
 
 def _unit(a: np.ndarray) -> np.ndarray:
@@ -46,9 +48,9 @@ def _reference(X, Y, G, w_s, Xq, k, taper, floor, scale):
 @pytest.fixture
 def small_buffers(monkeypatch):
     """Tiny insertion buffers, so a few hundred points cross many tree rebuilds."""
-    monkeypatch.setattr(grnn, "BUFFER_MIN", 4)
-    monkeypatch.setattr(grnn, "BUFFER_MAX", 16)
-    monkeypatch.setattr(grnn, "BUFFER_FRACTION", 0.25)
+    monkeypatch.setattr(neighbours, "BUFFER_MIN", 4)
+    monkeypatch.setattr(neighbours, "BUFFER_MAX", 16)
+    monkeypatch.setattr(neighbours, "BUFFER_FRACTION", 0.25)
 
 
 # -- the estimator against its oracles ---------------------------------------------------------
@@ -238,7 +240,7 @@ def test_index_is_exact_for_any_chunking(cuts, k):
 def test_large_buffer_and_large_batches_stay_exact(monkeypatch):
     # A buffer bigger than K + margin (ranked by the matrix-product formula), split into row blocks,
     # and queries split into blocks by predict_full.
-    monkeypatch.setattr(grnn, "_BRUTE_CELLS", 1000)
+    monkeypatch.setattr(neighbours, "_BRUTE_CELLS", 1000)
     monkeypatch.setattr(grnn, "_QUERY_CHUNK", 64)
     X, Y, G = synthetic_samples(900, 3, seed=40)
     Q, _, _ = synthetic_samples(300, 3, seed=41)
@@ -324,6 +326,45 @@ def test_the_controllers_query_falls_back_to_the_nearest_output():
         assert fallback.all()
         # one of the two samples tied nearest (which one is not specified), as a unit vector
         assert_allclose(np.abs(y), np.abs(U[: len(rows)]), atol=1e-15)
+
+
+def test_the_learners_query_is_predict_full_with_the_kth_radius(monkeypatch):
+    # Bit for bit: the learners decide what to store from these answers, and must learn the map that
+    # predict_full then answers with. A map still growing, fallback rows, weights and outputs not 1.
+    rng = np.random.default_rng(90)
+    X, Y, G = synthetic_samples(700, 5, seed=90)
+    Y = Y * rng.uniform(0.5, 2.0, (len(Y), 1))
+    w = rng.uniform(0.5, 3.0, len(X))
+    est = GRNNRegressor(n_neighbors=12, state_scale=[1, 2, 0.5, 1, 1], sensory_scale=1.5, confidence_min=0.3)
+    for s in range(0, 700, 100):
+        est.partial_fit(X[s : s + 100], Y[s : s + 100], G[s : s + 100], sample_weight=w[s : s + 100])
+    assert 0 < est.tree_.n_tree < est.n_samples_
+    Q, _, _ = synthetic_samples(80, 5, seed=91)
+    Z = Q * est.scale_
+    full = est.predict_full(Q)
+    assert full.fallback.any() and not full.fallback.all()
+    pred, r2 = est.predict_scaled(Z)
+    for a, b in zip(full, pred, strict=True):
+        assert_array_equal(a, b)
+    assert_array_equal(r2, est.tree_.query(Z, 12)[0][:, -1])
+    monkeypatch.setattr(grnn, "_QUERY_CHUNK", 16)  # ... and in blocks
+    blocked, r2_blocked = est.predict_scaled(Z)
+    for a, b in zip(pred, blocked, strict=True):
+        assert_array_equal(a, b)
+    assert_array_equal(r2, r2_blocked)
+
+
+def test_kernel_weights_of_one_row_are_those_of_a_batch():
+    # The controller's lone row takes the bandwidth in Python floats: the same weights, bit for bit.
+    d2 = np.sort(np.random.default_rng(92).uniform(0.0, 2.0, (50, 40)), axis=1)
+    d2[:, 0] = 0.0
+    d2[1] = 0.0  # every neighbour on the query: the floor keeps the bandwidth positive
+    for taper in (0.0, 2.0, 37.0):
+        W = kernel_weights(d2, taper, 1e-6)
+        assert_array_equal(np.vstack([kernel_weights(row, taper, 1e-6) for row in d2]), W)
+        assert_array_equal(W[:, 0], 1.0)  # the nearest weighs 1 ...
+        assert_allclose(W[2:, -1], np.exp(-taper), rtol=1e-13)  # ... and the K-th exp(-taper)
+        assert_array_equal(W[1], 1.0)
 
 
 def test_confidence_is_a_resultant_length():
@@ -601,26 +642,20 @@ def test_corrupt_and_hostile_files_are_refused(tmp_path):
         GRNNRegressor().save(tmp_path / "empty.npz")
 
 
-# -- layering and speed ------------------------------------------------------------------------
-def test_grnn_imports_only_numpy_scipy_and_the_base_modules():
-    tree = ast.parse(Path(grnn.__file__).read_text(encoding="utf-8"))
+# -- layering ----------------------------------------------------------------------------------
+def _imports(module) -> set[str]:
+    """The modules ``module``'s source imports, outside the standard library."""
+    tree = ast.parse(Path(module.__file__).read_text(encoding="utf-8"))
     roots = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             roots |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom):
             roots.add(node.module or "")
-    stdlib = {"__future__", "json", "math", "numbers", "time", "collections", "dataclasses", "pathlib", "typing"}
-    third = {r for r in roots if r.split(".")[0] not in stdlib}
-    assert third == {"numpy", "scipy.spatial", "pipeline.errors", "pipeline.types"}
+    stdlib = {"__future__", "json", "inspect", "math", "numbers", "collections", "dataclasses", "pathlib", "typing"}
+    return {r for r in roots if r.split(".")[0] not in stdlib}
 
 
-def test_benchmark_reports_latency_and_throughput():
-    for n_state in (6, 7):
-        q = grnn.benchmark_query(n_samples=60_000, n_state=n_state, repeats=300)
-        print(f"\nGRNN 2-row query, N=60k, n_state={n_state}, K=40: median {q['median_us']:.0f} us, "
-              f"p99 {q['p99_us']:.0f} us, {q['bytes_per_sample']:.0f} B/sample")
-        assert q["median_us"] > 0 and q["p99_us"] >= q["median_us"]
-    ins = grnn.benchmark_insert(n_samples=5000, n_state=7, chunk=1)
-    print(f"GRNN insert one by one: {ins['points_per_s']:.0f} points/s")
-    assert ins["rebuilds"] >= 1
+def test_grnn_imports_only_numpy_scipy_and_the_base_modules():
+    assert _imports(grnn) == {"numpy", "pipeline.errors", "pipeline.neighbours", "pipeline.types"}
+    assert _imports(neighbours) == {"numpy", "scipy.spatial"}
