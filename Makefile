@@ -10,7 +10,7 @@ OUT    ?= out
 SAMPLES := data/samples
 DSMC   := $(BIN)/dsmc
 
-.PHONY: help setup demo test bench bench-fig3 fuzz lint ingest subsample inspect report learn clean
+.PHONY: help setup demo test tools bench bench-fig3 fuzz lint ingest subsample inspect report learn clean
 
 help:  ## Show this help
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  \033[1m%-11s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -31,6 +31,15 @@ demo: $(STAMP)  ## Run the whole pipeline on the bundled sample captures and pri
 
 test: $(STAMP)  ## Run the test suite
 	$(BIN)/python -m pytest -q
+
+TOOLS_DEB := chromium
+
+tools:  ## Install the system tools some tests drive (Debian: $(TOOLS_DEB)), where apt-get is available
+	@if ! command -v apt-get >/dev/null; then echo "tools: no apt-get here; the tests that need $(TOOLS_DEB) will skip"; \
+	elif [ "$$(id -u)" != 0 ] && ! command -v sudo >/dev/null; then echo "tools: not root; the tests that need them will skip"; \
+	else SUDO=$$([ "$$(id -u)" = 0 ] || echo sudo); export DEBIAN_FRONTEND=noninteractive; \
+	  $$SUDO apt-get install -y -q --no-install-recommends $(TOOLS_DEB) >/dev/null 2>&1 || \
+	  { $$SUDO apt-get update -q >/dev/null && $$SUDO apt-get install -y -q --no-install-recommends $(TOOLS_DEB) >/dev/null; }; fi
 
 FIG3_SAMPLES := 1000,2000,5000,10000,20000,40000,60000,80000
 

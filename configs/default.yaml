@@ -17,6 +17,8 @@ ingest:  # How capture files are read into canonical captures.
 landmarks:  # How capture point names map to the shoulder/elbow/wrist/hand landmarks that later stages use.
   preset: auto  # Landmark preset name (see ``dsmc landmarks``), or auto: the first preset that matches.
   mapping: {}  # User mapping, landmark -> point name or 'A+B' (mean of points); it overrides the preset.
+  spike_speed_mps: 10.0  # A one-frame spike (teleporting marker): a sample that leaves both neighbours faster than this, m/s, while they stay close to each other, is made a gap (counted, with a warning).
+  freeze_s: 1.0  # A landmark point that stays exactly still for longer than this, s, while the others move, is reported as frozen (a warning; the data are kept).
 
 character:  # Which simulated character to build.
   name: default  # Character: a built-in name (default, paper6dof; see `dsmc characters`) or a path to a character YAML.
@@ -86,8 +88,6 @@ retarget:  # Stage 2: each captured hand path in the character's shoulder frame,
   reach_fraction: 0.97  # Targets farther from the shoulder than this fraction of the character's arm length are pulled back to it (and counted).
   max_gap_s: 0.1  # Gaps up to this long are interpolated linearly; longer ones split the path into separately tracked segments.
   min_segment_s: 0.25  # Segments shorter than this (after splitting at long gaps) are dropped, with a warning.
-  spike_speed_mps: 10.0  # A one-frame spike (teleporting marker): a sample that leaves both neighbours faster than this, m/s, while they stay close to each other, is made a gap (counted, with a warning).
-  freeze_s: 1.0  # A landmark point that stays exactly still for longer than this, s, while the others move, is reported as frozen (a warning; the data are kept).
 
 subsample:  # Stage 3: adaptive sub-sampling of each path into via-point targets (dsmc.md 5.2, DPPLA-style).
   tolerance_rel: 0.01  # Largest synchronous Euclidean distance between the path and its piecewise-linear reconstruction, fraction of the arm length.

@@ -107,11 +107,11 @@ def run_job(job: Job) -> dict[str, Any]:
         tail = [ln for ln in stderr.strip().splitlines() if ln.strip()][-1:]
         if tail:
             reason += f": {tail[0][:300]}"
-    from pipeline.provenance import file_sha256
+    from pipeline.provenance import readable_sha256
     from pipeline.run import write_metrics
 
     m = {"capture": job.name, "file": job.input, "status": "failed", "error": f"{job.input}: {reason}",
-         "seconds": seconds, "sha256": file_sha256(job.input)}
+         "seconds": seconds, "sha256": readable_sha256(job.input)}
     write_metrics(Path(job.out_dir) / job.name, m)
     return m
 

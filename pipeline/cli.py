@@ -66,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("landmarks", parents=[common], help="list the landmark presets")
 
+    sub.add_parser("characters", parents=[common], help="list the built-in characters")
+
     p = sub.add_parser("learn", parents=[common], help="learn the character's sensory-motor map (cached)")
     p.add_argument("--character", metavar="NAME", help="a built-in character (default, paper6dof) or a character YAML (default: character.name)")
     p.add_argument("--samples", type=int, metavar="N", help="samples p to store (default: learn.samples)")
@@ -230,6 +232,15 @@ def cmd_landmarks(args: argparse.Namespace) -> int:
         print(f"{p.name:<18} {p.description}")
     print("\nlandmarks: " + ", ".join(landmarks.LANDMARKS))
     print("map your own names with --set 'landmarks.mapping={right_wrist: RWRI, ...}' or in a config file")
+    return EXIT_OK
+
+
+def cmd_characters(args: argparse.Namespace) -> int:
+    from pipeline.sim.character import available_characters, load_spec, resolve_character_path
+
+    for name in available_characters():
+        print(f"{name:<12} {load_spec(resolve_character_path(name)).description}")
+    print("\nyour own: --set character.name=path/to/character.yaml (a model file: URDF, SDF, MJCF or .skel, and its arms)")
     return EXIT_OK
 
 
@@ -485,7 +496,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from pipeline.run import rebuild_report
+    from pipeline.report import rebuild_report
 
     cfg = _config(args)
     path = rebuild_report(args.dir, cfg, videos=not args.no_video, progress=_progress(not args.no_progress, "report"))
@@ -513,6 +524,7 @@ COMMANDS = {
     "ingest": cmd_ingest,
     "config": cmd_config,
     "landmarks": cmd_landmarks,
+    "characters": cmd_characters,
     "learn": cmd_learn,
     "subsample": cmd_subsample,
     "run": cmd_run,

@@ -190,6 +190,11 @@ class LandmarksConfig(Section):
     mapping: Mapping[str, str] = key(
         {}, "User mapping, landmark -> point name or 'A+B' (mean of points); it overrides the preset.",
         Rule(lambda m: all(k in LANDMARKS for k in m), f"has an unknown landmark; valid: {', '.join(LANDMARKS)}"))
+    spike_speed_mps: float = key(10.0, "A one-frame spike (teleporting marker): a sample that leaves both neighbours "
+                                       "faster than this, m/s, while they stay close to each other, is made a gap "
+                                       "(counted, with a warning).", above(0.0, "m/s"))
+    freeze_s: float = key(1.0, "A landmark point that stays exactly still for longer than this, s, while the others "
+                               "move, is reported as frozen (a warning; the data are kept).", above(0.0, "s"))
 
 
 @dataclass(frozen=True)
@@ -382,11 +387,6 @@ class RetargetConfig(Section):
                                 "separately tracked segments.", at_least(0.0, "s"))
     min_segment_s: float = key(0.25, "Segments shorter than this (after splitting at long gaps) are dropped, with a "
                                      "warning.", at_least(0.0, "s"))
-    spike_speed_mps: float = key(10.0, "A one-frame spike (teleporting marker): a sample that leaves both neighbours "
-                                       "faster than this, m/s, while they stay close to each other, is made a gap "
-                                       "(counted, with a warning).", above(0.0, "m/s"))
-    freeze_s: float = key(1.0, "A landmark point that stays exactly still for longer than this, s, while the others "
-                               "move, is reported as frozen (a warning; the data are kept).", above(0.0, "s"))
 
 
 @dataclass(frozen=True)
@@ -521,6 +521,8 @@ _RENAMED = {
     "track.nullspace_k": "track.jacobian.nullspace_k",
     "track.dsmc_search_eps": "track.dsmc.search_eps",
     "track.dsmc_gain": "experiment.dsmc_gain",
+    "retarget.spike_speed_mps": "landmarks.spike_speed_mps",
+    "retarget.freeze_s": "landmarks.freeze_s",
 }
 _REMOVED = {
     "track.controller": "dsmc run tracks every method of run.methods; dsmc bench reach takes --controller",

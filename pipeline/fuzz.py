@@ -244,7 +244,7 @@ def _huge_text(data: bytes, fmt: str, rng: np.random.Generator) -> bytes:
 
 def _c3d_parts(data: bytes) -> tuple[str, int, dict[str, tuple[int, int]]] | None:
     """``(struct byte order, parameter section offset, {"GROUP:NAME": (offset in file, type)})``."""
-    from pipeline.formats.c3d import PROCESSORS, _scan_parameters
+    from pipeline.formats.c3dfile import PROCESSORS, _scan_parameters
 
     if len(data) < 516:
         return None

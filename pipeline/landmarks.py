@@ -9,13 +9,15 @@ alternatives tried in order; templates use ``{L}`` (L/R), ``{Left}`` (Left/Right
 
 from __future__ import annotations
 
+import warnings as _pywarnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.config import LandmarksConfig
 from pipeline.errors import ConfigError, LandmarkError
-from pipeline.types import LANDMARKS, SIDES, Capture
+from pipeline.types import LANDMARKS, SIDES, Capture, CaptureFigure, LandmarkTable
 
 REQUIRED_ARM = ("shoulder", "elbow", "wrist")
 
@@ -210,19 +212,6 @@ class LandmarkMap:
     def missing(self) -> tuple[str, ...]:
         return tuple(lm for lm in LANDMARKS if lm not in self.points)
 
-    def path(self, capture: Capture, landmark: str) -> tuple[np.ndarray, np.ndarray]:
-        """``(T, 3)`` metres (canonical frame) and ``(T,)`` bool validity of one landmark.
-
-        A mean of several points is valid only where all of them are.
-        """
-        names = self.points[landmark]
-        idx = [capture.index(n) for n in names]
-        valid = capture.valid[:, idx].all(axis=1)
-        pos = np.full((capture.n_frames, 3), np.nan)
-        if valid.any():
-            pos[valid] = capture.points[valid][:, idx, :].mean(axis=1)
-        return pos, valid
-
     def to_json(self) -> dict:
         return {"preset": self.preset, "sides": list(self.sides), "points": {k: list(v) for k, v in self.points.items()}}
 
@@ -367,3 +356,140 @@ def _names(capture: Capture, limit: int = 60) -> str:
     names = list(capture.point_names)
     shown = ", ".join(names[:limit])
     return f"{len(names)} points: {shown}" + (", ..." if len(names) > limit else "")
+
+
+# ---------------------------------------------------------------------------------------------
+# The table: every landmark's path, once per capture
+# ---------------------------------------------------------------------------------------------
+
+
+FIGURE_BONES = (
+    ("left_shoulder", "right_shoulder"), ("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
+    ("left_wrist", "left_hand"), ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"),
+    ("right_wrist", "right_hand"), ("sternum", "spine"), ("spine", "pelvis"),
+)
+"""The stick figure's bones between landmarks, for drawing the capture beside the simulation."""
+
+
+def figure(capture: Capture, lm: LandmarkTable) -> CaptureFigure:
+    """The capture as drawn beside the simulation: every point and the landmarks' stick figure."""
+    names = lm.names
+    bones = tuple((names.index(a), names.index(b)) for a, b in FIGURE_BONES if a in names and b in names)
+    return CaptureFigure(capture.time, capture.points, lm.positions, capture.point_names, names, bones,
+                         capture.rate_hz)
+
+
+def table(capture: Capture, lm: LandmarkMap, cfg: LandmarksConfig) -> LandmarkTable:
+    """The capture's landmarks on its clock, each the mean of its points (valid where all of them are).
+
+    Before that, one-frame spikes of the landmark points (a sample that leaves both its neighbours
+    faster than ``cfg.spike_speed_mps`` while they stay close: a teleporting marker) become gaps, counted,
+    with a warning; a landmark point that stays exactly still for longer than ``cfg.freeze_s`` while other
+    points move is reported (a warning; its data are kept). Retargeting, the metrics and the video's
+    capture figure all read this one table.
+    """
+    warnings: list[str] = []
+    valid, spikes = _despike(capture, lm, cfg.spike_speed_mps, warnings)
+    points = capture.points if valid is capture.valid else np.where(valid[..., None], capture.points, np.nan)
+    frozen = _frozen(capture, points, valid, lm, cfg.freeze_s, warnings)
+    names = [n for n in LANDMARKS if n in lm.points]
+    pos = np.full((capture.n_frames, len(names), 3), np.nan)
+    ok = np.zeros((capture.n_frames, len(names)), dtype=bool)
+    for j, name in enumerate(names):
+        idx = [capture.index(p) for p in lm.points[name]]
+        v = valid[:, idx].all(axis=1)
+        if v.any():
+            pos[v, j] = points[v][:, idx, :].mean(axis=1)
+        ok[:, j] = v
+    return LandmarkTable(lm.preset, dict(lm.points), lm.sides, capture.time, tuple(names), pos, ok, spikes, frozen,
+                         tuple(warnings))
+
+
+def _landmark_columns(capture: Capture, lm: LandmarkMap) -> list[int]:
+    names = sorted({n for names in lm.points.values() for n in names})
+    return [capture.index(n) for n in names]
+
+
+def _despike(capture: Capture, lm: LandmarkMap, speed: float, warnings: list[str]) -> tuple[np.ndarray, dict[str, int]]:
+    """The capture's ``(T, P)`` validity with the one-frame spikes of its landmark points made gaps (the
+    capture's own array where there is none), and their count per point.
+
+    Sample ``i`` of a point is a spike where it and both neighbours are seen, it is reached from
+    ``i - 1`` and left to ``i + 1`` faster than ``speed`` (m/s), and the neighbours are closer to each
+    other than half the way out and back (a jump and return, not a fast straight movement). The first
+    (last) sample is a spike where it leaves its neighbour faster than ``speed`` and the next step is
+    slower than it.
+    """
+    cols = _landmark_columns(capture, lm)
+    n = capture.n_frames
+    if n < 3 or not cols:
+        return capture.valid, {}
+    P = capture.points[:, cols]  # (T, k, 3)
+    V = capture.valid[:, cols]
+    t = capture.time
+    with np.errstate(invalid="ignore"):
+        step = np.linalg.norm(np.diff(P, axis=0), axis=2)  # (T-1, k): frame i -> i+1
+        fast = (step / np.diff(t)[:, None] > speed) & V[1:] & V[:-1]  # NaN compares False
+        d_nb = np.linalg.norm(P[2:] - P[:-2], axis=2)
+        spike = np.zeros((n, len(cols)), dtype=bool)
+        spike[1:-1] = fast[:-1] & fast[1:] & V[2:] & V[:-2] & (d_nb < 0.5 * (step[:-1] + step[1:]))
+        slow = ~fast & V[1:] & V[:-1]
+        spike[0] = fast[0] & slow[1]
+        spike[-1] = fast[-1] & slow[-2]
+    counts = spike.sum(axis=0)
+    if not counts.any():
+        return capture.valid, {}
+    valid = capture.valid.copy()
+    valid[:, cols] &= ~spike
+    found = {capture.point_names[c]: int(k) for c, k in zip(cols, counts, strict=True) if k}
+    listed = ", ".join(f"{name} {k}" for name, k in sorted(found.items(), key=lambda kv: -kv[1])[:8])
+    more = f" and {len(found) - 8} more point(s)" if len(found) > 8 else ""
+    warnings.append(
+        f"{int(counts.sum())} one-frame spike(s) (a sample leaving both neighbours faster than {speed:g} m/s: a "
+        f"teleporting marker) made gaps: {listed}{more}"
+    )
+    return valid, found
+
+
+_STILL_M = 1e-9  # m: "exactly still", allowing for the rounding of a unit conversion
+_MOVING_M = 0.01  # m: another point that spans more than this meanwhile is moving
+
+
+def _frozen(capture: Capture, points: np.ndarray, valid: np.ndarray, lm: LandmarkMap, freeze_s: float,
+            warnings: list[str]) -> dict[str, float]:
+    """Landmark points that stay exactly still for longer than ``freeze_s`` while another landmark
+    point moves (more than 1 cm) meanwhile: point name -> seconds of its longest such stretch.
+    ``points`` ``(T, P, 3)`` m and ``valid`` ``(T, P)``: the capture's, spikes made gaps."""
+    cols = _landmark_columns(capture, lm)
+    if capture.n_frames < 2 or len(cols) < 2:
+        return {}
+    P = points[:, cols]
+    V = valid[:, cols]
+    t = capture.time
+    with np.errstate(invalid="ignore"):
+        still = (np.abs(np.diff(P, axis=0)).max(axis=2) <= _STILL_M) & V[1:] & V[:-1]  # (T-1, k)
+    found: dict[str, tuple[float, int, int]] = {}
+    for j in np.flatnonzero(still.any(axis=0)):
+        s = np.concatenate(([False], still[:, j], [False]))
+        edges = np.flatnonzero(np.diff(s.astype(np.int8)))
+        for a, b in zip(edges[::2], edges[1::2], strict=True):  # steps a..b-1: frames a..b
+            dur = float(t[b] - t[a])
+            if dur <= freeze_s or (capture.point_names[cols[j]] in found and found[capture.point_names[cols[j]]][0] >= dur):
+                continue
+            others = np.delete(P[a : b + 1], j, axis=1)
+            with np.errstate(invalid="ignore"), _pywarnings.catch_warnings():
+                _pywarnings.simplefilter("ignore", RuntimeWarning)  # an unseen point spans nothing
+                span = np.nanmax(others, axis=0) - np.nanmin(others, axis=0)
+            if np.nanmax(np.nan_to_num(span, nan=0.0)) > _MOVING_M:
+                found[capture.point_names[cols[j]]] = (dur, int(a), int(b))
+    if found:
+        listed = ", ".join(f"{name} {d:.2f} s (frames {a}-{b})" for name, (d, a, b) in
+                           sorted(found.items(), key=lambda kv: -kv[1][0])[:8])
+        more = f" and {len(found) - 8} more" if len(found) > 8 else ""
+        warnings.append(
+            f"{len(found)} landmark point(s) stay exactly still for more than {freeze_s:g} s while others move "
+            f"(frozen markers? their data are kept): {listed}{more}"
+        )
+    return {name: d for name, (d, _, _) in found.items()}
+
+

@@ -64,17 +64,22 @@ def record(path: str | Path, cfg, sha256: str | None = None) -> dict[str, str | 
     """What a result made from one input depends on: the input's bytes (``sha256`` if known), the resolved
     config (``cfg.digest()``) and the code (:func:`versions`). A rerun reuses a result only where this is equal."""
     v = versions()
-    return {"input_sha256": sha256 or file_sha256(path), "config_sha256": cfg.digest(), "code_version": v["code"],
+    return {"input_sha256": sha256 or readable_sha256(path), "config_sha256": cfg.digest(), "code_version": v["code"],
             "release": v["release"]}
 
 
-def file_sha256(path: str | Path) -> str | None:
-    """Hex sha256 of a file's bytes, or None where it cannot be read."""
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes (OSError where it cannot be read)."""
     h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(_BLOCK), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def readable_sha256(path: str | Path) -> str | None:
+    """:func:`file_sha256`, or None where the file cannot be read (a record of a failure still gets written)."""
     try:
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(_BLOCK), b""):
-                h.update(block)
+        return file_sha256(path)
     except OSError:
         return None
-    return h.hexdigest()

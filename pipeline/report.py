@@ -1,6 +1,8 @@
-"""Stage 6: the HTML report of a `dsmc run` folder, and the comparison of two runs.
+"""Stage 6, report: per capture its plots and video, the HTML report of a `dsmc run` folder, and the
+comparison of two runs.
 
-:func:`build_report` reads ``run.json`` (if any) and every ``<capture>/metrics.json`` and writes
+:func:`render_capture` draws a capture's plots and video from its ``track.npz`` (:class:`TrackRecord`);
+:func:`rebuild_report` redraws every capture of a finished run (``dsmc report``). :func:`build_report` reads ``run.json`` (if any) and every ``<capture>/metrics.json`` and writes
 ``report.html`` (an index: a sortable table of every capture) and ``<capture>/index.html`` (one page
 per capture: plots, video, metrics of the DSMC against the baseline, what each stage reported).
 :func:`compare_runs` gives the differences B - A of two runs' metrics (and writes ``compare.html``);
@@ -16,13 +18,16 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping
+import sys
+import time
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-from pipeline.errors import InputError
-from pipeline.types import write_bytes_atomic
+from pipeline.config import Config, VideoConfig
+from pipeline.errors import ConfigError, InputError
+from pipeline.types import TrackRecord, write_bytes_atomic
 
 METHOD_ORDER = ("dsmc", "jacobian")
 ARM_ORDER = ("left", "right")
@@ -45,6 +50,65 @@ _BETTER = {"rmse_m": -1, "rmse_lag_m": -1, "rmse_lag_rel": -1, "max_error_m": -1
            "targets_reached": 1, "targets_reached_frac": 1, "targets_within_1pct": 1, "speed_corr": 1}
 
 _env = None
+
+
+def render_capture(folder: Path, video: VideoConfig, *, record: TrackRecord | None = None,
+                   timings: dict[str, float] | None = None, show_progress: bool = False) -> None:
+    """Draw ``folder/plots/*.png`` and, where ``video.enabled``, the videos, from ``folder/track.npz`` (or
+    ``record``, its content, already in memory). ``timings`` gets ``plots_s`` and ``video_s``; a frame
+    progress bar shows with ``show_progress`` (a batch child has no terminal: the batch's bar shows)."""
+    from pipeline.viz.plots import plot_capture
+    from pipeline.viz.video import render_video
+
+    record = record if record is not None else TrackRecord.load(folder)
+    t = time.perf_counter()
+    plot_capture(folder, record)
+    if timings is not None:
+        timings["plots_s"] = time.perf_counter() - t
+    if not video.enabled:
+        return
+    t = time.perf_counter()
+    if not show_progress:
+        render_video(folder, video, record=record)
+    else:
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"video {folder.name}", unit="frame", file=sys.stderr, leave=False, dynamic_ncols=True)
+
+        def progress(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        try:
+            render_video(folder, video, progress=progress, record=record)
+        finally:
+            bar.close()
+    if timings is not None:
+        timings["video_s"] = time.perf_counter() - t
+
+
+def rebuild_report(run_dir: str | Path, cfg: Config, *, videos: bool = True,
+                   progress: Callable[[Iterable], Iterable] | None = None) -> Path:
+    """`dsmc report DIR`: plots (and, with ``videos``, videos) of every capture folder holding a
+    ``track.npz``, redrawn from the stored results without simulating again, then the HTML report."""
+    import dataclasses
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ConfigError(str(run_dir), "no such results folder")
+    folders = sorted(p.parent for p in run_dir.glob("*/track.npz"))
+    video = cfg.video if videos else dataclasses.replace(cfg.video, enabled=False)
+    bad: list[InputError] = []
+    for folder in progress(folders) if progress else folders:
+        try:
+            render_capture(folder, video, show_progress=progress is not None)
+        except InputError as exc:  # a damaged or tampered track.npz: that capture alone
+            bad.append(exc)
+    path = build_report(run_dir)
+    if bad:
+        raise InputError(bad[0].where, f"{bad[0].reason} ({len(bad)} of {len(folders)} capture(s) could not be "
+                                       f"redrawn; {path.name} was rebuilt with the others)")
+    return path
 
 
 def _jinja():

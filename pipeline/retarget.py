@@ -17,8 +17,6 @@ character's world frame (right-handed, Z up), as everywhere in the pipeline (see
 
 from __future__ import annotations
 
-import dataclasses
-import warnings as _pywarnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -27,8 +25,7 @@ import numpy as np
 
 from pipeline.config import RetargetConfig
 from pipeline.errors import InputError
-from pipeline.landmarks import LandmarkMap
-from pipeline.types import Capture
+from pipeline.types import ARM, LandmarkTable
 
 _OTHER = {"left": "right", "right": "left"}
 
@@ -80,146 +77,51 @@ class Retargeted:
 
     arms: dict[str, ArmPath]
     warnings: list[str] = field(default_factory=list)
-    spikes: dict[str, int] = field(default_factory=dict)
-    """Point name -> one-frame spikes (teleporting samples) made gaps."""
-    frozen: dict[str, float] = field(default_factory=dict)
-    """Point name -> seconds of its longest exactly-still stretch beyond ``freeze_s`` (others moving)."""
 
 
 def retarget(
-    capture: Capture,
-    lm: LandmarkMap,
+    lm: LandmarkTable,
     cfg: RetargetConfig,
     shoulders: Mapping[str, np.ndarray],
     arm_lengths: Mapping[str, float],
+    *,
+    where: str = "capture",
 ) -> Retargeted:
     """Retarget every arm that both the capture (complete landmarks) and the character have.
 
     Args:
-        capture: the canonical capture.
-        lm: its landmarks (``pipeline.landmarks.resolve``).
+        lm: the capture's landmarks, resolved once (``pipeline.landmarks.table``: spikes are gaps already).
         cfg: the retarget settings.
         shoulders: side -> ``(3,)`` m, the character's shoulder joint centre (world).
         arm_lengths: side -> the character's arm length, m (shoulder to end point, extended).
-
-    Before anything else, one-frame spikes of the landmark points (a sample that leaves both its
-    neighbours faster than ``cfg.spike_speed_mps`` while they stay close: a teleporting marker) become
-    gaps, counted, with a warning; a landmark point that stays exactly still for longer than
-    ``cfg.freeze_s`` while other points move is reported (a warning; its data are kept).
+        where: what errors name (the capture's file).
 
     Raises:
         InputError: fewer than 2 frames, no arm in common, or no usable frame on any arm.
     """
-    if capture.n_frames < 2:
-        raise InputError(capture.source.file, f"the capture has {capture.n_frames} frame(s); a path needs at least 2")
+    n_frames = len(lm.time)
+    if n_frames < 2:
+        raise InputError(where, f"the capture has {n_frames} frame(s); a path needs at least 2")
     sides = [s for s in lm.sides if s in shoulders]
     if not sides:
-        raise InputError(capture.source.file, f"no arm in common: the capture has {list(lm.sides)}, the character {list(shoulders)}")
+        raise InputError(where, f"no arm in common: the capture has {list(lm.sides)}, the character {list(shoulders)}")
     warnings: list[str] = []
-    capture, spikes = _despike(capture, lm, cfg.spike_speed_mps, warnings)
-    frozen = _frozen(capture, lm, cfg.freeze_s, warnings)
     arms = {}
     for side in sides:
-        arms[side] = _retarget_arm(capture, lm, cfg, side, np.asarray(shoulders[side], float), float(arm_lengths[side]), warnings)
-        own = {n for lmk in ("shoulder", "elbow", "wrist", "hand") for n in lm.points.get(f"{side}_{lmk}", ())}
-        arms[side].stats["spikes"] = int(sum(spikes.get(n, 0) for n in own))
+        arms[side] = _retarget_arm(lm, cfg, side, np.asarray(shoulders[side], float), float(arm_lengths[side]),
+                                   warnings, where)
+        own = {n for lmk in ARM for n in lm.sources.get(f"{side}_{lmk}", ())}
+        arms[side].stats["spikes"] = int(sum(lm.spikes.get(n, 0) for n in own))
     if not any(a.segments for a in arms.values()):
         raise InputError(
-            capture.source.file,
+            where,
             f"no path segment of at least {cfg.min_segment_s:g} s on any arm (gaps longer than {cfg.max_gap_s:g} s split it)",
         )
-    return Retargeted(arms, warnings, spikes, frozen)
+    return Retargeted(arms, warnings)
 
 
-def _landmark_columns(capture: Capture, lm: LandmarkMap) -> list[int]:
-    names = sorted({n for names in lm.points.values() for n in names})
-    return [capture.index(n) for n in names]
-
-
-def _despike(capture: Capture, lm: LandmarkMap, speed: float, warnings: list[str]) -> tuple[Capture, dict[str, int]]:
-    """The capture with the one-frame spikes of its landmark points made gaps, and their count per point.
-
-    Sample ``i`` of a point is a spike where it and both neighbours are seen, it is reached from
-    ``i - 1`` and left to ``i + 1`` faster than ``speed`` (m/s), and the neighbours are closer to each
-    other than half the way out and back (a jump and return, not a fast straight movement). The first
-    (last) sample is a spike where it leaves its neighbour faster than ``speed`` and the next step is
-    slower than it.
-    """
-    cols = _landmark_columns(capture, lm)
-    n = capture.n_frames
-    if n < 3 or not cols:
-        return capture, {}
-    P = capture.points[:, cols]  # (T, k, 3)
-    V = capture.valid[:, cols]
-    t = capture.time
-    with np.errstate(invalid="ignore"):
-        step = np.linalg.norm(np.diff(P, axis=0), axis=2)  # (T-1, k): frame i -> i+1
-        fast = (step / np.diff(t)[:, None] > speed) & V[1:] & V[:-1]  # NaN compares False
-        d_nb = np.linalg.norm(P[2:] - P[:-2], axis=2)
-        spike = np.zeros((n, len(cols)), dtype=bool)
-        spike[1:-1] = fast[:-1] & fast[1:] & V[2:] & V[:-2] & (d_nb < 0.5 * (step[:-1] + step[1:]))
-        slow = ~fast & V[1:] & V[:-1]
-        spike[0] = fast[0] & slow[1]
-        spike[-1] = fast[-1] & slow[-2]
-    counts = spike.sum(axis=0)
-    if not counts.any():
-        return capture, {}
-    valid = capture.valid.copy()
-    valid[:, cols] &= ~spike
-    found = {capture.point_names[c]: int(k) for c, k in zip(cols, counts, strict=True) if k}
-    listed = ", ".join(f"{name} {k}" for name, k in sorted(found.items(), key=lambda kv: -kv[1])[:8])
-    more = f" and {len(found) - 8} more point(s)" if len(found) > 8 else ""
-    warnings.append(
-        f"{int(counts.sum())} one-frame spike(s) (a sample leaving both neighbours faster than {speed:g} m/s: a "
-        f"teleporting marker) made gaps: {listed}{more}"
-    )
-    return dataclasses.replace(capture, valid=valid), found
-
-
-_STILL_M = 1e-9  # m: "exactly still", allowing for the rounding of a unit conversion
-_MOVING_M = 0.01  # m: another point that spans more than this meanwhile is moving
-
-
-def _frozen(capture: Capture, lm: LandmarkMap, freeze_s: float, warnings: list[str]) -> dict[str, float]:
-    """Landmark points that stay exactly still for longer than ``freeze_s`` while another landmark
-    point moves (more than 1 cm) meanwhile: point name -> seconds of its longest such stretch."""
-    cols = _landmark_columns(capture, lm)
-    if capture.n_frames < 2 or len(cols) < 2:
-        return {}
-    P = capture.points[:, cols]
-    V = capture.valid[:, cols]
-    t = capture.time
-    with np.errstate(invalid="ignore"):
-        still = (np.abs(np.diff(P, axis=0)).max(axis=2) <= _STILL_M) & V[1:] & V[:-1]  # (T-1, k)
-    found: dict[str, tuple[float, int, int]] = {}
-    for j in np.flatnonzero(still.any(axis=0)):
-        s = np.concatenate(([False], still[:, j], [False]))
-        edges = np.flatnonzero(np.diff(s.astype(np.int8)))
-        for a, b in zip(edges[::2], edges[1::2], strict=True):  # steps a..b-1: frames a..b
-            dur = float(t[b] - t[a])
-            if dur <= freeze_s or (capture.point_names[cols[j]] in found and found[capture.point_names[cols[j]]][0] >= dur):
-                continue
-            others = np.delete(P[a : b + 1], j, axis=1)
-            with np.errstate(invalid="ignore"), _pywarnings.catch_warnings():
-                _pywarnings.simplefilter("ignore", RuntimeWarning)  # an unseen point spans nothing
-                span = np.nanmax(others, axis=0) - np.nanmin(others, axis=0)
-            if np.nanmax(np.nan_to_num(span, nan=0.0)) > _MOVING_M:
-                found[capture.point_names[cols[j]]] = (dur, int(a), int(b))
-    if found:
-        listed = ", ".join(f"{name} {d:.2f} s (frames {a}-{b})" for name, (d, a, b) in
-                           sorted(found.items(), key=lambda kv: -kv[1][0])[:8])
-        more = f" and {len(found) - 8} more" if len(found) > 8 else ""
-        warnings.append(
-            f"{len(found)} landmark point(s) stay exactly still for more than {freeze_s:g} s while others move "
-            f"(frozen markers? their data are kept): {listed}{more}"
-        )
-    return {name: d for name, (d, _, _) in found.items()}
-
-
-def _path(capture: Capture, lm: LandmarkMap, name: str) -> tuple[np.ndarray, np.ndarray] | None:
-    if name not in lm.points:
-        return None
-    return lm.path(capture, name)
+def _path(lm: LandmarkTable, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    return lm.path(name) if lm.has(name) else None
 
 
 def _median_norm(d: np.ndarray, valid: np.ndarray) -> float:
@@ -228,14 +130,13 @@ def _median_norm(d: np.ndarray, valid: np.ndarray) -> float:
 
 
 def _retarget_arm(
-    capture: Capture, lm: LandmarkMap, cfg: RetargetConfig, side: str, shoulder_c: np.ndarray, length_c: float,
-    warnings: list[str],
+    lm: LandmarkTable, cfg: RetargetConfig, side: str, shoulder_c: np.ndarray, length_c: float,
+    warnings: list[str], file: str,
 ) -> ArmPath:
-    file = capture.source.file
-    sh, v_sh = lm.path(capture, f"{side}_shoulder")
-    el, v_el = lm.path(capture, f"{side}_elbow")
-    wr, v_wr = lm.path(capture, f"{side}_wrist")
-    hand = _path(capture, lm, f"{side}_hand")
+    sh, v_sh = lm.path(f"{side}_shoulder")
+    el, v_el = lm.path(f"{side}_elbow")
+    wr, v_wr = lm.path(f"{side}_wrist")
+    hand = _path(lm, f"{side}_hand")
     if cfg.end == "hand" and hand is None:
         raise InputError(file, f"retarget.end = hand, but the capture has no {side}_hand landmark")
     use_hand = hand is not None and cfg.end in ("auto", "hand") and hand[1].any()
@@ -255,7 +156,7 @@ def _retarget_arm(
     rel = end - sh
     frame_kind = "none"
     if cfg.torso_frame:
-        frames = _torso_frames(capture, lm, side)
+        frames = _torso_frames(lm, side)
         if frames is not None:
             R, v_R, frame_kind = frames
             valid &= v_R
@@ -268,7 +169,7 @@ def _retarget_arm(
     local = scale * rel
     local[~valid] = np.nan
 
-    t = capture.time
+    t = lm.time
     segments, n_interp, n_dropped = [], 0, 0
     for a, b in _runs(valid, t, cfg.max_gap_s):
         seg_t = t[a:b]
@@ -326,13 +227,13 @@ def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return v / np.where(ok, n, 1.0)[:, None], ok
 
 
-def _seen(capture: Capture, lm: LandmarkMap, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+def _seen(lm: LandmarkTable, name: str) -> tuple[np.ndarray, np.ndarray] | None:
     """A landmark's path where it is mostly seen (over half the frames); a flicker is worse than none."""
-    ref = _path(capture, lm, name)
+    ref = _path(lm, name)
     return ref if ref is not None and ref[1].mean() > 0.5 else None
 
 
-def _torso_frames(capture: Capture, lm: LandmarkMap, side: str) -> tuple[np.ndarray, np.ndarray, str] | None:
+def _torso_frames(lm: LandmarkTable, side: str) -> tuple[np.ndarray, np.ndarray, str] | None:
     """``(T, 3, 3)`` rotations whose columns are the torso's x (forward), y (left), z (up) axes, their
     ``(T,)`` validity, and which points made them; None where the capture cannot tell.
 
@@ -340,10 +241,10 @@ def _torso_frames(capture: Capture, lm: LandmarkMap, side: str) -> tuple[np.ndar
     for one-arm marker sets, from the sternum and spine (x = spine -> sternum), with up from the pelvis
     to their midpoint, else world Z.
     """
-    n = capture.n_frames
+    n = len(lm.time)
     world_up = np.tile([0.0, 0.0, 1.0], (n, 1))
-    own = lm.path(capture, f"{side}_shoulder")
-    other = _path(capture, lm, f"{_OTHER[side]}_shoulder")
+    own = lm.path(f"{side}_shoulder")
+    other = _path(lm, f"{_OTHER[side]}_shoulder")
     if other is not None and other[1].any():
         (left, v_left), (right, v_right) = (own, other) if side == "left" else (other, own)
         y, ok = _unit(left - right)
@@ -351,7 +252,7 @@ def _torso_frames(capture: Capture, lm: LandmarkMap, side: str) -> tuple[np.ndar
         mid = 0.5 * (left + right)
         up, v_up, kind = world_up, np.ones(n, dtype=bool), "shoulders"
         for name in ("pelvis", "spine"):
-            ref = _seen(capture, lm, name)
+            ref = _seen(lm, name)
             if ref is not None:
                 up, v_up, kind = mid - ref[0], ref[1], f"shoulders+{name}"
                 break
@@ -359,12 +260,12 @@ def _torso_frames(capture: Capture, lm: LandmarkMap, side: str) -> tuple[np.ndar
         valid &= v_up & ok
         x = np.cross(y, z)
     else:
-        st, sp = _seen(capture, lm, "sternum"), _seen(capture, lm, "spine")
+        st, sp = _seen(lm, "sternum"), _seen(lm, "spine")
         if st is None or sp is None:
             return None
         fwd = st[0] - sp[0]
         valid = st[1] & sp[1]
-        pelvis = _seen(capture, lm, "pelvis")
+        pelvis = _seen(lm, "pelvis")
         if pelvis is not None:
             up, kind = 0.5 * (st[0] + sp[0]) - pelvis[0], "sternum+spine+pelvis"
             valid &= pelvis[1]

@@ -32,13 +32,14 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import metrics, provenance
+from pipeline import landmarks, metrics, provenance
 from pipeline.config import RUN_METHODS as METHODS
 from pipeline.config import Config
-from pipeline.errors import ConfigError, InputError, PipelineError, UsageError
+from pipeline.errors import PipelineError, UsageError
+from pipeline.export.foxglove import write_track_mcap
 from pipeline.ingest import expand_inputs, ingest_one
-from pipeline.provenance import file_sha256, versions
-from pipeline.types import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, save_npz_atomic, write_bytes_atomic
+from pipeline.provenance import readable_sha256, versions
+from pipeline.types import LandmarkTable, MethodTrack, TrackRecord, finite_json, write_bytes_atomic
 
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
@@ -127,7 +128,7 @@ class Prepared:
     """A capture taken through ingest, retarget and subsample (everything before the simulation)."""
 
     capture: Any
-    lm: Any
+    landmarks: LandmarkTable
     retargeted: Any
     plans: dict[str, Any]
     captured: dict[str, list[tuple[np.ndarray, np.ndarray]]]
@@ -147,14 +148,13 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
     capture, lm = ingest_one(path, cfg)
     timings["ingest_s"] = time.perf_counter() - t
     if lm is None:
-        from pipeline.landmarks import resolve
-
-        lm = resolve(capture, cfg.landmarks.preset, cfg.landmarks.mapping, require=True)
+        lm = landmarks.resolve(capture, cfg.landmarks.preset, cfg.landmarks.mapping, require=True)
 
     t = time.perf_counter()
+    table = landmarks.table(capture, lm, cfg.landmarks)
     shoulders = {s: ch.shoulder_point(s) for s in ch.sides}
     lengths = {s: ch.arms[s].length for s in ch.sides}
-    rt = retarget(capture, lm, cfg.retarget, shoulders, lengths)
+    rt = retarget(table, cfg.retarget, shoulders, lengths, where=capture.source.file)
     timings["retarget_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -183,7 +183,7 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
     timings["subsample_s"] = time.perf_counter() - t
     if not plans:
         raise PipelineError(f"{capture.source.file}: nothing to track within run.max_duration_s = {limit}")
-    return Prepared(capture, lm, rt, plans, captured, sub_stats, targets_json, timings)
+    return Prepared(capture, table, rt, plans, captured, sub_stats, targets_json, timings)
 
 
 def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]:
@@ -193,15 +193,15 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
     cfg, ch = st.cfg, st.character
     lengths = {s: ch.arms[s].length for s in ch.sides}
     pr = prepare(path, cfg, ch)
-    capture, lm, rt, plans, captured, sub_stats, targets_json, timings = (
-        pr.capture, pr.lm, pr.retargeted, pr.plans, pr.captured, pr.subsample, pr.targets_json, pr.timings)
+    capture, table, rt, plans, captured, sub_stats, targets_json, timings = (
+        pr.capture, pr.landmarks, pr.retargeted, pr.plans, pr.captured, pr.subsample, pr.targets_json, pr.timings)
     if st.progress_file:
         # The batch sets this capture's time limit from its duration, known only now.
         write_bytes_atomic(Path(st.progress_file), json.dumps({"duration_s": capture.duration_s}).encode())
 
     folder = out_dir / name
     folder.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(folder / "targets.json", (json.dumps(_finite(targets_json)) + "\n").encode())
+    write_bytes_atomic(folder / "targets.json", (json.dumps(finite_json(targets_json)) + "\n").encode())
 
     results: dict[str, dict[str, Any]] = {}
     tracks = {}
@@ -231,18 +231,14 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
     capture_movement = {side: metrics.path_movement(captured[side]) for side in plans}
 
     t = time.perf_counter()
-    _write_track(folder, capture.name, tracks, captured, plans, cfg, ch, capture, lm)
+    record = _record(capture, table, tracks, captured, plans, ch)
+    record.save(folder / "track.npz")
+    write_track_mcap(folder / "track.mcap", record)
     timings["write_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    from pipeline.viz.plots import plot_capture
+    # Stage 6, drawn from the record: plots and (where enabled) the video.
+    from pipeline.report import render_capture
 
-    plot_capture(folder)
-    timings["plots_s"] = time.perf_counter() - t
-    if cfg.video.enabled:
-        t = time.perf_counter()
-        # A batch child has no terminal; the batch's own bar shows its progress.
-        render_capture_video(folder, cfg)
-        timings["video_s"] = time.perf_counter() - t
+    render_capture(folder, cfg.video, record=record, timings=timings)
     out = {
         "capture": name,
         "file": str(path),
@@ -257,8 +253,8 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         "capture_movement": capture_movement,
         "retarget": {s: a.stats for s, a in rt.arms.items()},
         "subsample": sub_stats,
-        "landmarks": lm.to_json(),
-        "warnings": list(capture.warnings) + rt.warnings,
+        "landmarks": table.to_json(),
+        "warnings": list(capture.warnings) + list(table.warnings) + rt.warnings,
         "simulation": {
             m: {"status": r.status, "error": r.error, "steps": r.steps, "seconds": r.seconds,
                 "real_time_factor": (r.steps * ch.dt) / r.seconds if r.seconds > 0 else None,
@@ -274,145 +270,25 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
     return out
 
 
-# Stick-figure bones between landmarks, for drawing the capture beside the simulation.
-_LANDMARK_BONES = (
-    ("left_shoulder", "right_shoulder"), ("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
-    ("left_wrist", "left_hand"), ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"),
-    ("right_wrist", "right_hand"), ("sternum", "spine"), ("spine", "pelvis"),
-)
-
-
-def _capture_figure(capture, lm) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """The capture as drawn beside the simulation: every point ``(T, P, 3)`` m (canonical frame, NaN in
-    gaps) and the landmarks ``(T, L, 3)`` with the bones between them (index pairs into the landmarks)."""
-    from pipeline.landmarks import LANDMARKS
-
-    names = [n for n in LANDMARKS if n in lm.points]
-    pos = np.stack([lm.path(capture, n)[0] for n in names], axis=1) if names else np.empty((capture.n_frames, 0, 3))
-    bones = [[names.index(a), names.index(b)] for a, b in _LANDMARK_BONES if a in names and b in names]
-    arrays = {"capture/time": capture.time, "capture/points": capture.points, "capture/landmarks": pos}
-    return arrays, {"point_names": list(capture.point_names), "landmark_names": names, "landmark_bones": bones,
-                    "rate_hz": capture.rate_hz}
-
-
-def _write_track(folder: Path, name: str, tracks: dict, captured: dict, plans: dict, cfg: Config, ch, capture,
-                 lm) -> None:
-    """``track.npz`` (everything the plots, videos and report are drawn from) and ``track.mcap``."""
-    from pipeline.export.foxglove import write_track_mcap
-
-    fig_arrays, fig_meta = _capture_figure(capture, lm)
-    arrays: dict[str, np.ndarray] = dict(fig_arrays)
-    meta = {
-        "schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "capture": name, "methods": {},
-        "character": ch.name, "capture_figure": fig_meta,
-        "arm_length_m": {s: ch.arms[s].length for s in ch.sides},
-        "shoulders": {s: ch.shoulder_point(s).tolist() for s in ch.sides},
-        "arm_dofs": {s: ch.arms[s].dofs.tolist() for s in ch.sides},
-        "torque_limits": {s: ch.arms[s].torque_limits.tolist() for s in ch.sides},
-        "shapes": [
-            {"body": sh.body, "kind": sh.kind, "size": list(sh.size), "transform": sh.transform.tolist(),
-             "rgba": list(sh.rgba)}
-            for sh in ch.shapes
-        ],
+def _record(capture, table: LandmarkTable, tracks: dict, captured: dict, plans: dict, ch) -> TrackRecord:
+    """What ``track.npz`` and ``track.mcap`` hold: every method's simulation, the captured paths and
+    targets, the capture's own figure and the character's arms and shapes."""
+    methods = {
+        m: MethodTrack(status=r.status, error=r.error, bodies=tuple(r.bodies), dof_names=tuple(r.dof_names),
+                       times=r.times, q=r.q, qd=r.qd, tau=r.tau, end_points=r.end_points, body_times=r.body_times,
+                       body_poses=r.body_poses, targets={s: a.targets for s, a in r.arms.items()})
+        for m, r in tracks.items()
     }
-    for m, r in tracks.items():
-        meta["methods"][m] = {"status": r.status, "error": r.error, "bodies": r.bodies, "dof_names": r.dof_names,
-                              "sides": sorted(r.end_points), "targets": {s: a.targets for s, a in r.arms.items()}}
-        arrays[f"{m}/times"] = r.times
-        arrays[f"{m}/q"] = r.q
-        arrays[f"{m}/qd"] = r.qd
-        arrays[f"{m}/tau"] = r.tau
-        arrays[f"{m}/body_times"] = r.body_times
-        arrays[f"{m}/body_poses"] = r.body_poses
-        for s, e in r.end_points.items():
-            arrays[f"{m}/end_{s}"] = e
-    for s, segs in captured.items():
-        for j, (t, p) in enumerate(segs):
-            arrays[f"captured/{s}/{j}/times"] = t
-            arrays[f"captured/{s}/{j}/points"] = p
-        for j, (t, p) in enumerate(plans[s].segments):
-            arrays[f"targets/{s}/{j}/times"] = t
-            arrays[f"targets/{s}/{j}/points"] = p
-    meta["segments"] = {s: len(v) for s, v in captured.items()}
-    arrays["meta"] = np.frombuffer(json.dumps(_finite(meta)).encode(), dtype=np.uint8)
-    save_npz_atomic(folder / "track.npz", arrays)
-
-    def cat(segs):
-        return {"times": np.concatenate([t for t, _ in segs]), "points": np.concatenate([p for _, p in segs])}
-
-    doc = {
-        "name": name,
-        "meta": {"capture": name, "character": cfg.character.name, "methods": list(tracks)},
-        "methods": {
-            m: {"bodies": r.bodies, "body_times": r.body_times, "body_poses": r.body_poses,
-                "paths": {s: {"times": r.times, "points": r.end_points[s]} for s in plans}}
-            for m, r in tracks.items() if len(r.body_times)
-        },
-        "captured": {s: cat(v) for s, v in captured.items()},
-        "targets": {s: cat(p.segments) for s, p in plans.items()},
-    }
-    write_track_mcap(folder / "track.mcap", doc)
-
-
-def render_capture_video(folder: Path, cfg: Config, show_progress: bool = False) -> dict[str, Path]:
-    """The capture's video(s) from its ``track.npz`` (``video`` section), with a progress bar of frames."""
-    from pipeline.viz.video import render_video
-
-    if not show_progress:
-        return render_video(folder, cfg.video)
-    import sys
-
-    from tqdm import tqdm
-
-    bar = tqdm(desc=f"video {folder.name}", unit="frame", file=sys.stderr, leave=False, dynamic_ncols=True)
-
-    def progress(done: int, total: int) -> None:
-        bar.total = total
-        bar.update(done - bar.n)
-
-    try:
-        return render_video(folder, cfg.video, progress=progress)
-    finally:
-        bar.close()
-
-
-def rebuild_report(run_dir: str | Path, cfg: Config, *, videos: bool = True,
-                   progress: Callable[[Iterable], Iterable] | None = None) -> Path:
-    """`dsmc report DIR`: plots (and, with ``videos``, videos) of every capture folder holding a
-    ``track.npz``, redrawn from the stored results without simulating again, then the HTML report."""
-    from pipeline.report import build_report
-    from pipeline.viz.plots import plot_capture
-
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise ConfigError(str(run_dir), "no such results folder")
-    folders = sorted(p.parent for p in run_dir.glob("*/track.npz"))
-    bad: list[InputError] = []
-    for folder in progress(folders) if progress else folders:
-        try:
-            plot_capture(folder)
-            if videos and cfg.video.enabled:
-                render_capture_video(folder, cfg, show_progress=progress is not None)
-        except InputError as exc:  # a damaged or tampered track.npz: that capture alone
-            bad.append(exc)
-    path = build_report(run_dir)
-    if bad:
-        raise InputError(bad[0].where, f"{bad[0].reason} ({len(bad)} of {len(folders)} capture(s) could not be "
-                                       f"redrawn; {path.name} was rebuilt with the others)")
-    return path
-
-
-def _finite(v: Any) -> Any:
-    """JSON has no NaN or infinity: they become null."""
-    if isinstance(v, float):
-        return v if math.isfinite(v) else None
-    if isinstance(v, dict):
-        return {k: _finite(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_finite(x) for x in v]
-    if isinstance(v, np.generic):
-        return _finite(v.item())
-    return v
+    return TrackRecord(
+        capture=capture.name, character=ch.name, methods=methods, captured=captured,
+        targets={s: list(p.segments) for s, p in plans.items()}, figure=landmarks.figure(capture, table),
+        arm_length_m={s: ch.arms[s].length for s in ch.sides},
+        shoulders={s: ch.shoulder_point(s).tolist() for s in ch.sides},
+        arm_dofs={s: ch.arms[s].dofs.tolist() for s in ch.sides},
+        torque_limits={s: ch.arms[s].torque_limits.tolist() for s in ch.sides},
+        shapes=[{"body": sh.body, "kind": sh.kind, "size": list(sh.size), "transform": sh.transform.tolist(),
+                 "rgba": list(sh.rgba)} for sh in ch.shapes],
+    )
 
 
 def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool = False) -> dict[str, Any]:
@@ -430,7 +306,7 @@ def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool =
              "error": f"{path}: internal error: {type(exc).__name__}: {exc}",
              "internal": True, "traceback": traceback.format_exc()}
     m["seconds"] = time.perf_counter() - t
-    m.setdefault("sha256", file_sha256(path))
+    m.setdefault("sha256", readable_sha256(path))
     m["provenance"] = provenance.record(path, st.cfg, m["sha256"])
     # Written last, with the provenance: its presence says the capture's outputs are complete.
     write_metrics(out_dir / name, m)
@@ -447,7 +323,7 @@ def clean_temporaries(folder: Path) -> None:
 
 def write_metrics(folder: Path, m: dict[str, Any]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
-    write_bytes_atomic(folder / "metrics.json", (json.dumps(_finite(m), indent=2) + "\n").encode())
+    write_bytes_atomic(folder / "metrics.json", (json.dumps(finite_json(m), indent=2) + "\n").encode())
 
 
 def subsample_batch(
@@ -481,7 +357,7 @@ def subsample_batch(
                "character": ch.name, "arms": pr.targets_json,
                "retarget": {s: a.stats for s, a in pr.retargeted.arms.items()},
                "warnings": list(pr.capture.warnings) + pr.retargeted.warnings}
-        write_bytes_atomic(folder / "targets.json", (json.dumps(_finite(doc), indent=1) + "\n").encode())
+        write_bytes_atomic(folder / "targets.json", (json.dumps(finite_json(doc), indent=1) + "\n").encode())
         rows.append({"capture": name, "file": str(path), "status": "ok", "error": "", "arms": pr.subsample})
     return rows
 
@@ -528,4 +404,4 @@ def write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: _
         ],
         "seconds": seconds,
     }
-    write_bytes_atomic(out_dir / "run.json", (json.dumps(_finite(doc), indent=2) + "\n").encode())
+    write_bytes_atomic(out_dir / "run.json", (json.dumps(finite_json(doc), indent=2) + "\n").encode())

@@ -1,8 +1,10 @@
-"""Paths shared by the tests: the bundled samples and the read-only ../shared data."""
+"""What the tests share: the bundled samples, the read-only ../shared data, and the ``dsmc`` command."""
 
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -30,3 +32,19 @@ def shared_files(pattern: str) -> list[Path]:
 
 def ids(paths: list[Path]) -> list[str]:
     return [p.name for p in paths]
+
+
+def dsmc_command(*args: str) -> list[str]:
+    """The ``dsmc`` command line, run from this checkout: ``python -m pipeline ARGS``."""
+    return [sys.executable, "-m", "pipeline", *args]
+
+
+def dsmc_env(**extra: str) -> dict[str, str]:
+    """The environment a ``dsmc`` child runs in: this checkout's package first on the path."""
+    return dict(os.environ, PYTHONPATH=str(ROOT), **extra)
+
+
+def dsmc(*args: str, cwd: Path | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``dsmc ARGS`` from this checkout (in ``cwd``, default the checkout) and capture its output."""
+    return subprocess.run(dsmc_command(*args), capture_output=True, text=True, cwd=cwd or ROOT, env=dsmc_env(),
+                          timeout=timeout)

@@ -7,13 +7,11 @@ import json
 import os
 import re
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from dsmc_testutil import ROOT, SAMPLES
+from dsmc_testutil import ROOT, SAMPLES, dsmc
 
 from pipeline import learn
 from pipeline.config import LearnConfig
@@ -23,12 +21,6 @@ from pipeline.sim.character import Character
 from pipeline.types import load_npz_safe
 
 CFG = LearnConfig(samples=120)
-
-
-def dsmc(*args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "pipeline", *args], capture_output=True, text=True, cwd=ROOT,
-                          env=env, timeout=600)
 
 
 class _Boom:

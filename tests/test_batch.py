@@ -8,21 +8,14 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from dsmc_testutil import ROOT, SAMPLES
+from dsmc_testutil import ROOT, SAMPLES, dsmc, dsmc_command, dsmc_env
 
 COMMON = ["--set", "learn.samples=1500", "--set", "video.enabled=false", "--set", "run.max_duration_s=2",
           "--no-progress"]
-
-
-def dsmc(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "pipeline", *args], capture_output=True, text=True, cwd=ROOT,
-                          env=env, timeout=timeout)
 
 
 def still_trc(path: Path, frames: int = 60) -> Path:
@@ -94,10 +87,8 @@ def test_dask_local_cluster_gives_the_same_results(inputs, models, sequential, t
 
 def test_a_killed_run_resumes_to_the_same_results(inputs, models, sequential, tmp_path):
     out = tmp_path / "out"
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    cmd = [sys.executable, "-m", "pipeline", "run", str(inputs), "--out", str(out), "--models", models, "--jobs", "1",
-           *COMMON]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    cmd = dsmc_command("run", str(inputs), "--out", str(out), "--models", models, "--jobs", "1", *COMMON)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=dsmc_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
     deadline = time.monotonic() + 300
     try:

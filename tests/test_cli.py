@@ -6,23 +6,14 @@ import csv
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
-from dsmc_testutil import ROOT, SAMPLES
+from dsmc_testutil import SAMPLES, dsmc
 
 from pipeline.types import Capture
 
 BVH = SAMPLES / "cmu_13_26_direct_traffic_wave.bvh"
-
-
-def dsmc(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run(
-        [sys.executable, "-m", "pipeline", *args], capture_output=True, text=True, cwd=cwd or ROOT, env=env,
-        timeout=300,
-    )
 
 
 def one_error_line(proc: subprocess.CompletedProcess) -> str:
@@ -124,12 +115,15 @@ def test_ingest_glob_and_landmark_requirement(tmp_path):
     assert proc.returncode == 0, proc.stderr
 
 
-def test_config_and_landmarks_commands():
+def test_config_landmarks_and_characters_commands():
     proc = dsmc("config", "--set", "ingest.units=cm")
     assert proc.returncode == 0
     assert json.loads(proc.stdout)["config"]["ingest"]["units"] == "cm"
     proc = dsmc("landmarks")
     assert proc.returncode == 0 and "plug_in_gait" in proc.stdout
+    proc = dsmc("characters")
+    lines = proc.stdout.splitlines()
+    assert proc.returncode == 0 and lines[0].startswith("default ") and lines[1].startswith("paper6dof ")
 
 
 def test_ingest_as_mcap_reads_back_equal(tmp_path):

@@ -150,7 +150,7 @@ BAD_VALUES = [
     "learn.samples=0", "learn.seed=-1", "learn.step_rad=0", "learn.n_neighbors=0",
     "learn.eps_sensory_deg=180", "learn.taper=-1",
     "retarget.reach_fraction=0", "retarget.reach_fraction=1.01", "retarget.max_gap_s=-0.1",
-    "retarget.min_segment_s=-1", "retarget.spike_speed_mps=0", "retarget.freeze_s=0",
+    "retarget.min_segment_s=-1", "landmarks.spike_speed_mps=0", "landmarks.freeze_s=0",
     "subsample.tolerance_rel=0", "subsample.tolerance_rel=1", "subsample.tolerance_rel=-0.01",
     "subsample.lowpass_hz=-1", "subsample.lowpass_order=0", "subsample.max_segment_s=0",
     "subsample.max_segment_s=1e9",

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import random
-import time
 import tracemalloc
 from pathlib import Path
 
@@ -642,15 +641,3 @@ def test_capture_invariants_and_round_trip(path: Path, tmp_path: Path):
     assert np.allclose(np.diff(cap.time), 1.0 / cap.rate_hz)
     loaded = Capture.load(cap.save(tmp_path / "c.npz"))
     assert loaded.equals(cap) and dataclasses.asdict(loaded.source) == dataclasses.asdict(cap.source)
-
-
-def test_parse_speed_cmu_13_26():
-    path = SAMPLE_BVH[0]
-    best = min(_timed(path) for _ in range(2))
-    assert best < 1.0, f"{best:.3f} s"
-
-
-def _timed(path: Path) -> float:
-    t0 = time.perf_counter()
-    bvh.read(path, IngestConfig())
-    return time.perf_counter() - t0

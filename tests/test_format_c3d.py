@@ -19,7 +19,7 @@ from dsmc_testutil import SAMPLES, ids, shared_file, shared_files
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, ConfigError
 from pipeline.formats import read_capture
-from pipeline.formats._common import file_sha256
+from pipeline.provenance import file_sha256
 from pipeline.types import Capture
 
 SAMPLE = SAMPLES / "ktk_kinematics_tennis_serve.c3d"

@@ -11,13 +11,12 @@ import csv
 import os
 import struct
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from dsmc_testutil import ROOT, SAMPLES, SHARED
+from dsmc_testutil import SAMPLES, SHARED, dsmc
 
 from pipeline import fuzz
 from pipeline.config import IngestConfig
@@ -200,11 +199,7 @@ def test_harness_reports_bugs(monkeypatch, seeds, tmp_path):
 
 # -- a batch with good and mutated files ----------------------------------------------------------------------
 def _ingest(*args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run(
-        [sys.executable, "-m", "pipeline", "ingest", *args, "--no-progress", "--set", "ingest.require_landmarks=false"],
-        capture_output=True, text=True, cwd=ROOT, env=env, timeout=300,
-    )
+    return dsmc("ingest", *args, "--no-progress", "--set", "ingest.require_landmarks=false", timeout=300)
 
 
 def test_batch_ingest_isolates_mutated_files(seeds, tmp_path):

@@ -7,7 +7,7 @@ import pytest
 from dsmc_testutil import SAMPLES, shared_file
 
 from pipeline import landmarks
-from pipeline.config import IngestConfig
+from pipeline.config import IngestConfig, LandmarksConfig
 from pipeline.errors import LandmarkError
 from pipeline.formats import read_capture
 from pipeline.types import Capture, Source
@@ -19,10 +19,14 @@ def _synthetic(names, n=4) -> Capture:
     return Capture("s", tuple(names), pts, np.ones((n, len(names)), bool), np.arange(n) / 10, 10.0, src)
 
 
+def _path(cap: Capture, lm: landmarks.LandmarkMap, name: str):
+    return landmarks.table(cap, lm, LandmarksConfig()).path(name)
+
+
 def _arm_length(cap: Capture, lm: landmarks.LandmarkMap, side: str) -> float:
-    sho, _ = lm.path(cap, f"{side}_shoulder")
-    elb, _ = lm.path(cap, f"{side}_elbow")
-    wri, _ = lm.path(cap, f"{side}_wrist")
+    sho, _ = _path(cap, lm, f"{side}_shoulder")
+    elb, _ = _path(cap, lm, f"{side}_elbow")
+    wri, _ = _path(cap, lm, f"{side}_wrist")
     return float(np.nanmedian(np.linalg.norm(elb - sho, axis=1) + np.linalg.norm(wri - elb, axis=1)))
 
 
@@ -78,7 +82,7 @@ def test_prefix_and_case_insensitive_matching():
     lm = landmarks.resolve(cap)
     assert lm.preset == "plug_in_gait" and lm.sides == ("right",)
     assert lm.points["right_wrist"] == ("Subj:RWRA", "Subj:RWRB")
-    pos, valid = lm.path(cap, "right_wrist")
+    pos, valid = _path(cap, lm, "right_wrist")
     assert valid.all()
     np.testing.assert_allclose(pos, cap.points[:, 2:4].mean(axis=1))
 
@@ -101,7 +105,7 @@ def test_mean_landmark_is_a_gap_where_any_part_is():
     pts[1, 3] = np.nan
     cap = Capture("s", cap.point_names, pts, np.ones(pts.shape[:2], bool), cap.time, 10.0, cap.source)
     lm = landmarks.resolve(cap)
-    _, valid = lm.path(cap, "right_wrist")
+    _, valid = _path(cap, lm, "right_wrist")
     assert valid.tolist() == [True, False, True, True]
 
 

@@ -3,20 +3,18 @@
 from __future__ import annotations
 
 import copy
-import functools
 import json
 import os
 import shutil
 import signal
 import subprocess
-import sys
 from html.parser import HTMLParser
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 import numpy as np
 import pytest
-from dsmc_testutil import ROOT, SAMPLES
+from dsmc_testutil import SAMPLES, dsmc
 
 from pipeline.errors import InputError
 from pipeline.report import build_report, compare_runs, format_comparison
@@ -72,12 +70,10 @@ def run_dir(tmp_path_factory) -> Path:
 
     if "video" in SECTIONS:  # rendering videos is another module's test; keep this one quick
         extra = ["--set", "video.enabled=false"]
-    proc = subprocess.run(
-        [sys.executable, "-m", "pipeline", "run", str(SAMPLES / "pyomeca_markers.trc"),
-         str(SAMPLES / "cmu_12_01_walk.bvh"), str(inputs / "broken.bvh"), str(inputs / f"{ODD}.trc"),
-         "--out", str(out), "--models", str(tmp / "models"), "--set", "learn.samples=1500",
-         "--set", "run.max_duration_s=2", *extra, "--no-progress"],
-        env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=ROOT, capture_output=True, text=True, timeout=600)
+    proc = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), str(SAMPLES / "cmu_12_01_walk.bvh"),
+                str(inputs / "broken.bvh"), str(inputs / f"{ODD}.trc"), "--out", str(out), "--models",
+                str(tmp / "models"), "--set", "learn.samples=1500", "--set", "run.max_duration_s=2", *extra,
+                "--no-progress")
     assert proc.returncode == 3, proc.stdout + proc.stderr  # one bad input
     walk = out / "cmu_12_01_walk"
     for name in ("path3d.png", "error.png"):
@@ -307,20 +303,9 @@ def test_compare_runs(run_dir, tmp_path):
 # ---------------------------------------------------------------------------------- the browser
 
 
-@functools.cache
 def _chromium() -> str | None:
+    """The headless browser, where one is installed (`.ci/run` installs Debian's `chromium`; tests never install)."""
     names = ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable")
-    found = next((shutil.which(n) for n in names if shutil.which(n)), None)
-    if found or os.name != "posix" or os.geteuid() != 0 or not shutil.which("apt-get"):
-        return found
-    env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    install = ["apt-get", "install", "-y", "--no-install-recommends", "chromium"]
-    try:  # once; with the package lists fetched first only where there are none
-        if subprocess.run(install, env=env, capture_output=True, timeout=600).returncode != 0:
-            subprocess.run(["apt-get", "update"], env=env, capture_output=True, timeout=300)
-            subprocess.run(install, env=env, capture_output=True, timeout=600)
-    except (OSError, subprocess.TimeoutExpired):
-        pass
     return next((shutil.which(n) for n in names if shutil.which(n)), None)
 
 
@@ -347,7 +332,7 @@ def _body(dom: str) -> dict[str, str | None]:
 def test_pages_in_headless_chromium(run_dir, tmp_path):
     exe = _chromium()
     if exe is None:
-        pytest.skip("headless Chromium not available (Debian package `chromium`; apt-get install failed or not root)")
+        pytest.skip("headless Chromium not found (Debian package `chromium`: `make browser` installs it, as .ci/run does)")
     profile = tmp_path / "profile"
     report = run_dir / "report.html"
 

@@ -9,16 +9,22 @@ import pytest
 from dsmc_testutil import SAMPLES
 from scipy.spatial.transform import Rotation
 
-from pipeline.config import IngestConfig, RetargetConfig
+from pipeline.config import IngestConfig, LandmarksConfig, RetargetConfig
 from pipeline.errors import InputError
 from pipeline.formats import read_capture
-from pipeline.landmarks import resolve
-from pipeline.retarget import retarget
+from pipeline.landmarks import resolve, table
+from pipeline.retarget import Retargeted
+from pipeline.retarget import retarget as _retarget_table
 from pipeline.types import Capture, Source
 
 SHOULDERS = {"left": np.array([0.0, 0.175, 1.42]), "right": np.array([0.0, -0.175, 1.42])}
 LENGTHS = {"left": 0.64, "right": 0.64}
 CFG = RetargetConfig()
+
+
+def retarget(cap: Capture, lm, cfg: RetargetConfig, shoulders, lengths) -> Retargeted:
+    """Stage 2 as the pipeline runs it: the capture's landmark table, then the retargeting."""
+    return _retarget_table(table(cap, lm, LandmarksConfig()), cfg, shoulders, lengths, where=cap.source.file)
 
 
 def _synthetic(n: int = 240, rate: float = 120.0, yaw=None, shift=None) -> Capture:

@@ -7,19 +7,16 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from dsmc_testutil import ROOT, SAMPLES
+from dsmc_testutil import SAMPLES, dsmc
 
-from pipeline.config import IngestConfig, RetargetConfig
+from pipeline.config import IngestConfig, LandmarksConfig, RetargetConfig
 from pipeline.errors import InputError
 from pipeline.formats import read_capture
-from pipeline.landmarks import resolve
+from pipeline.landmarks import resolve, table
 from pipeline.retarget import retarget
 from pipeline.run import _folder_names, safe_name
 
@@ -27,12 +24,6 @@ SHOULDERS = {"left": np.array([0.0, 0.175, 1.42]), "right": np.array([0.0, -0.17
 LENGTHS = {"left": 0.64, "right": 0.64}
 TRC = SAMPLES / "pyomeca_markers.trc"  # 93 frames at 100 Hz; right hand = INDEX
 RUN = ["--set", "learn.samples=1500", "--set", "video.enabled=false", "--set", "run.max_duration_s=2", "--no-progress"]
-
-
-def dsmc(*args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "pipeline", *args], capture_output=True, text=True, cwd=ROOT,
-                          env=env, timeout=600)
 
 
 def _load(path: Path = TRC):
@@ -46,6 +37,12 @@ def _with(cap, points=None, valid=None, n=None):
         return dataclasses.replace(cap, points=cap.points[:n], valid=cap.valid[:n], time=cap.time[:n])
     pts = cap.points if points is None else points
     return dataclasses.replace(cap, points=pts, valid=np.isfinite(pts).all(axis=2) if valid is None else valid)
+
+
+def _stage2(cap, lm, **landmarks_cfg):
+    """The landmark table (spikes made gaps, frozen markers found) and the retargeted paths."""
+    lt = table(cap, lm, LandmarksConfig(**landmarks_cfg))
+    return lt, retarget(lt, RetargetConfig(), SHOULDERS, LENGTHS, where=cap.source.file)
 
 
 def _arm_points(rt, side="right", frames=None):
@@ -66,29 +63,29 @@ def _frames(rt, side="right"):
                          ids=lambda p: p.name)
 def test_real_captures_have_no_spike_or_frozen_marker(path):
     cap, lm = _load(path)
-    rt = retarget(cap, lm, RetargetConfig(), SHOULDERS, LENGTHS)
-    assert rt.spikes == {} and rt.frozen == {}
-    assert not any("spike" in w or "still" in w for w in rt.warnings)
+    lt, rt = _stage2(cap, lm)
+    assert lt.spikes == {} and lt.frozen == {}
+    assert not any("spike" in w or "still" in w for w in list(lt.warnings) + rt.warnings)
 
 
 @pytest.mark.parametrize("frame", [0, 40, 92])
 def test_a_teleporting_marker_becomes_a_gap(frame):
     cap, lm = _load()
-    clean = retarget(cap, lm, RetargetConfig(), SHOULDERS, LENGTHS)
+    _, clean = _stage2(cap, lm)
     j = cap.index("INDEX")
     pts = np.array(cap.points)
     pts[frame, j] += [0.4, -0.3, 0.2]  # 0.5 m in one frame: 50 m/s in and out
-    rt = retarget(_with(cap, pts), lm, RetargetConfig(), SHOULDERS, LENGTHS)
-    assert rt.spikes == {"INDEX": 1} and rt.arms["right"].stats["spikes"] == 1
-    assert any("1 one-frame spike" in w and "INDEX 1" in w for w in rt.warnings)
+    lt, rt = _stage2(_with(cap, pts), lm)
+    assert lt.spikes == {"INDEX": 1} and rt.arms["right"].stats["spikes"] == 1
+    assert any("1 one-frame spike" in w and "INDEX 1" in w for w in lt.warnings)
     # The path goes through the gap (interpolated inside, cut at an end), not the spike: within 2 cm of
     # the clean path everywhere.
     kept = _frames(rt)
     assert len(kept) == 93 - (frame in (0, 92))
     assert np.abs(_arm_points(clean, frames=kept) - _arm_points(rt)).max() < 0.02
     # Left alone (a threshold no spike reaches), it pulls the path far away.
-    raw = retarget(_with(cap, pts), lm, RetargetConfig(spike_speed_mps=1e4), SHOULDERS, LENGTHS)
-    assert raw.spikes == {} and np.abs(_arm_points(raw) - _arm_points(clean)).max() > 0.1
+    lt_raw, raw = _stage2(_with(cap, pts), lm, spike_speed_mps=1e4)
+    assert lt_raw.spikes == {} and np.abs(_arm_points(raw) - _arm_points(clean)).max() > 0.1
 
 
 def test_a_fast_straight_movement_is_not_a_spike():
@@ -96,8 +93,8 @@ def test_a_fast_straight_movement_is_not_a_spike():
     j = cap.index("INDEX")
     pts = np.array(cap.points)
     pts[40:, j] += [0.3, 0.0, 0.0]  # a step: out fast, never back
-    rt = retarget(_with(cap, pts), lm, RetargetConfig(), SHOULDERS, LENGTHS)
-    assert rt.spikes == {}
+    lt, _ = _stage2(_with(cap, pts), lm)
+    assert lt.spikes == {}
 
 
 def test_a_frozen_marker_is_reported_and_kept():
@@ -105,24 +102,24 @@ def test_a_frozen_marker_is_reported_and_kept():
     j = cap.index("STYLr")
     pts = np.array(cap.points)
     pts[10:80, j] = pts[10, j]  # 0.69 s exactly still while the arm moves
-    rt = retarget(_with(cap, pts), lm, RetargetConfig(freeze_s=0.5), SHOULDERS, LENGTHS)
-    assert set(rt.frozen) == {"STYLr"} and rt.frozen["STYLr"] == pytest.approx(0.69)
-    assert any("exactly still" in w and "STYLr 0.69 s (frames 10-79)" in w for w in rt.warnings)
+    lt, rt = _stage2(_with(cap, pts), lm, freeze_s=0.5)
+    assert set(lt.frozen) == {"STYLr"} and lt.frozen["STYLr"] == pytest.approx(0.69)
+    assert any("exactly still" in w and "STYLr 0.69 s (frames 10-79)" in w for w in lt.warnings)
     assert rt.arms["right"].stats["frames_used"] == 93  # kept
-    assert retarget(_with(cap, pts), lm, RetargetConfig(), SHOULDERS, LENGTHS).frozen == {}  # shorter than 1 s
+    assert _stage2(_with(cap, pts), lm)[0].frozen == {}  # shorter than 1 s
 
 
 @pytest.mark.parametrize("n", [0, 1])
 def test_zero_or_one_frame_is_an_input_error(n):
     cap, lm = _load()
     with pytest.raises(InputError, match=f"{n} frame"):
-        retarget(_with(cap, n=n), lm, RetargetConfig(), SHOULDERS, LENGTHS)
+        _stage2(_with(cap, n=n), lm)
 
 
 def test_two_frames_are_too_short_for_a_segment():
     cap, lm = _load()
     with pytest.raises(InputError, match="no path segment"):
-        retarget(_with(cap, n=2), lm, RetargetConfig(), SHOULDERS, LENGTHS)
+        _stage2(_with(cap, n=2), lm)
 
 
 # -- output folder names -----------------------------------------------------------------------
@@ -202,9 +199,9 @@ def batch(tmp_path_factory, models):
     _trc_with(inp / "...trc")  # a stem of "..": its folder must stay inside --out
     out = tmp / "out"
     proc = dsmc("run", str(inp), "--out", str(out), "--models", str(models), *RUN,
-                "--set", "retarget.freeze_s=0.5")
+                "--set", "landmarks.freeze_s=0.5")
     alone = tmp / "alone"
-    solo = dsmc("run", str(good), "--out", str(alone), "--models", str(models), *RUN, "--set", "retarget.freeze_s=0.5")
+    solo = dsmc("run", str(good), "--out", str(alone), "--models", str(models), *RUN, "--set", "landmarks.freeze_s=0.5")
     return proc, out, solo, alone, tmp
 
 

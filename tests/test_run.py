@@ -4,26 +4,17 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from dsmc_testutil import ROOT, SAMPLES
+from dsmc_testutil import SAMPLES, dsmc
 
 from pipeline.export.foxglove import read_track_mcap_summary
 from pipeline.types import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, load_npz_safe, read_meta
 from pipeline.viz.plots import PLOT_FILES
 
 SMALL = ["--set", "learn.samples=1500", "--no-progress"]
-
-
-def dsmc(*args: str) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONPATH=str(ROOT))
-    return subprocess.run([sys.executable, "-m", "pipeline", *args], capture_output=True, text=True, cwd=ROOT,
-                          env=env, timeout=600)
 
 
 @pytest.fixture(scope="module")

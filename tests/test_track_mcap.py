@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import ast
-import copy
+import dataclasses
 import json
 from collections import defaultdict
 from pathlib import Path
@@ -19,6 +19,7 @@ from mcap_protobuf.schema import build_file_descriptor_set
 
 import pipeline
 from pipeline.export.foxglove import read_track_mcap_summary, write_track_mcap
+from pipeline.types import CaptureFigure, MethodTrack, TrackRecord
 
 S, BODIES, METHODS, SIDES = 50, ("torso", "upper_arm", "forearm"), ("dsmc", "jacobian"), ("left", "right")
 N_TARGETS = 4
@@ -30,7 +31,8 @@ FOXGLOVE_TYPES = {
 }
 
 
-def _track(seed: int = 0) -> dict:
+def _track(seed: int = 0) -> TrackRecord:
+    """A synthetic record: two methods of three bodies, both arms, one segment each."""
     rng = np.random.default_rng(seed)
     t = 0.25 + np.arange(S) / 100.0
     methods = {}
@@ -38,14 +40,31 @@ def _track(seed: int = 0) -> dict:
         q = rng.normal(size=(S, len(BODIES), 4))
         q /= np.linalg.norm(q, axis=-1, keepdims=True)
         poses = np.concatenate([rng.normal(size=(S, len(BODIES), 3)), q], axis=-1)
-        paths = {s: {"times": t.copy(), "points": rng.normal(size=(S, 3)) + k} for s in SIDES}
-        methods[m] = {"bodies": list(BODIES), "body_times": t.copy(), "body_poses": poses, "paths": paths}
-    captured = {s: {"times": t.copy(), "points": rng.normal(size=(S, 3))} for s in SIDES}
-    targets = {
-        s: {"times": np.linspace(0.3, 0.7, N_TARGETS), "points": rng.normal(size=(N_TARGETS, 3))} for s in SIDES
+        joints = np.zeros((S, 2))
+        methods[m] = MethodTrack("ok", "", BODIES, ("a", "b"), t.copy(), joints, joints, joints,
+                                 {s: rng.normal(size=(S, 3)) + k for s in SIDES}, t.copy(), poses)
+    captured = {s: [(t.copy(), rng.normal(size=(S, 3)))] for s in SIDES}
+    targets = {s: [(np.linspace(0.3, 0.7, N_TARGETS), rng.normal(size=(N_TARGETS, 3)))] for s in SIDES}
+    figure = CaptureFigure(t[:1], np.zeros((1, 0, 3)), np.zeros((1, 0, 3)), (), (), (), 100.0)
+    return TrackRecord("synthetic", "stick", methods, captured, targets, figure, {s: 0.6 for s in SIDES},
+                       {s: [0.0, 0.0, 1.4] for s in SIDES}, {s: [0] for s in SIDES}, {s: [10.0] for s in SIDES})
+
+
+def _view(r: TrackRecord) -> dict:
+    """The record's paths as plain dicts: what the file's messages must hold."""
+    def path(t, p):
+        return {"times": t, "points": p}
+
+    return {
+        "methods": {m: {"body_times": x.body_times, "body_poses": x.body_poses,
+                        "paths": {s: path(x.times, e) for s, e in x.end_points.items()}} for m, x in r.methods.items()},
+        "captured": {s: path(*segs[0]) for s, segs in r.captured.items()},
+        "targets": {s: path(*segs[0]) for s, segs in r.targets.items()},
     }
-    meta = {"config": {"rate_hz": 100.0}, "note": "synthetic"}
-    return {"name": "synthetic", "meta": meta, "methods": methods, "captured": captured, "targets": targets}
+
+
+def _with_method(r: TrackRecord, method: str, **changes) -> TrackRecord:
+    return dataclasses.replace(r, methods={**r.methods, method: dataclasses.replace(r.methods[method], **changes)})
 
 
 def _as_dict(m) -> dict:
@@ -83,9 +102,9 @@ def _ns(stamp: dict) -> int:
 
 @pytest.fixture(scope="module")
 def written(tmp_path_factory) -> tuple[dict, Path]:
-    track = _track()
-    path = write_track_mcap(tmp_path_factory.mktemp("track") / "sub" / "t.mcap", track)
-    return track, path
+    record = _track()
+    path = write_track_mcap(tmp_path_factory.mktemp("track") / "sub" / "t.mcap", record)
+    return _view(record), path
 
 
 def _expected_topics() -> dict[str, tuple[str, int]]:
@@ -104,7 +123,7 @@ def test_summary_topics_schemas_meta(written):
     assert summary["schemas"] == {k: sc for k, (sc, _) in want.items()}
     meta = summary["meta"]
     assert meta["schema"] == "dsmc.track.mcap" and meta["schema_version"] == 1 and meta["name"] == "synthetic"
-    assert meta["config"] == {"rate_hz": 100.0} and meta["note"] == "synthetic"
+    assert meta["capture"] == "synthetic" and meta["character"] == "stick" and meta["methods"] == list(METHODS)
     assert summary["name"] == "synthetic"
     with open(path, "rb") as fh:
         records = [r for r in make_reader(fh).iter_metadata() if r.name == "dsmc.track"]
@@ -183,66 +202,55 @@ def test_scene_update_lines_and_spheres(written):
         assert json.loads(meta["times"]) == track["targets"][s]["times"].tolist()
 
 
-def _set(track: dict, keys: tuple, value) -> dict:
-    t = copy.deepcopy(track)
-    d = t
-    for k in keys[:-1]:
-        d = d[k]
-    d[keys[-1]] = value(d[keys[-1]]) if callable(value) else value
-    return t
-
-
 def _nan_at(a, idx):
     a = np.array(a, dtype=float)
     a[idx] = np.nan
     return a
 
 
-BAD = [
-    (("methods", "dsmc", "body_poses"), lambda a: _nan_at(a, (3, 1, 0)), r"methods\.dsmc\.body_poses.*non-finite"),
-    (("methods", "dsmc", "body_poses"), lambda a: a[:, :2], r"methods\.dsmc\.body_poses.*shape"),
-    (("methods", "dsmc", "body_poses"), lambda a: a * 2.0, r"methods\.dsmc\.body_poses.*norm"),
-    (("methods", "jacobian", "body_times"), lambda a: a[:-1], r"methods\.jacobian\.body_poses.*shape"),
-    (("methods", "jacobian", "body_times"), lambda a: a[::-1], r"methods\.jacobian\.body_times.*increase"),
-    (("methods", "jacobian", "bodies"), ["a", "a", "b"], r"methods\.jacobian\.bodies.*repeated"),
-    (("methods", "dsmc", "paths", "left", "points"), lambda a: a[:-1], r"methods\.dsmc\.paths\.left\.points.*lengths"),
-    (("methods", "dsmc", "paths", "up"), {"times": [0.0], "points": [[0, 0, 0]]}, r"methods\.dsmc\.paths.*side"),
-    (("captured", "right", "times"), lambda a: _nan_at(a, 5), r"captured\.right\.times.*non-finite"),
-    (("captured", "right", "points"), lambda a: a[:, :2], r"captured\.right\.points.*shape"),
-    (("captured", "left", "times"), lambda a: a - 1.0, r"captured\.left\.times.*\[0, 2\*\*32\)"),
-    (("targets", "left", "points"), lambda a: a[:-1], r"targets\.left\.points.*lengths"),
-    (("targets", "left", "points"), [["a", "b", "c"]] * N_TARGETS, r"targets\.left\.points.*numbers"),
-    (("targets", "left"), {"times": [0.5]}, r"targets\.left.*missing points"),
-    (("meta",), {"x": np.int64(1)}, r"meta.*JSON"),
-    (("meta",), {"x": float("nan")}, r"meta.*JSON"),
-    (("meta",), {"schema_version": 2}, r"meta.*schema_version"),
-    (("name",), "", r"name"),
+def _poses(r: TrackRecord, m: str):
+    return r.methods[m].body_poses
+
+
+BAD = [  # a record that cannot be made (checked when made), or one that MCAP cannot hold (checked on write)
+    (lambda r: _with_method(r, "dsmc", body_poses=_nan_at(_poses(r, "dsmc"), (3, 1, 0))),
+     r"methods\.dsmc\.body_poses.*non-finite"),
+    (lambda r: _with_method(r, "dsmc", body_poses=_poses(r, "dsmc")[:, :2]), r"methods\.dsmc\.body_poses.*shape"),
+    (lambda r: _with_method(r, "dsmc", body_poses=_poses(r, "dsmc") * 2.0), r"methods\.dsmc\.body_poses.*norm"),
+    (lambda r: _with_method(r, "jacobian", body_times=r.methods["jacobian"].body_times[:-1]),
+     r"methods\.jacobian\.body_poses.*shape"),
+    (lambda r: _with_method(r, "jacobian", body_times=r.methods["jacobian"].body_times[::-1].copy()),
+     r"methods\.jacobian\.body_times.*increase"),
+    (lambda r: _with_method(r, "jacobian", bodies=("a", "a", "b")), r"methods\.jacobian\.bodies.*repeated"),
+    (lambda r: _with_method(r, "dsmc", end_points={**r.methods["dsmc"].end_points,
+                                                   "left": r.methods["dsmc"].end_points["left"][:-1]}),
+     r"methods\.dsmc\.end_points\.left.*shape"),
+    (lambda r: dataclasses.replace(r, captured={**r.captured, "up": r.captured["left"]}), r"captured.*side"),
+    (lambda r: dataclasses.replace(r, captured={**r.captured, "right": [(_nan_at(r.captured["right"][0][0], 5),
+                                                                         r.captured["right"][0][1])]}),
+     r"captured\.right\.0\.times.*non-finite"),
+    (lambda r: dataclasses.replace(r, captured={**r.captured, "right": [(r.captured["right"][0][0],
+                                                                         r.captured["right"][0][1][:, :2])]}),
+     r"captured\.right\.0\.points.*shape"),
+    (lambda r: dataclasses.replace(r, captured={**r.captured, "left": [(r.captured["left"][0][0] - 1.0,
+                                                                        r.captured["left"][0][1])]}),
+     r"captured\.left\.times.*\[0, 2\*\*32\)"),
+    (lambda r: dataclasses.replace(r, targets={**r.targets, "left": [(r.targets["left"][0][0],
+                                                                      r.targets["left"][0][1][:-1])]}),
+     r"targets\.left\.0\.points.*shape"),
+    (lambda r: dataclasses.replace(r, targets={"left": r.targets["left"]}), r"targets: sides"),
+    (lambda r: dataclasses.replace(r, methods={"captured": r.methods["dsmc"]}), r"method name 'captured'"),
+    (lambda r: dataclasses.replace(r, methods={"targets": r.methods["dsmc"]}), r"method name 'targets'"),
+    (lambda r: dataclasses.replace(r, methods={"a/b": r.methods["dsmc"]}), r"method name 'a/b'"),
+    (lambda r: dataclasses.replace(r, methods={}), r"methods: none"),
 ]
 
 
-@pytest.mark.parametrize(("keys", "value", "match"), BAD, ids=[m for *_, m in BAD])
-def test_bad_input_raises_and_writes_nothing(tmp_path, keys, value, match):
+@pytest.mark.parametrize(("change", "match"), BAD, ids=[m for _, m in BAD])
+def test_bad_input_raises_and_writes_nothing(tmp_path, change, match):
     path = tmp_path / "bad.mcap"
     with pytest.raises(ValueError, match=match):
-        write_track_mcap(path, _set(_track(), keys, value))
-    assert list(tmp_path.iterdir()) == []
-
-
-def test_bad_structure(tmp_path):
-    path = tmp_path / "bad.mcap"
-    good = _track()
-    with pytest.raises(ValueError, match=r"body_poses belong to each methods"):
-        write_track_mcap(path, {**good, "body_poses": np.zeros((S, 3, 7))})
-    with pytest.raises(ValueError, match=r"missing targets"):
-        write_track_mcap(path, {k: v for k, v in good.items() if k != "targets"})
-    with pytest.raises(ValueError, match=r"method name 'captured'"):
-        write_track_mcap(path, {**good, "methods": {"captured": good["methods"]["dsmc"]}})
-    with pytest.raises(ValueError, match=r"method name 'targets'"):
-        write_track_mcap(path, {**good, "methods": {"targets": good["methods"]["dsmc"]}})
-    with pytest.raises(ValueError, match=r"method name 'a/b'"):
-        write_track_mcap(path, {**good, "methods": {"a/b": good["methods"]["dsmc"]}})
-    with pytest.raises(ValueError, match=r"methods: expected a non-empty dict"):
-        write_track_mcap(path, {**good, "methods": {}})
+        write_track_mcap(path, change(_track()))
     assert list(tmp_path.iterdir()) == []
 
 
@@ -261,22 +269,21 @@ def test_failed_write_keeps_previous_file(tmp_path, monkeypatch):
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["t.mcap"]
     with pytest.raises(ValueError):
-        write_track_mcap(path, _set(_track(), ("methods", "dsmc", "body_poses"), lambda a: _nan_at(a, 0)))
+        write_track_mcap(path, _with_method(_track(), "dsmc", body_poses=_poses(_track(), "dsmc") * 2.0))
     assert path.read_bytes() == before
 
 
-def test_optional_sides_and_empty_targets(tmp_path):
-    track = _track()
-    del track["methods"]["jacobian"]["paths"]["right"]
-    track["captured"] = {"left": track["captured"]["left"]}
-    track["targets"] = {"right": {"times": [], "points": np.zeros((0, 3))}}
-    summary = read_track_mcap_summary(write_track_mcap(tmp_path / "t.mcap", track))
-    assert "/jacobian/right/end_point" not in summary["topics"]
+def test_one_arm(tmp_path):
+    # A one-arm capture: only its side is written, for every method.
+    r = _track()
+    r = dataclasses.replace(r, captured={"left": r.captured["left"]}, targets={"left": r.targets["left"]})
+    summary = read_track_mcap_summary(write_track_mcap(tmp_path / "t.mcap", r))
+    assert "/jacobian/right/end_point" not in summary["topics"] and "/dsmc/right/end_point" not in summary["topics"]
     assert "/captured/right/end_point" not in summary["topics"]
-    assert summary["topics"]["/dsmc/right/end_point"] == S and summary["topics"]["/tf"] == S
+    assert summary["topics"]["/dsmc/left/end_point"] == S and summary["topics"]["/tf"] == S
     (_, _, scene), = _messages(tmp_path / "t.mcap")["/paths"]
     ents = {e["id"]: e for e in scene["entities"]}
-    assert ents["targets/right"]["spheres"] == [] and "targets/left" not in ents
+    assert len(ents["targets/left"]["spheres"]) == N_TARGETS and "targets/right" not in ents
 
 
 def test_channel_schemas_are_the_official_foxglove_ones(written):
@@ -309,11 +316,11 @@ def test_messages_parse_as_foxglove_protobuf(written):
 
 
 def test_methods_on_different_timelines_share_tf(tmp_path):
-    track = _track()
-    jac = track["methods"]["jacobian"]
-    jac["body_times"] = jac["body_times"][::2] + 0.005  # between the dsmc samples
-    jac["body_poses"] = jac["body_poses"][::2]
-    path = write_track_mcap(tmp_path / "t.mcap", track)
+    r = _track()
+    jac = r.methods["jacobian"]
+    r = _with_method(r, "jacobian", body_times=jac.body_times[::2] + 0.005,  # between the dsmc samples
+                     body_poses=jac.body_poses[::2])
+    path = write_track_mcap(tmp_path / "t.mcap", r)
     tf = _messages(path)["/tf"]
     assert len(tf) == S + S // 2
     times = [t for t, *_ in tf]
@@ -337,5 +344,5 @@ def _pipeline_imports(folder: Path) -> set[str]:
 
 def test_export_and_formats_do_not_import_each_other():
     root = Path(pipeline.__file__).parent
-    assert _pipeline_imports(root / "export") == {"pipeline.errors", "pipeline.mcap_common", "pipeline.types"}
+    assert _pipeline_imports(root / "export") == {"pipeline.mcap_common", "pipeline.types"}
     assert not {m for m in _pipeline_imports(root / "formats") if m.startswith("pipeline.export")}

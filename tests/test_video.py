@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from dsmc_testutil import ROOT, SAMPLES
+from dsmc_testutil import SAMPLES, dsmc
 
 from pipeline.config import VideoConfig
 from pipeline.errors import ConfigError, InputError
@@ -25,11 +22,8 @@ SMALL = VideoConfig(width=640, height=360)
 def capture_folder(tmp_path_factory) -> Path:
     """``dsmc run`` on the short pyomeca TRC capture (0.92 s), without its own video."""
     tmp = tmp_path_factory.mktemp("video_run")
-    cmd = [sys.executable, "-m", "pipeline", "run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(tmp),
-           "--models", str(tmp / "models"), "--set", "learn.samples=1500", "--set", "video.enabled=false",
-           "--no-progress"]
-    res = subprocess.run(cmd, env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
+    res = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(tmp), "--models", str(tmp / "models"),
+               "--set", "learn.samples=1500", "--set", "video.enabled=false", "--no-progress", timeout=300)
     assert res.returncode == 0, res.stdout + res.stderr
     folder = tmp / "pyomeca_markers"
     assert (folder / "track.npz").is_file()

@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import heapq
 import json
-import re
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -34,9 +33,8 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.reader import make_reader
 from mcap_protobuf.schema import register_schema
 
-from pipeline.errors import listing, one_line
 from pipeline.mcap_common import NS, TF_TOPIC, start_writer
-from pipeline.types import write_atomic
+from pipeline.types import RESERVED_SOURCES, SIDES, MethodTrack, TrackRecord, write_atomic
 
 #: Tracking MCAP: the metadata record's ``schema`` and ``schema_version``, and the record's name.
 TRACK_SCHEMA = "dsmc.track.mcap"
@@ -46,19 +44,12 @@ TRACK_META_RECORD = "dsmc.track"
 PATHS_TOPIC = "/paths"
 #: Fixed frame of everything in a track file; body frames are ``<method>/<body>`` children of it.
 TRACK_WORLD_FRAME = "world"
-#: Arm sides a path or target set may be given for, in the order their channels are written.
-TRACK_SIDES = ("left", "right")
+#: Arm sides, in the order their channels are written.
+TRACK_SIDES = SIDES
 #: Source name of the captured paths (topics ``/captured/<side>/end_point``, entities ``captured/<side>``)
 #: and of the targets' entities (``targets/<side>``): no method may take either.
-TRACK_CAPTURED = "captured"
-TRACK_TARGETS = "targets"
+TRACK_CAPTURED, TRACK_TARGETS = RESERVED_SOURCES
 
-_TRACK_KEYS = ("name", "meta", "methods", "captured", "targets")
-_METHOD_KEYS = ("bodies", "body_times", "body_poses", "paths")
-_PATH_KEYS = ("times", "points")
-_RESERVED_META = ("schema", "schema_version", "name")
-#: A method name goes into topics and frame ids: no slash, no space.
-_METHOD_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
 #: Foxglove time's ``sec`` is a uint32 (its JSON and ROS forms); log times are ``round(t * 1e9)`` ns.
 _MAX_TRACK_SECONDS = float(1 << 32)
 #: Largest accepted deviation of a body quaternion's norm from 1 (it is normalised on write).
@@ -102,113 +93,52 @@ class TrackMethod:
     paths: dict[str, TrackPath]
 
 
-def _keys(value: Any, key: str, allowed: tuple[str, ...], hint: str = "") -> dict:
-    """``value`` as a dict holding exactly the ``allowed`` keys (ValueError naming ``key`` otherwise)."""
-    where = f"track {key}" if key else "track"
-    if not isinstance(value, dict):
-        raise ValueError(f"{where}: expected a dict with keys {', '.join(allowed)}, got {type(value).__name__}")
-    missing = [k for k in allowed if k not in value]
-    extra = sorted(str(k) for k in value if k not in allowed)
-    if missing or extra:
-        parts = ([f"missing {', '.join(missing)}"] if missing else []) + (
-            [f"unknown {listing(extra)}"] if extra else []
-        )
-        raise ValueError(f"{where}: {'; '.join(parts)} (expected keys {', '.join(allowed)}){hint}")
-    return value
-
-
-def _track_floats(value: Any, key: str, shape: tuple[int | None, ...]) -> np.ndarray:
-    """``value`` as a finite float64 array of ``shape`` (None: any length), ValueError naming ``key``."""
-    try:
-        raw = np.asarray(value)
-    except (TypeError, ValueError) as exc:  # ragged nested lists
-        raise ValueError(f"track {key}: not an array of numbers ({one_line(exc, 120)})") from None
-    if raw.dtype.kind not in "biuf":
-        raise ValueError(f"track {key}: expected numbers, got an array of dtype {raw.dtype}")
-    a = raw.astype(np.float64)
-    if a.ndim != len(shape) or any(w is not None and n != w for n, w in zip(a.shape, shape, strict=True)):
-        want = "(" + ", ".join("n" if w is None else str(w) for w in shape) + ("," if len(shape) == 1 else "") + ")"
-        raise ValueError(f"track {key}: expected shape {want}, got {a.shape}")
-    bad = ~np.isfinite(a)
-    if bad.any():
-        first = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise ValueError(f"track {key}: {int(bad.sum())} non-finite value(s), the first at index {first}")
-    return a
-
-
-def _track_times(value: Any, key: str) -> tuple[list[float], list[int]]:
-    """Strictly increasing sample times in [0, 2**32) s -> (seconds, log times ``round(t * 1e9)`` ns)."""
-    t = _track_floats(value, key, (None,))
+def _times(t: np.ndarray, key: str) -> tuple[list[float], list[int]]:
+    """Sample times (s) -> (seconds, log times ``round(t * 1e9)`` ns): in [0, 2**32) and strictly increasing
+    to the nanosecond, as MCAP log times and Foxglove stamps need (ValueError naming ``key`` otherwise)."""
     if t.size and (t.min() < 0 or t.max() >= _MAX_TRACK_SECONDS):
         raise ValueError(f"track {key}: times must lie in [0, 2**32) s, got {t.min()!r} .. {t.max()!r}")
     secs = t.tolist()
-    ns = [round(s * 1e9) for s in secs]
+    ns = [round(x * 1e9) for x in secs]
     for i in range(1, len(ns)):
         if ns[i] <= ns[i - 1]:
-            raise ValueError(
-                f"track {key}: times must increase strictly (to the ns), but sample {i} is at {secs[i]!r} s "
-                f"after {secs[i - 1]!r} s"
-            )
+            raise ValueError(f"track {key}: times must increase strictly (to the ns), but sample {i} is at "
+                             f"{secs[i]!r} s after {secs[i - 1]!r} s")
     return secs, ns
 
 
-def _track_path(value: Any, key: str, allow_empty: bool) -> TrackPath:
-    d = _keys(value, key, _PATH_KEYS)
-    secs, ns = _track_times(d["times"], f"{key}.times")
-    if not secs and not allow_empty:
-        raise ValueError(f"track {key}.times: a path needs at least one sample")
-    pts = _track_floats(d["points"], f"{key}.points", (None, 3))
-    if len(pts) != len(secs):
-        raise ValueError(f"track {key}.points: {len(pts)} points for {len(secs)} times (lengths must match)")
-    return TrackPath(secs, ns, pts.tolist())
+def _path(times: np.ndarray, points: np.ndarray, key: str) -> TrackPath:
+    secs, ns = _times(times, f"{key}.times")
+    return TrackPath(secs, ns, points.tolist())
 
 
-def _track_sides(value: Any, key: str, allow_empty: bool) -> dict[str, TrackPath]:
-    """A dict side -> path, in :data:`TRACK_SIDES` order."""
-    if not isinstance(value, dict):
-        raise ValueError(f"track {key}: expected a dict side -> {{times, points}}, got {type(value).__name__}")
-    extra = sorted(str(k) for k in value if k not in TRACK_SIDES)
-    if extra:
-        raise ValueError(f"track {key}: unknown side(s) {listing(extra)} (sides are {', '.join(TRACK_SIDES)})")
-    return {s: _track_path(value[s], f"{key}.{s}", allow_empty) for s in TRACK_SIDES if s in value}
+def _joined(segments) -> tuple[np.ndarray, np.ndarray]:
+    """Segments ``[(times (N,), points (N, 3)), ...]`` as one path (a gap is only missing samples)."""
+    if not segments:
+        return np.zeros(0), np.zeros((0, 3))
+    return np.concatenate([t for t, _ in segments]), np.concatenate([p for _, p in segments])
 
 
-def _track_method(name: Any, value: Any) -> TrackMethod:
-    if not isinstance(name, str) or not _METHOD_NAME.fullmatch(name) or name in (TRACK_CAPTURED, TRACK_TARGETS):
-        raise ValueError(
-            f"track methods: method name {name!r} must be a non-empty string of letters, digits, _ . + - "
-            f"(no slash or space), neither {TRACK_CAPTURED!r} nor {TRACK_TARGETS!r}"
-        )
+def _method(name: str, m: MethodTrack, sides: list[str]) -> TrackMethod:
     key = f"methods.{name}"
-    d = _keys(value, key, _METHOD_KEYS)
-    bodies = d["bodies"]
-    if isinstance(bodies, str) or not isinstance(bodies, (list, tuple)):
-        raise ValueError(f"track {key}.bodies: expected a list of body names, got {type(bodies).__name__}")
-    if not bodies or not all(isinstance(b, str) and b for b in bodies):
-        raise ValueError(f"track {key}.bodies: expected one or more non-empty strings, got {bodies!r:.120}")
-    dup = sorted(b for b, n in Counter(bodies).items() if n > 1)
-    if dup:
-        raise ValueError(f"track {key}.bodies: repeated body name(s) {listing(dup)}")
-    _, ns = _track_times(d["body_times"], f"{key}.body_times")
-    if not ns:
-        raise ValueError(f"track {key}.body_times: a method needs at least one sample")
-    poses = _track_floats(d["body_poses"], f"{key}.body_poses", (len(ns), len(bodies), 7))
+    _, ns = _times(m.body_times, f"{key}.body_times")
+    poses = np.array(m.body_poses, dtype=np.float64)
     norm = np.linalg.norm(poses[..., 3:], axis=-1)
     off = np.abs(norm - 1.0) > _QUAT_TOLERANCE
     if off.any():
         i, j = (int(v) for v in np.argwhere(off)[0])
         raise ValueError(
-            f"track {key}.body_poses: quaternion [qx, qy, qz, qw] of body {bodies[j]!r} at sample {i} has norm "
+            f"track {key}.body_poses: quaternion [qx, qy, qz, qw] of body {m.bodies[j]!r} at sample {i} has norm "
             f"{norm[i, j]:.6g}, not 1 ({int(off.sum())} such)"
         )
     poses[..., 3:] /= norm[..., None]
-    paths = _track_sides(d["paths"], f"{key}.paths", allow_empty=False)
-    return TrackMethod(name, tuple(bodies), ns, poses.tolist(), paths)
+    paths = {s: _path(m.times, m.end_points[s], f"{key}.paths.{s}") for s in TRACK_SIDES if s in sides}
+    return TrackMethod(name, tuple(m.bodies), ns, poses.tolist(), paths)
 
 
 @dataclasses.dataclass
 class CheckedTrack:
-    """Everything a track MCAP holds, checked: the capture's name, the meta to store (with ``schema``,
+    """What a track MCAP holds, ready to encode: the capture's name, the meta to store (with ``schema``,
     ``schema_version`` and ``name``), the methods in their order, and the captured paths and targets
     per side in :data:`TRACK_SIDES` order."""
 
@@ -219,40 +149,18 @@ class CheckedTrack:
     targets: dict[str, TrackPath]
 
 
-def check_track_doc(track: Any) -> CheckedTrack:
-    """The ``track`` dict that :func:`write_track_mcap` takes, checked and normalised (see there).
-
-    The writer's only input check: a bad dict raises ValueError naming the key (e.g.
-    ``methods.dsmc.body_poses``). Whatever replaces the dict needs only to give a CheckedTrack.
-    """
-    hint = (
-        " (bodies, body_times and body_poses belong to each methods[<name>])"
-        if isinstance(track, dict) and any(k in track for k in ("bodies", "body_times", "body_poses"))
-        else ""
-    )
-    d = _keys(track, "", _TRACK_KEYS, hint)
-    name = d["name"]
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"track name: expected a non-empty string, got {name!r:.80}")
-    meta = d["meta"]
-    if not isinstance(meta, dict) or not all(isinstance(k, str) for k in meta):
-        raise ValueError(f"track meta: expected a dict with string keys, got {type(meta).__name__}")
-    ours = {"schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "name": name}
-    clash = [k for k in _RESERVED_META if k in meta and meta[k] != ours[k]]
-    if clash:
-        raise ValueError(f"track meta: {', '.join(clash)} are set by the writer (to {ours}); leave them out")
-    meta = {**meta, **ours}
-    try:
-        json.dumps(meta, allow_nan=False)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"track meta: not JSON-ready ({one_line(exc, 120)})") from None
-    methods_in = d["methods"]
-    if not isinstance(methods_in, dict) or not methods_in:
-        raise ValueError("track methods: expected a non-empty dict method name -> {bodies, body_times, body_poses, paths}")
-    methods = [_track_method(k, v) for k, v in methods_in.items()]
-    captured = _track_sides(d["captured"], "captured", allow_empty=False)
-    targets = _track_sides(d["targets"], "targets", allow_empty=True)
-    return CheckedTrack(name, meta, methods, captured, targets)
+def _encodable(record: TrackRecord) -> CheckedTrack:
+    """The record in the form the writer encodes: times as ns (checked against what MCAP can hold), body
+    quaternions normalised, each arm's segments joined; methods with no body sample are left out."""
+    sides = record.sides
+    methods = [_method(n, m, sides) for n, m in record.methods.items() if len(m.body_times)]
+    if not methods:
+        raise ValueError("track methods: no method has a body sample")
+    captured = {s: _path(*_joined(record.captured[s]), f"captured.{s}") for s in TRACK_SIDES if s in sides}
+    targets = {s: _path(*_joined(record.targets[s]), f"targets.{s}") for s in TRACK_SIDES if s in record.targets}
+    meta = {"capture": record.capture, "character": record.character, "methods": [m.name for m in methods],
+            "schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "name": record.capture}
+    return CheckedTrack(record.capture, meta, methods, captured, targets)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -396,49 +304,29 @@ def _write_track(track: CheckedTrack, fh: BinaryIO) -> None:
     w.finish()
 
 
-def write_track_mcap(path: str | Path, track: dict) -> Path:
-    """Write tracking results as an MCAP that Foxglove Studio opens (3D panel, plots, raw messages).
+def write_track_mcap(path: str | Path, record: TrackRecord) -> Path:
+    """Write a capture's tracking results as an MCAP that Foxglove opens (3D panel, plots, raw messages).
 
-    ``track`` is a plain dict with exactly these keys (arrays: anything NumPy turns into numbers;
-    every value finite; lengths in metres, world frame of the character, Z up; times in seconds, in
-    [0, 2**32), strictly increasing to the nanosecond within each array):
-
-    * ``"name"``: str, the capture's name;
-    * ``"meta"``: JSON-ready dict (str keys; no NaN), stored with ``schema`` = ``dsmc.track.mcap``,
-      ``schema_version`` = 1 and ``name`` added (it may hold these only with those same values);
-    * ``"methods"``: non-empty dict method name (letters, digits, ``_ . + -``; neither ``captured``
-      nor ``targets``) -> one simulated character, a dict with exactly:
-
-      - ``"bodies"``: list of B >= 1 distinct body names (str);
-      - ``"body_times"``: (S,) sample times, S >= 1;
-      - ``"body_poses"``: (S, B, 7) world pose of each body at each sample, ``[x, y, z, qx, qy, qz,
-        qw]``; each quaternion's norm within 1e-3 of 1 (written normalised);
-      - ``"paths"``: dict side (``"left"`` / ``"right"``, either or both or none) -> ``{"times": (N,),
-        "points": (N, 3)}``, N >= 1: the simulated end-point path;
-
-    * ``"captured"``: dict side -> ``{"times": (N,), "points": (N, 3)}``, N >= 1: the retargeted
-      captured end-point path (no gaps: drop them first);
-    * ``"targets"``: dict side -> ``{"times": (K,), "points": (K, 3)}``, K >= 0: the targets.
-
-    A bad dict raises ValueError naming the key (e.g. ``methods.dsmc.body_poses``) before anything is
-    written (:func:`check_track_doc`). Atomic: a temporary file beside ``path``, then a rename. The
-    file holds protobuf messages of Foxglove's official schemas (foxglove-schemas-protobuf; each
+    From the :class:`TrackRecord` (lengths in metres, world frame of the character, Z up; times in
+    seconds, which must lie in [0, 2**32) and increase strictly to the nanosecond: ValueError naming the
+    field otherwise, before anything is written). Atomic: a temporary file beside ``path``, then a rename.
+    The file holds protobuf messages of Foxglove's official schemas (foxglove-schemas-protobuf; each
     channel's schema is the type's ``FileDescriptorSet``); log time = publish time = ``round(t * 1e9)``
     ns, and every ``timestamp`` the same time as a ``google.protobuf.Timestamp``:
 
-    * metadata record ``dsmc.track``: ``schema``, ``schema_version`` (``"1"``), ``name`` and ``meta``
-      (the meta dict above as JSON);
+    * metadata record ``dsmc.track``: ``schema``, ``schema_version`` (``"1"``), ``name`` (the capture) and
+      ``meta`` (JSON: ``capture``, ``character``, ``methods``, ``schema``, ``schema_version``, ``name``);
     * ``/tf`` (``foxglove.FrameTransforms``): one message per distinct body sample time (the union
-      over methods; S when the methods share one timeline), holding a transform ``world`` ->
+      over methods; one timeline when the methods share it), holding a transform ``world`` ->
       ``<method>/<body>`` for every body of every method sampled at that time;
     * ``/paths`` (``foxglove.SceneUpdate``): one message at the earliest time in the track; entities
       (frame ``world``, lifetime 0 = forever, not frame-locked) ``captured/<side>`` (grey line strip),
-      ``<method>/<side>`` (line strip, one colour per method in dict order) and ``targets/<side>``
+      ``<method>/<side>`` (line strip, one colour per method in order) and ``targets/<side>``
       (a red sphere per target; the target times in the entity's ``times`` metadata entry);
     * ``/<method>/<side>/end_point`` and ``/captured/<side>/end_point`` (``foxglove.PoseInFrame``,
       frame ``world``, identity orientation): one message per path sample.
     """
-    checked = check_track_doc(track)
+    checked = _encodable(record)
     return write_atomic(path, lambda fh: _write_track(checked, fh))
 
 
@@ -469,14 +357,4 @@ def read_track_mcap_summary(path: str | Path) -> dict[str, Any]:
     return {"topics": dict(topics), "schemas": schemas, "meta": meta, "name": name}
 
 
-__all__ = [
-    "PATHS_TOPIC",
-    "TRACK_SCHEMA",
-    "TRACK_SCHEMA_VERSION",
-    "CheckedTrack",
-    "TrackMethod",
-    "TrackPath",
-    "check_track_doc",
-    "read_track_mcap_summary",
-    "write_track_mcap",
-]
+__all__ = ["PATHS_TOPIC", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION", "read_track_mcap_summary", "write_track_mcap"]

@@ -17,7 +17,7 @@ from pipeline.types import Capture
 #: extension -> reader module (each has ``read(path: Path, cfg: IngestConfig) -> Capture``).
 READERS: dict[str, str] = {
     ".bvh": "pipeline.formats.bvh",
-    ".c3d": "pipeline.formats.c3d",
+    ".c3d": "pipeline.formats.c3dfile",
     ".trc": "pipeline.formats.trc",
     ".csv": "pipeline.formats.delimited",
     ".mcap": "pipeline.formats.mcapfile",

@@ -9,7 +9,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-#: Exit codes the parent (pipeline.formats.c3d) tells apart; a negative code is a signal (a crash).
+#: Exit codes the parent (pipeline.formats.c3dfile) tells apart; a negative code is a signal (a crash).
 EXIT_OK = 0
 EXIT_NO_READER = 2  # every requested stage failed cleanly
 EXIT_INFRA = 3  # the worker itself could not run (bad request, import error)

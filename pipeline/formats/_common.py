@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 from collections.abc import Mapping, Sequence
@@ -13,6 +12,7 @@ import numpy as np
 
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError
+from pipeline.provenance import file_sha256
 from pipeline.types import Capture, Skeleton, Source, unique_names
 
 #: Metres per file unit.
@@ -105,14 +105,6 @@ def to_canonical(raw: np.ndarray, scale: float, up: str) -> np.ndarray:
     out = out @ up_axis_matrix(up).T
     out[gap] = np.nan
     return out
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def estimate_rate(time_s: np.ndarray) -> float | None:

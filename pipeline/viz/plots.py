@@ -6,7 +6,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from pipeline.types import write_atomic
+from pipeline.types import TrackRecord, write_atomic
 
 
 def plot_reach(results: Mapping[str, Any] | Sequence[Mapping[str, Any]], path: Path) -> Path:
@@ -73,68 +73,6 @@ _METHOD_STYLE = {"dsmc": ("tab:blue", "DSMC"), "jacobian": ("tab:green", "Jacobi
 _AXES = "xyz"
 
 
-def _load(folder: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``track.npz``'s arrays and header, checked for everything the plots read; InputError(folder, ...)
-    for a missing, truncated or tampered file (never pickle: :func:`pipeline.types.load_npz_safe`)."""
-    from pipeline.errors import InputError
-    from pipeline.types import read_track_npz
-
-    folder = Path(folder)
-    arrays, meta = read_track_npz(folder)
-    try:
-        _check_track(arrays, meta)
-    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
-        raise InputError(folder, f"track.npz: malformed ({type(exc).__name__}: {exc})") from None
-    return arrays, meta
-
-
-def _check_track(arrays: Mapping[str, Any], meta: Mapping[str, Any]) -> None:
-    """Raise ValueError/KeyError/TypeError where the arrays or header are not what the plots need."""
-    import numpy as np
-
-    def arr(key: str, ndim: int, last: int | None = None, rows: int | None = None) -> Any:
-        a = arrays[key]
-        if a.dtype.kind not in "fiu" or a.ndim != ndim or (last is not None and a.shape[-1] != last) or (
-                rows is not None and a.shape[0] != rows):
-            raise ValueError(f"{key} has dtype {a.dtype} and shape {a.shape}")
-        return a
-
-    segments = meta["segments"]
-    if not isinstance(segments, dict) or not segments:
-        raise ValueError("no arm segments")
-    for s, n in segments.items():
-        if not isinstance(n, int) or isinstance(n, bool) or not 1 <= n <= 100_000:
-            raise ValueError(f"segments[{s!r}] = {n!r}")
-        for j in range(n):
-            for kind in ("captured", "targets"):
-                t = arr(f"{kind}/{s}/{j}/times", 1)
-                p = arr(f"{kind}/{s}/{j}/points", 2, 3, len(t))
-                if len(t) == 0 or not (np.isfinite(t).all() and np.isfinite(p).all()):
-                    raise ValueError(f"{kind}/{s}/{j} is empty or not finite")
-    methods = meta["methods"]
-    if not isinstance(methods, dict):
-        raise TypeError("methods is not a mapping")
-    dofs_of = meta["arm_dofs"]
-    for m, info in methods.items():
-        if f"{m}/times" not in arrays:
-            continue
-        t = arr(f"{m}/times", 1)
-        tau = arr(f"{m}/tau", 2, rows=len(t))
-        names = info["dof_names"]
-        if not isinstance(names, list):
-            raise TypeError(f"methods.{m}.dof_names is not a list")
-        for s in segments:
-            arr(f"{m}/end_{s}", 2, 3, len(t))
-            dofs = dofs_of[s]
-            if not isinstance(dofs, list) or not all(isinstance(d, int) and 0 <= d < min(tau.shape[1], len(names))
-                                                     for d in dofs):
-                raise ValueError(f"arm_dofs[{s!r}] does not index the {tau.shape[1]} recorded joints")
-
-
-def _segments(arrays: Mapping[str, Any], kind: str, side: str, n: int) -> list[tuple[Any, Any]]:
-    return [(arrays[f"{kind}/{side}/{j}/times"], arrays[f"{kind}/{side}/{j}/points"]) for j in range(n)]
-
-
 def _interp(t, times, points):
     import numpy as np
 
@@ -151,8 +89,9 @@ def _projection_planes(points) -> list[tuple[int, int]]:
     return sorted(planes, key=lambda p: -sd[p[0]] * sd[p[1]])[:2]
 
 
-def plot_capture(folder: Path) -> list[Path]:
-    """Write the per-capture figures into ``folder/plots/`` from ``folder/track.npz``.
+def plot_capture(folder: Path, record: TrackRecord | None = None) -> list[Path]:
+    """Write the per-capture figures into ``folder/plots/`` from ``folder/track.npz`` (or ``record``, its
+    content already in memory).
 
     * ``path3d.png``: the captured end-point path of each arm with its targets, and the simulated
       paths (DSMC and baseline) overlaid, in 3-D (the paper's Figure 4a);
@@ -173,21 +112,20 @@ def plot_capture(folder: Path) -> list[Path]:
     from pipeline.errors import InputError
 
     folder = Path(folder)
-    arrays, meta = _load(folder)
+    record = record if record is not None else TrackRecord.load(folder)
     try:
-        return _plot_capture(folder, arrays, meta, plt, np)
+        return _plot_capture(folder, record, plt, np)
     except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
         plt.close("all")
         raise InputError(folder, f"track.npz: cannot be drawn ({type(exc).__name__}: {exc})") from None
 
 
-def _plot_capture(folder: Path, arrays: Mapping[str, Any], meta: Mapping[str, Any], plt: Any, np: Any) -> list[Path]:
+def _plot_capture(folder: Path, record: TrackRecord, plt: Any, np: Any) -> list[Path]:
     out_dir = folder / "plots"
-    sides = sorted(meta.get("segments", {}))
-    methods = [m for m in meta["methods"] if f"{m}/times" in arrays]
-    captured = {s: _segments(arrays, "captured", s, meta["segments"][s]) for s in sides}
-    targets = {s: _segments(arrays, "targets", s, meta["segments"][s]) for s in sides}
-    title = meta.get("capture", folder.name)
+    sides = record.sides
+    methods = list(record.methods)
+    captured, targets = record.captured, record.targets
+    title = record.capture or folder.name
     written: list[Path] = []
 
     def save(fig, name: str) -> None:
@@ -207,7 +145,7 @@ def _plot_capture(folder: Path, arrays: Mapping[str, Any], meta: Mapping[str, An
                             label="targets" if (s, j) == (sides[0], 0) else None)
             for m in methods:
                 col, lab = _METHOD_STYLE.get(m, ("tab:gray", m))
-                tm, pm = arrays[f"{m}/times"], arrays[f"{m}/end_{s}"]
+                tm, pm = record.methods[m].times, record.methods[m].end_points[s]
                 for j, (t, _) in enumerate(captured[s]):
                     sel = (tm >= t[0]) & (tm <= t[-1])
                     ax.plot(*(pm[sel][:, d] for d in dims), color=col, lw=0.8, alpha=0.85,
@@ -254,7 +192,7 @@ def _plot_capture(folder: Path, arrays: Mapping[str, Any], meta: Mapping[str, An
             ax_s.plot(t, _speed(t, p), color="k", lw=1, label="captured" if j == 0 else None)
             for m in methods:
                 col, lab = _METHOD_STYLE.get(m, ("tab:gray", m))
-                x = _interp(t, arrays[f"{m}/times"], arrays[f"{m}/end_{s}"])
+                x = _interp(t, record.methods[m].times, record.methods[m].end_points[s])
                 ax_s.plot(t, _speed(t, x), color=col, lw=0.8, label=lab if j == 0 else None)
                 ax_e.plot(t, 100 * np.linalg.norm(x - p, axis=1), color=col, lw=0.8, label=lab if j == 0 else None)
         for ax, what in ((ax_s, "speed (m/s)"), (ax_e, "error (cm)")):
@@ -275,14 +213,14 @@ def _plot_capture(folder: Path, arrays: Mapping[str, Any], meta: Mapping[str, An
     fig, axs = plt.subplots(len(sides), n_m, figsize=(6.5 * n_m, 3.4 * len(sides)), dpi=110, squeeze=False,
                             sharey="row")
     for row, s in enumerate(sides):
-        dofs = meta["arm_dofs"][s]
-        limits = meta.get("torque_limits", {}).get(s)
+        dofs = list(record.arm_dofs[s])
+        limits = record.torque_limits.get(s)
         for col_i, m in enumerate(methods):
             ax = axs[row, col_i]
-            tau = arrays[f"{m}/tau"][:, dofs]
-            names = meta["methods"][m]["dof_names"]
+            r = record.methods[m]
+            tau = r.tau[:, dofs]
             for k, d in enumerate(dofs):
-                ax.plot(arrays[f"{m}/times"], tau[:, k], lw=0.7, label=names[d].replace(f"{s}_", ""))
+                ax.plot(r.times, tau[:, k], lw=0.7, label=r.dof_names[d].replace(f"{s}_", ""))
             if limits:
                 ax.axhline(max(limits), color="k", lw=0.6, ls=":")
                 ax.axhline(-max(limits), color="k", lw=0.6, ls=":")

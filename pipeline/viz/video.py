@@ -42,6 +42,7 @@ import numpy as np
 
 from pipeline.config import VideoConfig
 from pipeline.errors import InputError
+from pipeline.types import TrackRecord
 
 # Container -> (fourcc, codec name for messages).
 _CODECS = {"webm": ("VP90", "VP9"), "mp4": ("mp4v", "MPEG-4 part 2 (mp4v)")}
@@ -117,62 +118,23 @@ class TrackData:
         return m
 
 
-def load_track(folder: str | Path) -> TrackData:
-    """Read ``folder/track.npz`` (schema ``dsmc.track`` v1). Raises InputError(folder, reason)."""
-    from pipeline.types import read_track_npz
-
+def load_track(folder: str | Path, record: TrackRecord | None = None) -> TrackData:
+    """What the video is drawn from: ``folder/track.npz`` (or ``record``, its content already in memory).
+    Raises InputError(folder, reason) for a missing or bad file (:meth:`TrackRecord.load` checks it)."""
     folder = Path(folder)
-    arrays, meta = read_track_npz(folder)
-
-    def arr(key: str, ndim: int, last: int | None = None) -> np.ndarray:
-        if key not in arrays:
-            raise InputError(folder, f"track.npz lacks {key}")
-        if arrays[key].dtype.kind not in "fiu":
-            raise InputError(folder, f"track.npz: {key} holds {arrays[key].dtype} values, not numbers")
-        a = np.asarray(arrays[key], dtype=np.float64)
-        if a.ndim != ndim or (last is not None and a.shape[-1] != last):
-            raise InputError(folder, f"track.npz: {key} has shape {a.shape}")
-        return a
-
-    try:
-        methods: dict[str, dict[str, Any]] = {}
-        for name, m in meta["methods"].items():
-            bt = arr(f"{name}/body_times", 1)
-            bp = arr(f"{name}/body_poses", 3, 7)
-            bodies = list(m["bodies"])
-            if bp.shape[:2] != (len(bt), len(bodies)):
-                raise InputError(folder, f"track.npz: {name}/body_poses has shape {bp.shape} for {len(bt)} times and {len(bodies)} bodies")
-            times = arr(f"{name}/times", 1)
-            end = {}
-            for s in m.get("sides", []):
-                e = arr(f"{name}/end_{s}", 2, 3)
-                if len(e) != len(times):
-                    raise InputError(folder, f"track.npz: {name}/end_{s} has {len(e)} rows for {len(times)} times")
-                end[s] = e
-            methods[name] = {"bodies": bodies, "body_times": bt, "body_poses": bp, "times": times, "end": end,
-                             "status": m.get("status", "ok"), "error": m.get("error", "")}
-        captured: dict[str, list] = {}
-        targets: dict[str, list] = {}
-        for s, n in meta.get("segments", {}).items():
-            captured[s] = [(arr(f"captured/{s}/{j}/times", 1), arr(f"captured/{s}/{j}/points", 2, 3)) for j in range(n)]
-            targets[s] = [(arr(f"targets/{s}/{j}/times", 1), arr(f"targets/{s}/{j}/points", 2, 3)) for j in range(n)
-                          if f"targets/{s}/{j}/points" in arrays]
-        fig = meta.get("capture_figure", {})
-        ctime = arr("capture/time", 1)
-        cpoints = arr("capture/points", 3, 3)
-        clm = arr("capture/landmarks", 3, 3)
-        if len(cpoints) != len(ctime) or len(clm) != len(ctime):
-            raise InputError(folder, "track.npz: capture/points, capture/landmarks and capture/time disagree in length")
-        bones = [(int(a), int(b)) for a, b in fig.get("landmark_bones", [])
-                 if 0 <= int(a) < clm.shape[1] and 0 <= int(b) < clm.shape[1]]
-        return TrackData(
-            folder=folder, capture=str(meta.get("capture", folder.name)), methods=methods,
-            shapes=list(meta.get("shapes", [])), captured=captured, targets=targets, capture_time=ctime,
-            capture_points=cpoints, capture_landmarks=clm, landmark_names=list(fig.get("landmark_names", [])),
-            landmark_bones=bones,
-        )
-    except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
-        raise InputError(folder, f"track.npz: malformed ({type(exc).__name__}: {exc})") from None
+    r = record if record is not None else TrackRecord.load(folder)
+    methods = {
+        name: {"bodies": list(m.bodies), "body_times": m.body_times, "body_poses": m.body_poses, "times": m.times,
+               "end": dict(m.end_points), "status": m.status, "error": m.error}
+        for name, m in r.methods.items()
+    }
+    f = r.figure
+    return TrackData(
+        folder=folder, capture=r.capture or folder.name, methods=methods, shapes=list(r.shapes),
+        captured={s: list(v) for s, v in r.captured.items()}, targets={s: list(v) for s, v in r.targets.items()},
+        capture_time=f.time, capture_points=f.points, capture_landmarks=f.landmarks,
+        landmark_names=list(f.landmark_names), landmark_bones=list(f.bones),
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -847,9 +809,11 @@ def render_frame(data: TrackData, settings: VideoConfig, t: float) -> np.ndarray
 
 
 def render_video(folder: str | Path, settings: VideoConfig | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> dict[str, Path]:
+                 progress: Callable[[int, int], None] | None = None, *,
+                 record: TrackRecord | None = None) -> dict[str, Path]:
     """Render ``folder/video.<fmt>`` for each of ``settings.formats`` (webm: VP9, mp4: mp4v) from
-    ``folder/track.npz``, atomically (a temporary name in the same folder, then a rename).
+    ``folder/track.npz`` (or ``record``, its content), atomically (a temporary name in the same folder,
+    then a rename).
 
     Returns ``{fmt: path}``. Raises InputError(folder, reason) for a missing or bad ``track.npz``,
     RuntimeError naming the codec where OpenCV cannot open its encoder. ``progress(done, total)``
@@ -859,7 +823,7 @@ def render_video(folder: str | Path, settings: VideoConfig | None = None,
     import cv2
 
     folder = Path(folder)
-    data = load_track(folder)
+    data = load_track(folder, record)
     times = data.frame_times(settings)
     renderer = _renderer(data, settings)
     size = (settings.width, settings.height)

@@ -21,7 +21,6 @@ from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, ConfigError
 from pipeline.formats import _c3d_worker as worker
 from pipeline.formats._common import (
-    file_sha256,
     make_capture,
     parse_unit,
     resolve_rate,
@@ -29,6 +28,7 @@ from pipeline.formats._common import (
     resolve_up,
     to_canonical,
 )
+from pipeline.provenance import file_sha256
 from pipeline.types import Capture
 
 BLOCK = 512
@@ -484,7 +484,7 @@ def _run_worker(
         "expect": {"points": layout.points, "analog_words": layout.analog_words},
         "patches": [[offset, raw.hex()] for offset, raw in layout.patches],
     }
-    # -P: the worker's folder must not shadow the ``c3d`` package with pipeline/formats/c3d.py.
+    # -P: the worker runs with its own folder off sys.path, so no module of ours can shadow a package.
     cmd = [sys.executable, "-P", "-m", "pipeline.formats._c3d_worker", json.dumps(request)]
     try:
         proc = subprocess.run(
