@@ -19,8 +19,8 @@ from pipeline.config import LearnConfig
 from pipeline.errors import ConfigError, InputError, SchemaError
 from pipeline.grnn import GRNNRegressor, unit_rows
 from pipeline.provenance import code_version
-from pipeline.sim.character import SIDES, Character
-from pipeline.types import write_bytes_atomic
+from pipeline.sim.character import Character
+from pipeline.types import SIDES, write_bytes_atomic
 
 MAP_SOURCES = ("learn.py", "grnn.py", "neighbours.py", "types.py", "sim", "characters")
 """The package files that shape a learned map (the learners, the map, its file format, the character and its

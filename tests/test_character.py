@@ -11,7 +11,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import ConfigError, SimulationDiverged
-from pipeline.sim.character import DE_LEVA, FINGERS, Character, available_characters, check_state
+from pipeline.sim.anthropometry import DE_LEVA, FINGERS
+from pipeline.sim.character import Character, check_state
+from pipeline.sim.spec import available_characters
 
 H = 1.75  # the shipped characters' height
 SCALE = H / DE_LEVA["male"]["stature"]

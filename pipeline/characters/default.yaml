@@ -1,6 +1,6 @@
 # The built-in character: a torso fixed in the world, a head, two 7-DoF arms, two five-fingered hands.
 # Segment lengths, masses, centres of mass and inertias: de Leva (1996), scaled by height_m and mass_kg;
-# fingers: Buchholz et al. (1992) (pipeline/sim/character.py states both tables).
+# fingers: Buchholz et al. (1992) (pipeline/sim/anthropometry.py states both tables).
 # World frame: Z up, metres; the character faces +X, its left is +Y. Angles here in degrees.
 # Zero posture: arms hanging straight down, palms facing the thighs, thumbs forward.
 description: two 7-DoF arms (shoulder 3, elbow 1, forearm pronation 1, wrist 2) and 4-DoF fingers
