@@ -330,7 +330,7 @@ def bench_step(
     zero = np.zeros(base.n_dofs)
 
     bare_ch = base.clone()
-    skel, world = bare_ch.skeleton, bare_ch.world
+    fast = bare_ch.fast
     q0 = bare_ch.positions().copy()
 
     def bare() -> float:
@@ -340,8 +340,8 @@ def bench_step(
         bare_ch.set_velocities(zero)
         t0 = time.process_time()
         for _ in range(block):
-            skel.setForces(zero)
-            world.step()
+            fast.set_forces(zero)
+            fast.step()
         return time.process_time() - t0
 
     def controlled(kind: str | None):
@@ -595,13 +595,12 @@ def _direction_quality(model, ch, side: str, X, eps_values: Sequence[float]) -> 
     import numpy as np
 
     arm = ch.arms[side]
-    idx = arm.dofs.tolist()
-    saved = np.asarray(ch.skeleton.getPositions(idx))
+    saved = ch.positions()[arm.dofs]
     J = []
     for x in X:
-        ch.skeleton.setPositions(idx, x[: arm.n])
+        ch.set_arm_positions(side, x[: arm.n])
         J.append(ch.jacobian(side))
-    ch.skeleton.setPositions(idx, saved)
+    ch.set_arm_positions(side, saved)
     out = []
     for eps in eps_values:
         t = np.empty(len(X))

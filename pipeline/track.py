@@ -190,6 +190,7 @@ def track(
             _aim(ctl, side, vias[0], t0, keep=False)
 
     status, error = "ok", ""
+    fast = ch.fast
     i_rec = i_body = 0
     k = 0
     try:
@@ -200,11 +201,11 @@ def track(
                     _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tk.late_s, tk.lead_s)
             if k % rec_every == 0:
                 times[i_rec] = t
-                Q[i_rec] = ch.skeleton.getPositions()
-                QD[i_rec] = ch.skeleton.getVelocities()
+                Q[i_rec] = fast.positions()
+                QD[i_rec] = fast.velocities()
                 TAU[i_rec] = ctl.tau
                 for s in ch.sides:
-                    ends[s][i_rec] = ch.end_point(s)
+                    ends[s][i_rec] = fast.end_point(s)
                 i_rec += 1
             if k % body_every == 0:
                 body_times[i_body] = t

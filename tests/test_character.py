@@ -348,6 +348,30 @@ def test_clone_is_independent(default):
     assert a.world is not b.world and a.skeleton is not b.skeleton
 
 
+def test_fast_handle_gives_the_facades_state(default):
+    """The pre-bound DART calls of Character.fast read and drive the same state as the checked facade."""
+    a, b = default.clone(), default.clone()
+    taus = np.random.default_rng(11).normal(0.0, 2.0, size=(50, a.n_dofs))
+    for tau in taus:
+        a.step(tau)
+        b.fast.set_forces(tau)
+        b.fast.step()
+    assert np.array_equal(a.positions(), b.fast.positions())
+    assert np.array_equal(a.velocities(), b.fast.velocities())
+    assert a.time == b.time
+    assert np.array_equal(b.mass_matrix(), b.fast.mass_matrix())
+    assert np.array_equal(b.coriolis_gravity(), b.fast.coriolis_gravity())
+    assert np.array_equal(b.gravity_forces(), b.fast.gravity_forces())
+    for side, arm in b.arms.items():
+        q = np.clip(arm.neutral + 0.2, arm.lower, arm.upper)
+        expected = b.fk(side, q)
+        b.fast.set_arm_positions(side, q)
+        a.set_arm_positions(side, q)
+        assert np.array_equal(b.positions(), a.positions())
+        assert np.array_equal(b.fast.end_point(side), a.end_point(side))
+        assert np.array_equal(b.fast.end_point(side), expected)
+
+
 def test_check_state_raises_on_divergence(default):
     c = default.clone()
     c.reset()

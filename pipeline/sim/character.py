@@ -30,7 +30,7 @@ from pipeline.sim.builder import (
 from pipeline.sim.kinematics import Chain, right_jacobian
 from pipeline.sim.spec import CharacterSpec, ModelArmSpec, load_spec, resolve_character_path
 
-__all__ = ["GRAVITY", "Arm", "Character", "Shape", "check_state"]
+__all__ = ["GRAVITY", "Arm", "Character", "FastHandle", "Shape", "check_state"]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
 """World gravity, m/s^2 (Z up: the pipeline's canonical frame, see pipeline/types.py)."""
@@ -89,6 +89,62 @@ class Arm:
 
 
 # ---------------------------------------------------------------------------------------------
+# The fast handle
+# ---------------------------------------------------------------------------------------------
+
+
+class FastHandle:
+    """DART's own calls, bound once, for the loops at the physics rate: the facade without its checks.
+
+    Why it exists: a physics step of the built-in character (54 DoF) takes about 0.1 ms, and the
+    controllers run at that rate (1 kHz) for the whole capture. Each validated facade call costs
+    microseconds on top of DART's: ``np.asarray`` and a shape check per array, the side's lookup with
+    its error that names the sides, and dartpy's method lookup on the skeleton. Over the 5-10 calls
+    of every step that is a measurable share of the budget, so the controllers
+    (:class:`~pipeline.sim.control.Controller`, :class:`~pipeline.sim.plan.PathFollower`), the
+    planner, the recording loop of ``pipeline/track.py`` and ``dsmc bench step`` call these instead.
+
+    What it does not check (the caller guarantees it): the length and dtype of what it is given
+    (DART raises on a wrong length; other dtypes are converted by dartpy), finiteness, joint or
+    torque limits (DART enforces the joint limits inside ``step``, as for :meth:`Character.step`),
+    and the side's name (a plain KeyError). What it returns is dartpy's fresh, writable float64 array;
+    nothing is copied or made read-only. Units and frames as the facade's namesakes.
+
+    Attributes (callables, DART's DoF order, world frame):
+        positions: ``() -> (n_dofs,)`` generalized coordinates, rad (m for a free root's translation).
+        velocities: ``() -> (n_dofs,)`` generalized velocities, rad/s (m/s).
+        set_forces: ``(tau (n_dofs,) N·m) -> None``, the generalized forces of the next step.
+        step: ``() -> None``, one physics step of ``dt``.
+        mass_matrix: ``() -> (n_dofs, n_dofs)`` M(q), kg·m^2 (kg for translations).
+        coriolis_gravity: ``() -> (n_dofs,)`` c(q, qd) + g(q), N·m, DART's sign (tau = M qdd + c + g).
+        gravity_forces: ``() -> (n_dofs,)`` g(q), N·m, the same sign.
+    """
+
+    __slots__ = ("positions", "velocities", "set_forces", "step", "mass_matrix", "coriolis_gravity",
+                 "gravity_forces", "_set_positions", "_arm_dofs", "_end_frames")
+
+    def __init__(self, skeleton: Any, world: Any, arm_dofs: dict[str, list[int]], end_frames: dict[str, Any]):
+        self.positions = skeleton.getPositions
+        self.velocities = skeleton.getVelocities
+        self.set_forces = skeleton.setForces
+        self.step = world.step
+        self.mass_matrix = skeleton.getMassMatrix
+        self.coriolis_gravity = skeleton.getCoriolisAndGravityForces
+        self.gravity_forces = skeleton.getGravityForces
+        self._set_positions = skeleton.setPositions
+        self._arm_dofs = arm_dofs
+        self._end_frames = end_frames
+
+    def set_arm_positions(self, side: str, q_arm: np.ndarray) -> None:
+        """Set one arm's ``(n_arm,)`` coordinates, rad, in the arm's DoF order; the other DoFs keep theirs."""
+        self._set_positions(self._arm_dofs[side], q_arm)
+
+    def end_point(self, side: str) -> np.ndarray:
+        """``(3,)`` world position of the arm's end point, m (DART keeps the frame's transform current)."""
+        return self._end_frames[side].getWorldTransform().translation()
+
+
+# ---------------------------------------------------------------------------------------------
 # The character
 # ---------------------------------------------------------------------------------------------
 
@@ -103,8 +159,10 @@ class Character:
     dartpy objects never cross processes (build one with ``Character.load`` or ``clone``).
 
     Attributes:
-        world, skeleton: the dartpy World and Skeleton (a controller may call ``skeleton.setForces``
-            and ``world.step`` directly to skip :meth:`step`'s argument check).
+        fast: the :class:`FastHandle`, pre-bound DART calls that trust their inputs, for the loops at
+            the physics rate (the facade's methods check theirs).
+        world, skeleton: the dartpy World and Skeleton, for inspection and what the facade lacks
+            (the loops use ``fast``).
         name: the character's name (its file stem).
         spec: the validated character file (a frozen CharacterSpec).
         source: the YAML it was loaded from (None when built from a spec).
@@ -184,6 +242,7 @@ class Character:
         self.sides = tuple(self.arms)
         self.neutral = frozen_array(neutral)
         self.shapes = tuple(read_shapes(self._bodies))
+        self.fast = FastHandle(skel, world, {s: a.dofs.tolist() for s, a in self.arms.items()}, self._end_frame)
         self.reset()
         if spec.self_collision:
             self._filter_designed_contacts()
@@ -512,7 +571,9 @@ class Character:
         return np.asarray(self.skeleton.getCoriolisAndGravityForces(), dtype=np.float64)
 
     def step(self, tau: np.ndarray) -> None:
-        """Apply joint torques ``(n_dofs,)`` (N·m; no clamping, see Arm.torque_limits) for one step."""
+        """Apply joint torques ``(n_dofs,)`` (N·m; no clamping, see Arm.torque_limits) for one step.
+
+        Checks ``tau``'s shape; the loops at the physics rate call ``fast.set_forces`` and ``fast.step``."""
         self.skeleton.setForces(self._vec(tau, self.n_dofs, "tau"))
         self.world.step()
 

@@ -339,6 +339,7 @@ class Controller:
     def __init__(self, character: Character, provider: DirectionProvider, loop: LoopSettings, pid: PIDConfig,
                  *, kin_every: int, max_joint_velocity: float):
         self.ch = character
+        self._fast = character.fast
         self.loop = loop
         self.pid_cfg = pid
         self.max_joint_velocity = float(max_joint_velocity)
@@ -456,7 +457,7 @@ class Controller:
     def _update_gravity(self) -> None:
         if self.pid_cfg.gravity_compensation:
             # Only the arms are servoed: the rest of the body gets no compensation either.
-            self._grav = self.ch.skeleton.getGravityForces() * self._actuated
+            self._grav = self._fast.gravity_forces() * self._actuated
 
     # -- the loop ----------------------------------------------------------------------------------
     def _tick(self, q_all: np.ndarray) -> None:
@@ -471,7 +472,7 @@ class Controller:
             if loop.target is None:
                 continue
             q_arm = q_all[arm.dofs]
-            s = ch.end_point(arm.side)
+            s = self._fast.end_point(arm.side)
             loop.s_prev, loop.q_prev_meas = loop.s_last, loop.q_last
             loop.s_last, loop.q_last = s, q_arm
             e = loop.target - s
@@ -533,9 +534,9 @@ class Controller:
         (``q_d`` advances by ``delta / kin_every`` per step), and the PID's integral is clamped at
         each tick, which bounds it to within one tick's growth of its anti-windup limit.
         """
-        skel = self.ch.skeleton
-        q_all = skel.getPositions()
-        qd_all = skel.getVelocities()
+        fast = self._fast
+        q_all = fast.positions()
+        qd_all = fast.velocities()
         if self.k % self._kin_every == 0:
             self._check(q_all, qd_all)
             self.pid.end_tick()
@@ -550,9 +551,8 @@ class Controller:
         q_d += self._q_step
         tau = self.pid.torque_ff(q_d, q_all, qd_all)
         self.tau = tau
-        # The character's step() validates its argument; at 1 kHz we call DART directly.
-        skel.setForces(tau)
-        self.ch.world.step()
+        fast.set_forces(tau)
+        fast.step()
         self.k += 1
 
     def _check(self, q_all: np.ndarray, qd_all: np.ndarray) -> None:

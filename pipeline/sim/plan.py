@@ -104,8 +104,7 @@ def plan_arm(
         kin_every: the path is sampled every ``kin_every`` physics steps (the kinematic rate).
     """
     arm = character.arms[side]
-    idx = arm.dofs.tolist()
-    skel = character.skeleton
+    fast = character.fast
     L = arm.length
     rate = 1.0 / (kin_every * character.dt)
     n = max(1, int(math.floor((times[-1] - times[0]) * rate + 1e-9)) + 1)
@@ -125,8 +124,8 @@ def plan_arm(
         provider.reset()
 
     def end_point(q: np.ndarray) -> np.ndarray:
-        skel.setPositions(idx, q)
-        return character.end_point(side)
+        fast.set_arm_positions(side, q)
+        return fast.end_point(side)
 
     q = np.clip(np.asarray(q_start, dtype=np.float64), arm.lower, arm.upper)
     gain = 0.5 * L
@@ -181,9 +180,9 @@ class PathFollower:
         bandwidth_hz: float, kin_every: int, max_joint_velocity: float,
     ):
         self.ch = character
+        self._fast = character.fast
         self.max_joint_velocity = float(max_joint_velocity)
-        skel = character.skeleton
-        q_now = np.asarray(skel.getPositions(), dtype=np.float64)
+        q_now = character.positions()
         t = t0 + np.arange(n_steps + 1) * character.dt
         self.dofs = np.concatenate([character.arms[s].dofs for s in character.sides])
         parts = []
@@ -209,10 +208,9 @@ class PathFollower:
 
     def step(self) -> None:
         """One physics step: the computed torques, clipped, then DART's step."""
-        ch, k = self.ch, self.k
-        skel = ch.skeleton
-        q_all = skel.getPositions()
-        qd_all = skel.getVelocities()
+        ch, k, fast = self.ch, self.k, self._fast
+        q_all = fast.positions()
+        qd_all = fast.velocities()
         check_state(q_all, qd_all, self.max_joint_velocity)
         dofs = self.dofs
         e = self._q_d[k] - q_all[dofs]
@@ -223,13 +221,13 @@ class PathFollower:
         if k % self._m_every == 0:
             # DART rebuilds the whole body's mass matrix after every step (0.13 ms at 54 DoF, three times
             # the step itself); the arm block changes little in one kinematic tick, so it is refreshed per tick.
-            self._m = skel.getMassMatrix()[self._ix]
-        tau_a = self._m @ acc + np.asarray(skel.getCoriolisAndGravityForces())[dofs]
+            self._m = fast.mass_matrix()[self._ix]
+        tau_a = self._m @ acc + fast.coriolis_gravity()[dofs]
         np.clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
         tau = np.zeros(ch.n_dofs)
         tau[dofs] = tau_a
         self.tau = tau
-        skel.setForces(tau)
-        ch.world.step()
+        fast.set_forces(tau)
+        fast.step()
         self.k += 1
 
