@@ -160,7 +160,7 @@ def _reach_controller(ch, cfg: Config, provider):
 
 def _reach_once(ch, ctl, problems, side, track, progress):
     """Run every problem from its start posture (the other arm at neutral); outcomes in order."""
-    from pipeline.sim.control import reach
+    from pipeline.sim.tasks import reach
 
     arm = ch.arms[side]
     q_home = ch.neutral.copy()
@@ -177,7 +177,7 @@ def _reach_once(ch, ctl, problems, side, track, progress):
 def _summarise(outcomes, arm_length: float) -> dict[str, Any]:
     import numpy as np
 
-    from pipeline.sim.control import wilson_interval
+    from pipeline.sim.tasks import wilson_interval
 
     n = len(outcomes)
     failures = [o for o in outcomes if not o.success]
@@ -223,7 +223,7 @@ def bench_reach(
     import dataclasses
 
     from pipeline.sim.character import Character
-    from pipeline.sim.control import reach_problems
+    from pipeline.sim.tasks import reach_problems
 
     t_all = time.perf_counter()
     task = cfg.track.reach

@@ -10,7 +10,8 @@ its first target, each arm is placed there kinematically (inverse kinematics) at
 With ``track.loop = "planned"`` (the default) that outer loop runs first on the character's kinematics
 and the body follows the joint path it makes by computed torque (pipeline/sim/plan.py); with
 ``"sensory"`` it runs through the dynamics, on the measured posture, as in the paper. Either way each
-target is scored the same: the end point's closest approach while the target is active.
+target is scored the same: the end point's closest approach while the target is active (the via-point
+task, pipeline/sim/tasks.py: its schedule, switching rule and scoring).
 
 Arrays: times ``(N,)`` s on the capture's clock (the first target of the capture is simulated time
 0 plus its capture time); points ``(N, 3)`` m, world frame of the character (right-handed, Z up);
@@ -32,6 +33,7 @@ from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Character
 from pipeline.sim.control import Controller, DirectionProvider
 from pipeline.sim.plan import JointPath, PathFollower, plan_arm
+from pipeline.sim.tasks import ViaPoints
 
 
 @dataclass(frozen=True)
@@ -95,22 +97,6 @@ class TrackResult:
     plan_error_m: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-@dataclass
-class _Via:
-    time: float  # capture clock, s
-    point: np.ndarray
-    segment: int
-    record: dict[str, Any] | None = None
-
-
-def _schedule(plan: Plan) -> list[_Via]:
-    out: list[_Via] = []
-    for j, (times, points) in enumerate(plan.segments):
-        # A later segment's first target is where the arm goes during the gap before it.
-        out.extend(_Via(float(t), np.asarray(p, dtype=np.float64), j) for t, p in zip(times, points, strict=True))
-    return out
-
-
 def track(
     character: Character,
     provider: DirectionProvider,
@@ -135,15 +121,18 @@ def track(
     ch = character.clone()
     ch.reset()
     dt = ch.dt
-    schedules = {s: _schedule(p) for s, p in plans.items() if p.segments}
-    if not schedules:
+    tasks = {
+        s: ViaPoints(s, p.segments, radius_m=tk.via_radius_rel * ch.arms[s].length, late_s=tk.late_s, lead_s=tk.lead_s)
+        for s, p in plans.items() if p.segments
+    }
+    if not tasks:
         raise ValueError("nothing to track: no arm has a target")
-    t0 = min(v[0].time for v in schedules.values())
-    t_end = max(v[-1].time for v in schedules.values()) + tk.late_s + 0.2
+    t0 = min(task.vias[0].time for task in tasks.values())
+    t_end = max(task.vias[-1].time for task in tasks.values()) + tk.late_s + 0.2
     q = ch.positions().copy()
-    for side, vias in schedules.items():
+    for side, task in tasks.items():
         arm = ch.arms[side]
-        q[arm.dofs] = ch.ik(side, vias[0].point)
+        q[arm.dofs] = ch.ik(side, task.vias[0].point)
     n_steps = int(math.ceil((t_end - t0) / dt))
     planned = tc.loop == "planned"
     paths: dict[str, JointPath] = {}
@@ -152,10 +141,9 @@ def track(
         # The outer loop runs first, kinematically, on this (private) clone in the starting posture
         # (pipeline/sim/plan.py); the simulation then starts from that posture at rest.
         ch.set_positions(q)
-        for side, vias in schedules.items():
-            vt = np.array([v.time for v in vias])
-            vp = np.array([v.point for v in vias])
-            paths[side] = plan_arm(ch, provider, side, vt, vp, q[ch.arms[side].dofs], tc.plan, tk, tc.kin_every)
+        for side, task in tasks.items():
+            q_start = q[ch.arms[side].dofs]
+            paths[side] = plan_arm(ch, provider, side, task.times(), task.points(), q_start, tc.plan, tk, tc.kin_every)
         ch.set_positions(q)
         ch.set_velocities(np.zeros(ch.n_dofs))
         ctl: Controller | PathFollower = PathFollower(
@@ -176,18 +164,10 @@ def track(
     ends = {s: np.empty((n_rec, 3)) for s in ch.sides}
     body_times = np.empty(n_body)
     poses = np.empty((n_body, len(ch.body_names), 7))
-    arms = {s: ArmRecord(s) for s in schedules}
-    active = {s: 0 for s in schedules}
-    r_via = {s: tk.via_radius_rel * ch.arms[s].length for s in schedules}
-    for side, vias in schedules.items():
-        for v in vias:
-            v.record = {
-                "time": v.time, "point": v.point.tolist(), "segment": v.segment,
-                "min_distance_m": math.inf, "closest_time_s": None, "reached": False,
-            }
-            arms[side].targets.append(v.record)
-        if not planned:
-            _aim(ctl, side, vias[0], t0, keep=False)
+    arms = {s: ArmRecord(s, task.records) for s, task in tasks.items()}
+    if not planned:
+        for task in tasks.values():
+            task.start(ctl, t0)
 
     status, error = "ok", ""
     fast = ch.fast
@@ -197,8 +177,8 @@ def track(
         for k in range(n_steps + 1):
             t = t0 + k * dt
             if not planned and k % tc.kin_every == 0:
-                for side, vias in schedules.items():
-                    _via_tick(ctl, ch, side, vias, active, r_via[side], t, t0, tk.late_s, tk.lead_s)
+                for side, task in tasks.items():
+                    task.tick(ctl, fast.end_point(side), t)
             if k % rec_every == 0:
                 times[i_rec] = t
                 Q[i_rec] = fast.positions()
@@ -219,8 +199,8 @@ def track(
     except SimulationDiverged as exc:
         status, error = "failed", f"{method}: simulation diverged at t = {t0 + k * dt:.3f} s: {exc}"
     if planned:
-        for side, vias in schedules.items():
-            _score_windows(times[:i_rec], ends[side][:i_rec], vias, r_via[side], tk.late_s)
+        for side, task in tasks.items():
+            task.score_windows(times[:i_rec], ends[side][:i_rec])
     if progress is not None:
         progress(1.0)
     return TrackResult(
@@ -232,50 +212,6 @@ def track(
         loop=tc.loop, plan_seconds=plan_seconds,
         plan_error_m={s: p.error_m for s, p in paths.items()},
     )
-
-
-def _aim(ctl: Controller, side: str, via: _Via, t0: float, keep: bool) -> None:
-    # Aimed ahead of the capture's clock by the loop's own delay (track.tracking.lead_s).
-    ctl.set_target(side, via.point, arrive_at=via.time - t0 - ctl.loop.lead_s, keep_history=keep)
-
-
-def _via_tick(
-    ctl: Controller, ch: Character, side: str, vias: list[_Via], active: dict[str, int], r_via: float,
-    t: float, t0: float, late_s: float, lead_s: float,
-) -> None:
-    """dsmc.md 2.5 (the sensory loop): score the active target, and aim at the next when it is reached or late."""
-    i = active[side]
-    via = vias[i]
-    e = via.point - ch.end_point(side)
-    r = math.sqrt(e @ e)
-    rec = via.record
-    if r < rec["min_distance_m"]:
-        rec["min_distance_m"], rec["closest_time_s"] = r, t
-    if r < r_via:
-        rec["reached"] = True
-    if i + 1 < len(vias) and (r < r_via or t > via.time - lead_s + late_s):
-        nxt = vias[i + 1]
-        # Within a segment the movement goes on; across a gap the next reach starts afresh.
-        _aim(ctl, side, nxt, t0, keep=nxt.segment == via.segment)
-        active[side] = i + 1
-
-
-def _score_windows(times: np.ndarray, ends: np.ndarray, vias: list[_Via], r_via: float, late_s: float) -> None:
-    """The planned loop's scoring: target k is active from the previous target's time (the first: from the
-    start) to its own time plus ``late_s``, as the outer loop that made the path pursued it; its record
-    gets the end point's closest approach in that window (``times`` ``(S,)`` s, ``ends`` ``(S, 3)`` m)."""
-    start = times[0] if len(times) else 0.0
-    for v in vias:
-        lo, hi = np.searchsorted(times, [start, v.time + late_s], side="left")
-        hi = min(max(hi, lo + 1), len(times))
-        start = v.time
-        if lo >= len(times):
-            continue
-        d = np.linalg.norm(ends[lo:hi] - v.point, axis=1)
-        j = int(np.argmin(d))
-        rec = v.record
-        rec["min_distance_m"], rec["closest_time_s"] = float(d[j]), float(times[lo + j])
-        rec["reached"] = bool(d[j] < r_via)
 
 
 def _poses(T: np.ndarray) -> np.ndarray:

@@ -18,10 +18,8 @@ from pipeline.sim.control import (
     PIDGains,
     _log_map,
     _rotvec_to_matrix,
-    reach,
-    reach_problems,
-    wilson_interval,
 )
+from pipeline.sim.tasks import reach, reach_problems, wilson_interval
 
 CFG = TrackConfig()
 

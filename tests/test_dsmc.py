@@ -13,8 +13,9 @@ from dsmc_testutil import ROOT
 from pipeline.config import LearnConfig, TrackConfig
 from pipeline.learn import load_or_learn
 from pipeline.sim.character import Character
-from pipeline.sim.control import Controller, make_provider, reach, reach_problems
+from pipeline.sim.control import Controller, make_provider
 from pipeline.sim.dsmc import MIRROR, DSMCDirection
+from pipeline.sim.tasks import reach, reach_problems
 
 
 def test_small_learned_map_reaches_targets(tmp_path):

@@ -1,5 +1,7 @@
 """Per-joint PID inverse dynamics, the outer reaching loop (dsmc.md section 2) and its Jacobian direction.
 
+The tasks this loop is set (a reach, a via-point schedule) and their scoring live in pipeline/sim/tasks.py.
+
 The loop is shared by every controller: each kinematic tick (``kin_every`` physics steps) senses the
 end point, asks a *direction provider* for a unit joint-space direction towards the target, turns
 the task-space step law into a joint step, and integrates a joint reference on a leash; between ticks
@@ -628,61 +630,6 @@ def _groups(ball_dofs: Sequence[int]) -> list[list[int]]:
     return [b[i : i + 3] for i in range(0, len(b), 3)]
 
 
-@dataclass(frozen=True)
-class ReachResult:
-    """One reach: ``success``, first-passage ``time_s``, ``error_m`` at the end, the failure ``reason``
-    (``""``, ``"timeout"``, ``"stagnation"``, ``"diverged: ..."``), and how many arm joints ended at a limit."""
-
-    success: bool
-    time_s: float
-    error_m: float
-    reason: str
-    joints_at_limit: int
-    ticks: int
-
-
-def reach(
-    controller: Controller,
-    side: str,
-    target: np.ndarray,
-    cfg: ReachConfig,
-) -> ReachResult:
-    """Drive one arm's end point to ``target`` (``(3,)`` m, world) from the controller's current state.
-
-    Success: within ``success_tol * L`` (dsmc.md 2.4). Failure: the time limit, stagnation (less than
-    ``stagnation_frac * L`` of progress over ``stagnation_s``), or a diverging simulation.
-    """
-    ch = controller.ch
-    arm = ch.arms[side]
-    kin_every = controller.kin_every
-    tol = cfg.success_tol * arm.length
-    controller.set_target(side, target)
-    n_max = int(round(cfg.time_limit_s / ch.dt))
-    window = max(1, int(round(cfg.stagnation_s / (kin_every * ch.dt))))
-    history: list[float] = []
-    reason = "timeout"
-    try:
-        for _ in range(n_max):
-            controller.step()
-            if controller.k % kin_every == 1 or kin_every == 1:
-                r = controller.loops[side].distance
-                if r < tol:
-                    return ReachResult(True, controller.k * ch.dt, r, "", _at_limits(ch, arm), controller.ticks)
-                history.append(r)
-                if len(history) > window and history[-window - 1] - r < cfg.stagnation_frac * arm.length:
-                    reason = "stagnation"
-                    break
-    except SimulationDiverged as exc:
-        reason = f"diverged: {exc}"
-    r = float(np.linalg.norm(target - ch.end_point(side))) if "diverged" not in reason else float("nan")
-    return ReachResult(False, controller.k * ch.dt, r, reason, _at_limits(ch, arm), controller.ticks)
-
-
-def _at_limits(ch: Character, arm: Arm, margin: float = 0.02) -> int:
-    q = ch.positions()[arm.dofs]
-    return int(np.sum((q <= arm.lower + margin) | (q >= arm.upper - margin)))
-
-
 def make_provider(
     method: str, *, jacobian: JacobianConfig | None = None, dsmc: DSMCConfig | None = None, model=None,
     model_side: str = "right", map_gain: bool = False,
@@ -700,60 +647,3 @@ def make_provider(
 
         return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=(dsmc or DSMCConfig()).search_eps)
     raise ValueError(f"unknown controller {method!r}")
-
-
-@dataclass(frozen=True)
-class ReachProblems:
-    """Seeded reaching problems: ``q0`` ``(N, n_arm)`` rad start postures, ``q_target`` ``(N, n_arm)``
-    the postures whose end points are the ``targets`` ``(N, 3)`` m (world)."""
-
-    q0: np.ndarray
-    q_target: np.ndarray
-    targets: np.ndarray
-    protocol: str
-    seed: int
-    extra: dict = field(default_factory=dict)
-
-
-def reach_problems(character: Character, side: str, n: int, protocol: str, seed: int) -> ReachProblems:
-    """Random reachable targets (FK of random postures) and random starts (dsmc.md 6.1).
-
-    ``central`` draws from the middle half of each joint range, ``full`` from the whole range; pairs
-    whose end points lie within 5% of the arm length are redrawn. The draws depend only on the
-    character, side, protocol and seed, so every controller gets the same problems.
-    """
-    arm = character.arms[side]
-    lo, hi = arm.lower.copy(), arm.upper.copy()
-    if protocol == "central":
-        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        lo, hi = mid - 0.5 * half, mid + 0.5 * half
-    elif protocol != "full":
-        raise ValueError(f"unknown protocol {protocol!r}")
-    rng = np.random.default_rng(seed)
-    q0s, qts, tgs = [], [], []
-    have = 0
-    while have < n:
-        m = max(16, 2 * (n - have))
-        q0 = rng.uniform(lo, hi, size=(m, len(lo)))
-        qt = rng.uniform(lo, hi, size=(m, len(lo)))
-        s0 = character.fk_many(side, q0)
-        st = character.fk_many(side, qt)
-        keep = np.linalg.norm(st - s0, axis=1) >= 0.05 * arm.length
-        q0s.append(q0[keep])
-        qts.append(qt[keep])
-        tgs.append(st[keep])
-        have += int(keep.sum())
-    return ReachProblems(
-        np.concatenate(q0s)[:n], np.concatenate(qts)[:n], np.concatenate(tgs)[:n], protocol, seed
-    )
-
-
-def wilson_interval(failures: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a failure rate (dsmc.md 6.1)."""
-    if n == 0:
-        return (0.0, 1.0)
-    f = failures / n
-    den = 1.0 + z * z / n
-    centre = (f + z * z / (2 * n)) / den
-    half = z * math.sqrt(f * (1 - f) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, centre - half), min(1.0, centre + half))
