@@ -13,6 +13,11 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.signal_filters import zero_phase_lowpass
+
+DERIVATIVE_FILTER_ORDER = 4
+"""Butterworth order of the zero-phase low-pass applied before a path is differentiated."""
+
 LAG_MAX_S = 0.3
 """Largest timing shift searched by the lag-compensated RMSE, s (dsmc.md 6.2)."""
 
@@ -241,17 +246,13 @@ def derivatives(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Velocity, acceleration and jerk ``(N, 3)`` (m/s, m/s², m/s³) of a path ``p`` ``(N, 3)`` sampled at
     ``t`` ``(N,)``: resampled uniformly, low-passed (zero-phase Butterworth, 4th order, ``cutoff_hz``),
-    differentiated by central differences, and returned at the uniform times ``(N,)`` as the 4th value."""
-    from scipy import signal
-
+    differentiated by central differences, and returned at the uniform times ``(N,)`` as the 4th value
+    (the filter's guards: :func:`pipeline.signal_filters.zero_phase_lowpass`)."""
     n = len(t)
     dt = float(np.median(np.diff(t)))
     tu = t[0] + dt * np.arange(n)
     pu = np.stack([np.interp(tu, t, p[:, k]) for k in range(3)], axis=1)
-    nyq = 0.5 / dt
-    if cutoff_hz < 0.95 * nyq and n > 15:
-        sos = signal.butter(4, cutoff_hz, fs=1.0 / dt, output="sos")
-        pu = signal.sosfiltfilt(sos, pu, axis=0)
+    pu = zero_phase_lowpass(pu, 1.0 / dt, cutoff_hz, DERIVATIVE_FILTER_ORDER)[0]
     v = np.gradient(pu, dt, axis=0)
     a = np.gradient(v, dt, axis=0)
     j = np.gradient(a, dt, axis=0)

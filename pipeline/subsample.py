@@ -26,15 +26,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import signal
 
 from pipeline.config import SubsampleConfig
-
-NYQUIST_FRACTION = 0.95
-"""A cutoff at or above this fraction of the Nyquist frequency is not applied (the path is returned as is)."""
-
-MIN_FILTER_SAMPLES = 3
-"""Shorter segments are returned unfiltered (there is nothing to smooth between two samples)."""
+from pipeline.signal_filters import zero_phase_lowpass
 
 TIME_SLACK_S = 1e-9
 """s: rounding slack of the ``max_segment_s`` bound, so that 120 steps of 1/120 s still fit in 1 s."""
@@ -131,30 +125,15 @@ def _check_positive(name: str, value: Any) -> float:
 
 def _lowpass(t: np.ndarray, y: np.ndarray, cutoff_hz: float, order: int) -> tuple[np.ndarray, bool]:
     """:func:`lowpass` on validated arrays; also says whether the filter was applied."""
-    if not math.isfinite(cutoff_hz):
-        raise ValueError(f"cutoff_hz must be finite, got {cutoff_hz!r}")
-    if cutoff_hz <= 0.0:
-        return y.copy(), False
-    if isinstance(order, bool) or not isinstance(order, (int, np.integer)) or order < 1:
-        raise ValueError(f"order must be an integer >= 1, got {order!r}")
-    n = t.shape[0]
-    fs = 1.0 / float(np.median(np.diff(t)))
-    if cutoff_hz >= NYQUIST_FRACTION * 0.5 * fs or n < MIN_FILTER_SAMPLES:
-        return y.copy(), False
-    sos = signal.butter(int(order), cutoff_hz, btype="low", output="sos", fs=fs)
-    # sosfiltfilt's own default padding (scipy.signal.sosfiltfilt), which needs more than that many
-    # samples; shorter segments get the longest padding they allow instead of an error.
-    ntaps = 2 * sos.shape[0] + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum()))
-    padlen = min(3 * ntaps, n - 1)
-    return signal.sosfiltfilt(sos, y, axis=0, padtype="odd", padlen=padlen), True
+    return zero_phase_lowpass(y, 1.0 / float(np.median(np.diff(t))), cutoff_hz, order)
 
 
 def lowpass(times: np.ndarray, points: np.ndarray, cutoff_hz: float, order: int) -> np.ndarray:
     """Zero-phase Butterworth low-pass of a path (dsmc.md §5.2: 4th order at 6-10 Hz).
 
-    The filter is designed for the rate given by the median time step and run forwards and backwards
-    (``scipy.signal.sosfiltfilt`` with odd padding), so it shifts nothing in time and its response is of
-    twice ``order``. Rules:
+    The filter (:func:`pipeline.signal_filters.zero_phase_lowpass`) is designed for the rate given by the
+    median time step and run forwards and backwards (``scipy.signal.sosfiltfilt`` with odd padding), so it
+    shifts nothing in time and its response is of twice ``order``. Its rules:
 
     * ``cutoff_hz <= 0``, or a cutoff at or above ``NYQUIST_FRACTION`` (0.95) of the Nyquist frequency,
       or fewer than ``MIN_FILTER_SAMPLES`` (3) samples: a copy of the path, unfiltered;

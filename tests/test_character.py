@@ -281,11 +281,15 @@ def test_gravity_sign_compensation_adds_plus_g(default):
     assert c.coriolis_gravity() == pytest.approx(g, abs=1e-12)  # at rest c = 0
 
 
+def _check(c: Character, max_velocity: float = 100.0) -> None:
+    check_state(c.positions(), c.velocities(), max_velocity, c.dof_names)
+
+
 def _passive(c: Character, seconds: float) -> None:
     tau = np.zeros(c.n_dofs)
     for _ in range(int(round(seconds / c.dt))):
         c.step(tau)
-        check_state(c)
+        _check(c)
 
 
 def test_passive_second_is_finite_torso_still_fingers_held(default):
@@ -375,18 +379,22 @@ def test_fast_handle_gives_the_facades_state(default):
 def test_check_state_raises_on_divergence(default):
     c = default.clone()
     c.reset()
-    check_state(c)
+    _check(c)
     qd = np.zeros(c.n_dofs)
     qd[c.arms["left"].dofs[3]] = 150.0
     c.set_velocities(qd)
     with pytest.raises(SimulationDiverged, match="left_elbow_flexion"):
-        check_state(c)
-    check_state(c, max_velocity=200.0)
+        _check(c)
+    _check(c, max_velocity=200.0)
+    # A norm above the limit whose largest component is within it is not a divergence.
+    qd[c.arms["left"].dofs[:4]] = 90.0
+    c.set_velocities(qd)
+    _check(c)
     q = c.positions()
     q[0] = np.nan
     c.set_positions(q)
     with pytest.raises(SimulationDiverged, match="non-finite"):
-        check_state(c)
+        _check(c)
 
 
 def test_stepping_speed(default):

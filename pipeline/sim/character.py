@@ -9,6 +9,7 @@ The parts live beside it: the anthropometric tables (anthropometry.py), the char
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -582,17 +583,28 @@ class Character:
         return np.stack([b.getWorldTransform().matrix() for b in self._bodies])
 
 
-def check_state(character: Character, *, max_velocity: float = 100.0) -> None:
-    """Raise SimulationDiverged on non-finite positions/velocities or any |qd| > max_velocity (rad/s)."""
-    q, qd = character.positions(), character.velocities()
-    t = character.time
-    if not (np.isfinite(q).all() and np.isfinite(qd).all()):
-        bad = np.flatnonzero(~(np.isfinite(q) & np.isfinite(qd)))
-        raise SimulationDiverged(
-            f"{character.name}: non-finite state at t = {t:.3f} s (DoF {character.dof_names[bad[0]]})"
-        )
+def check_state(q: np.ndarray, qd: np.ndarray, max_velocity: float, dof_names: Sequence[str] = ()) -> None:
+    """Raise :class:`SimulationDiverged` on a non-finite state or a joint faster than ``max_velocity`` rad/s.
+
+    Args:
+        q, qd: ``(n_dofs,)`` float64 positions (rad) and velocities (rad/s), e.g. ``fast.positions()``.
+        max_velocity: rad/s (m/s for a free root's translation).
+        dof_names: the DoFs' names (``Character.dof_names``), to name the offending one in the message.
+
+    The controllers call this at the physics rate, so the common case costs one sum and one dot
+    product: they tell finiteness and bound the speed (max |qd| <= ||qd||); the culprit is looked
+    for only when the bound is exceeded.
+    """
+    speed2 = float(qd @ qd)
+    if math.isfinite(float(q.sum())) and speed2 <= max_velocity * max_velocity:
+        return
+    bad = np.flatnonzero(~(np.isfinite(q) & np.isfinite(qd)))
+    if bad.size:
+        raise SimulationDiverged(f"non-finite joint state{_dof(dof_names, int(bad[0]))}")
     k = int(np.argmax(np.abs(qd)))
     if abs(qd[k]) > max_velocity:
-        raise SimulationDiverged(
-            f"{character.name}: runaway velocity {qd[k]:.1f} at {character.dof_names[k]} (limit {max_velocity:g}) at t = {t:.3f} s"
-        )
+        raise SimulationDiverged(f"joint speed {abs(qd[k]):.0f} rad/s{_dof(dof_names, k)} exceeds {max_velocity:g} rad/s")
+
+
+def _dof(names: Sequence[str], i: int) -> str:
+    return f" at {names[i]}" if i < len(names) else ""

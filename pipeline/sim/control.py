@@ -24,8 +24,19 @@ from typing import Protocol
 import numpy as np
 
 from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
-from pipeline.errors import SimulationDiverged
-from pipeline.sim.character import Arm, Character
+from pipeline.sim.character import Arm, Character, check_state
+
+
+def triple_pole_gains(inertia: np.ndarray | float, bandwidth_hz: float) -> tuple[np.ndarray | float, ...]:
+    """The gain law of both controllers: a triple real pole at ``-omega``, ``omega = 2 pi bandwidth_hz``.
+
+    ``m s^3 + Kd s^2 + Kp s + Ki = m (s + omega)^3`` gives ``Kp = 3 m omega^2``, ``Kd = 3 m omega``,
+    ``Ki = m omega^3``. ``inertia`` ``m``: ``(n,)`` kg·m² per joint (the PID's torques), or 1.0 for
+    the gains per unit inertia (the computed-torque law's accelerations). Returns ``(kp, kd, ki)``.
+    """
+    m = inertia
+    w = 2.0 * math.pi * bandwidth_hz
+    return 3.0 * m * w**2, 3.0 * m * w, m * w**3
 
 
 @dataclass(frozen=True)
@@ -41,7 +52,7 @@ class PIDGains:
     def from_inertia(
         cls, inertia: np.ndarray, bandwidth_hz: float, tau_max: np.ndarray, floor: float = 0.002
     ) -> PIDGains:
-        """Triple real pole at ``-omega``: ``m s^3 + Kd s^2 + Kp s + Ki = m (s + omega)^3``.
+        """Triple real pole at ``-omega``: ``m s^3 + Kd s^2 + Kp s + Ki = m (s + omega)^3`` (:func:`triple_pole_gains`).
 
         Args:
             inertia: ``(n,)`` kg·m², each joint's effective inertia (the mass matrix's diagonal).
@@ -50,8 +61,8 @@ class PIDGains:
             floor: smallest inertia used, so light distal joints keep usable gains.
         """
         m = np.maximum(np.asarray(inertia, dtype=np.float64), floor)
-        w = 2.0 * math.pi * bandwidth_hz
-        return cls(kp=3.0 * m * w**2, kd=3.0 * m * w, ki=m * w**3, tau_max=np.asarray(tau_max, dtype=np.float64))
+        kp, kd, ki = triple_pole_gains(m, bandwidth_hz)
+        return cls(kp=kp, kd=kd, ki=ki, tau_max=np.asarray(tau_max, dtype=np.float64))
 
 
 def _rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
@@ -558,7 +569,7 @@ class Controller:
         self.k += 1
 
     def _check(self, q_all: np.ndarray, qd_all: np.ndarray) -> None:
-        check_state(q_all, qd_all, self.max_joint_velocity)
+        check_state(q_all, qd_all, self.max_joint_velocity, self.ch.dof_names)
 
     def _pack(self) -> None:
         """This tick's reference, through the setpoint-weighting prefilter, as whole-skeleton vectors.
@@ -609,19 +620,6 @@ class Controller:
         e = expm(m * self._kin_every * self.ch.dt)
         self._filter = (e[:2, :2], e[:2, 2], e[:2, 3], (1.0 / alpha, beta / alpha))
         self._alpha = alpha
-
-
-def check_state(q_all: np.ndarray, qd_all: np.ndarray, vlim: float) -> None:
-    """Raise :class:`SimulationDiverged` on a non-finite state ``(n_dofs,)`` or a joint faster than ``vlim`` rad/s."""
-    # One sum and one dot product tell finiteness and bound the speed; the exact max is taken only
-    # when the bound is exceeded (max |qd| <= ||qd||).
-    speed2 = float(qd_all @ qd_all)
-    if not (math.isfinite(float(q_all.sum())) and math.isfinite(speed2)):
-        raise SimulationDiverged("non-finite joint state")
-    if speed2 > vlim * vlim:
-        vmax = float(np.abs(qd_all).max())
-        if vmax > vlim:
-            raise SimulationDiverged(f"joint speed {vmax:.0f} rad/s exceeds {vlim:g} rad/s")
 
 
 def _groups(ball_dofs: Sequence[int]) -> list[list[int]]:

@@ -37,8 +37,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.config import PlanConfig, TrackingConfig
-from pipeline.sim.character import Character
-from pipeline.sim.control import check_state
+from pipeline.signal_filters import zero_phase_lowpass
+from pipeline.sim.character import Character, check_state
+from pipeline.sim.control import triple_pole_gains
+
+PATH_FILTER_ORDER = 2
+"""Butterworth order of the planned joint path's zero-phase low-pass (``track.plan.cutoff_hz``)."""
 
 
 @dataclass(frozen=True)
@@ -155,11 +159,9 @@ def plan_arm(
                 gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / dq
             q, s = q_new, s_new
         Q[i] = q
-    if plan.cutoff_hz > 0.0 and n > 12 and plan.cutoff_hz < 0.5 * rate:
-        from scipy.signal import butter, filtfilt
-
-        b, a = butter(2, plan.cutoff_hz / (0.5 * rate))
-        Q = np.clip(filtfilt(b, a, Q, axis=0), arm.lower, arm.upper)
+    Q, smoothed = zero_phase_lowpass(Q, rate, plan.cutoff_hz, PATH_FILTER_ORDER)
+    if smoothed:
+        Q = np.clip(Q, arm.lower, arm.upper)
     err = np.array([math.sqrt(float(((end_point(qq) - p) ** 2).sum())) for qq, p in zip(Q, ref, strict=True)])
     return JointPath(side, grid, Q, err, steps)
 
@@ -196,7 +198,7 @@ class PathFollower:
         self._q_d, self._qd_d, self._qdd_d = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
         self._tau_max = np.concatenate([character.arms[s].torque_limits for s in character.sides])
         w = 2.0 * math.pi * bandwidth_hz
-        self._kp, self._kd, self._ki = 3.0 * w * w, 3.0 * w, w**3
+        self._kp, self._kd, self._ki = triple_pole_gains(1.0, bandwidth_hz)  # per unit inertia: M(q) scales them
         # Anti-windup: the integral may ask for at most this much acceleration (rad/s^2).
         self._i_max = w * w
         self._integral = np.zeros(len(self.dofs))
@@ -211,7 +213,7 @@ class PathFollower:
         ch, k, fast = self.ch, self.k, self._fast
         q_all = fast.positions()
         qd_all = fast.velocities()
-        check_state(q_all, qd_all, self.max_joint_velocity)
+        check_state(q_all, qd_all, self.max_joint_velocity, ch.dof_names)
         dofs = self.dofs
         e = self._q_d[k] - q_all[dofs]
         ed = self._qd_d[k] - qd_all[dofs]
