@@ -11,14 +11,7 @@ import pytest
 from pipeline.config import PIDConfig, TrackConfig
 from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Character
-from pipeline.sim.control import (
-    PID,
-    Controller,
-    JacobianDirection,
-    PIDGains,
-    _log_map,
-    _rotvec_to_matrix,
-)
+from pipeline.sim.control import PID, Controller, JacobianDirection, PIDGains
 from pipeline.sim.tasks import reach, reach_problems, wilson_interval
 
 CFG = TrackConfig()
@@ -69,8 +62,13 @@ def test_pid_wraps_angles_and_uses_the_log_map_for_ball_joints():
     e = pid.error(q_d, q)
     # A 6 rad coordinate difference about one axis is a 2pi - 6 = 0.283 rad rotation the short way.
     np.testing.assert_allclose(e, [0, 0, 2 * math.pi - 6.0], atol=1e-9)
+    # From the identity, the error is the target's own rotation vector (the log map inverts the exponential).
     r = np.array([0.3, -0.2, 0.5])
-    np.testing.assert_allclose(_log_map(_rotvec_to_matrix(r)), r, atol=1e-12)
+    np.testing.assert_allclose(pid.error(r, np.zeros(3)), r, atol=1e-12)
+    # Several ball joints are taken at once, each in its own triple.
+    two = PID(PIDGains(np.ones(6), np.zeros(6), np.zeros(6), np.full(6, 1e9)), 0.001, ball_groups=[[0, 1, 2], [3, 4, 5]])
+    np.testing.assert_allclose(two.error(np.concatenate([r, q_d]), np.concatenate([np.zeros(3), q])),
+                               np.concatenate([r, e]), atol=1e-12)
     # A continuous joint takes the short way round; a bounded one cannot pass through its limit.
     one = PIDGains(np.ones(1), np.zeros(1), np.zeros(1), np.full(1, 1e9))
     continuous = PID(one, 0.001, wrap=np.array([True]))

@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline import __version__
 from pipeline.config import IngestConfig
@@ -30,6 +31,7 @@ READER = f"pipeline.bvh {__version__}"
 FILE_UP = "y"
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
+_IDENTITY_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
 
 #: Longest Frame Time taken as meant (seconds); a larger one is a broken header.
 MAX_FRAME_TIME_S = 3600.0
@@ -308,41 +310,30 @@ def _first_bad_value(lines: list[str], line_no: list[int], first_line: int) -> s
     return "motion values are not numbers"
 
 
-def _axis_quat(axis: int, angle_deg: np.ndarray) -> np.ndarray:
-    """``(T, 4)`` quaternions xyzw of rotations by ``angle_deg`` ``(T,)`` degrees about file axis ``axis``."""
-    half = np.deg2rad(angle_deg) * 0.5
-    q = np.zeros((angle_deg.shape[0], 4))
-    q[:, axis] = np.sin(half)
-    q[:, 3] = np.cos(half)
+def _channel_quats(axes: list[int], angles_deg: np.ndarray) -> np.ndarray:
+    """``(T, 4)`` xyzw quaternions of one joint's rotation channels, composed intrinsically in file order.
+
+    ``axes``: the channels' file axes ``(k,)``; ``angles_deg``: ``(T, k)`` degrees. A frame with any
+    non-finite angle gets a NaN quaternion (a gap), since scipy refuses non-finite rotations.
+    """
+    ok = np.isfinite(angles_deg).all(axis=1)
+    angles = np.where(ok[:, None], angles_deg, 0.0)
+    rot = None
+    for k, axis in enumerate(axes):
+        rk = Rotation.from_euler("xyz"[axis], angles[:, k : k + 1], degrees=True)
+        rot = rk if rot is None else rot * rk
+    assert rot is not None
+    q = rot.as_quat()
+    q[~ok] = np.nan
     return q
-
-
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a ⊗ b`` of ``(..., 4)`` xyzw quaternions (the rotation ``R_a @ R_b``)."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=-1,
-    )
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """``(..., 4)`` unit xyzw quaternions -> ``(..., 3, 3)`` rotation matrices (NaN stays NaN)."""
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
+    ok = np.isfinite(q).all(axis=-1)
+    m = Rotation.from_quat(np.where(ok[..., None], q, _IDENTITY_QUAT)).as_matrix()
+    m[~ok] = np.nan
+    return m
 
 
 def _local_motion(h: _Hierarchy, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -366,17 +357,17 @@ def _local_motion(h: _Hierarchy, data: np.ndarray) -> tuple[np.ndarray, np.ndarr
     for j, joint in enumerate(h.joints):
         assert joint.offset is not None
         trans[:, j, :] = joint.offset
-        q = None
+        axes, cols = [], []
         for name in joint.channels:
             axis = _AXIS[name[0]]
             if name[1:] == "position":
                 trans[:, j, axis] = data[:, col]
             else:
-                qa = _axis_quat(axis, data[:, col])
-                q = qa if q is None else _qmul(q, qa)
+                axes.append(axis)
+                cols.append(col)
             col += 1
-        if q is not None:
-            quats[:, j, :] = q
+        if axes:
+            quats[:, j, :] = _channel_quats(axes, data[:, cols])
     return trans, quats
 
 

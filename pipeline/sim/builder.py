@@ -15,6 +15,7 @@ from typing import Any
 
 import dartpy as dart
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.errors import ConfigError
 from pipeline.sim.anthropometry import (
@@ -52,15 +53,6 @@ def _align_z(u: np.ndarray) -> np.ndarray:
     x = np.cross(ref, u)
     x /= np.linalg.norm(x)
     return np.column_stack([x, np.cross(u, x), u])
-
-
-def _rpy(deg: Sequence[float]) -> np.ndarray:
-    r, p, y = np.radians(np.asarray(deg, float))
-    cx, sx, cy, sy, cz, sz = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return rz @ ry @ rx
 
 
 def _cylinder_inertia(m: float, r: float, length: float) -> np.ndarray:
@@ -488,7 +480,8 @@ def load_model(spec: CharacterSpec) -> Built:
         skel = movable[0] if movable else skels[0]
     root = skel.getRootJoint()
     rtype = root.getType()
-    base = iso(_rpy(spec.base_rpy_deg), spec.base_position)
+    # Roll, pitch, yaw about the fixed X, Y, Z axes (extrinsic "xyz"): R = Rz(yaw) Ry(pitch) Rx(roll).
+    base = iso(Rotation.from_euler("xyz", spec.base_rpy_deg, degrees=True).as_matrix(), spec.base_position)
     if rtype == "FreeJoint":
         if spec.root == "fixed":
             raise ConfigError(where, "root: fixed, but the model's root joint is a FreeJoint; set root: free (held by springs)")

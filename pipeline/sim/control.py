@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
 from pipeline.sim.character import Arm, Character, check_state
@@ -63,32 +64,6 @@ class PIDGains:
         m = np.maximum(np.asarray(inertia, dtype=np.float64), floor)
         kp, kd, ki = triple_pole_gains(m, bandwidth_hz)
         return cls(kp=kp, kd=kd, ki=ki, tau_max=np.asarray(tau_max, dtype=np.float64))
-
-
-def _rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
-    theta = float(np.linalg.norm(r))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = r / theta
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(theta) * kx + (1.0 - math.cos(theta)) * kx @ kx
-
-
-def _log_map(rot: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> rotation vector (rad), for angles up to pi."""
-    cos = min(1.0, max(-1.0, (np.trace(rot) - 1.0) / 2.0))
-    theta = math.acos(cos)
-    if theta < 1e-9:
-        return np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]]) / 2.0
-    if theta > math.pi - 1e-6:
-        # Near pi the antisymmetric part vanishes: take the axis from the symmetric part.
-        axis = np.sqrt(np.maximum((np.diag(rot) + 1.0) / 2.0, 0.0))
-        i = int(np.argmax(axis))
-        axis[:] = (rot[i] + rot[:, i]) / 2.0
-        axis[i] = math.sqrt(max((rot[i, i] + 1.0) / 2.0, 0.0))
-        return theta * axis / np.linalg.norm(axis)
-    w = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    return theta * w / (2.0 * math.sin(theta))
 
 
 def _find_clip():
@@ -143,6 +118,7 @@ class PID:
         self.wrap = None if wrap is None or not np.any(wrap) else np.asarray(wrap, dtype=bool)
         self.dt = float(dt)
         self.ball_groups = [np.asarray(g, dtype=np.int64) for g in ball_groups]
+        self._ball = np.array(self.ball_groups, dtype=np.int64).reshape(-1, 3)  # (G, 3): one row per ball joint
         n = len(gains.kp)
         self._ki_dt = gains.ki * self.dt
         self._half_tau = gains.tau_max / 2.0
@@ -167,8 +143,11 @@ class PID:
         e = q_d - q
         if self.wrap is not None:
             e = np.where(self.wrap, np.arctan2(np.sin(e), np.cos(e)), e)
-        for g in self.ball_groups:
-            e[g] = _log_map(_rotvec_to_matrix(q[g]).T @ _rotvec_to_matrix(q_d[g]))
+        if self.ball_groups:
+            # All ball joints in one batch (scipy's per-call cost, not the arithmetic, dominates at 1 kHz):
+            # log(R(q)^T R(q_d)), with R(q)^T = R(-q).
+            b = self._ball
+            e[b] = (Rotation.from_rotvec(-q[b]) * Rotation.from_rotvec(q_d[b])).as_rotvec()
         return e
 
     def torque(self, q_d: np.ndarray, qd_d: np.ndarray, q: np.ndarray, qd: np.ndarray) -> np.ndarray:

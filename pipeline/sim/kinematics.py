@@ -11,35 +11,12 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 
 def _skew(a: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` cross-product matrix of ``a`` ``(3,)``: ``_skew(a) @ b == cross(a, b)``."""
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-
-
-def _rot_batch(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """``(N, 3, 3)`` rotations about the unit ``axis`` by ``theta`` (N,) rad (Rodrigues)."""
-    K = _skew(axis)
-    K2 = K @ K
-    s, c = np.sin(theta), np.cos(theta)
-    return np.eye(3) + s[:, None, None] * K + (1.0 - c)[:, None, None] * K2
-
-
-def _exp_batch(r: np.ndarray) -> np.ndarray:
-    """``(N, 3, 3)`` rotations from rotation vectors ``r`` (N, 3) (BallJoint coordinates)."""
-    th2 = np.einsum("ij,ij->i", r, r)
-    th = np.sqrt(th2)
-    small = th < 1e-8
-    safe = np.where(small, 1.0, th)
-    a = np.where(small, 1.0 - th2 / 6.0, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - th2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    K = np.zeros((r.shape[0], 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -r[:, 2], r[:, 1], -r[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = r[:, 2], -r[:, 1], r[:, 0]
-    return np.eye(3) + a[:, None, None] * K + b[:, None, None] * (K @ K)
-
-
-_X, _Y, _Z = np.eye(3)
 
 
 def right_jacobian(r: np.ndarray) -> np.ndarray:
@@ -118,18 +95,20 @@ class Chain:
             t = t + R @ st.pre_t
             R = R @ st.pre_R
             q = Q[:, st.cols]
+            # Joint axes are unit vectors, so angle x axis is the rotation vector.
             if st.kind == "revolute":
-                R = R @ _rot_batch(st.axes[0], q[:, 0])
+                R = R @ Rotation.from_rotvec(q[:, :1] * st.axes[0]).as_matrix()
             elif st.kind == "prismatic":
                 t = t + np.einsum("nij,nj->ni", R, q[:, :1] * st.axes[0])
             elif st.kind == "universal":
-                R = R @ _rot_batch(st.axes[0], q[:, 0]) @ _rot_batch(st.axes[1], q[:, 1])
+                rot = Rotation.from_rotvec(q[:, :1] * st.axes[0]) * Rotation.from_rotvec(q[:, 1:2] * st.axes[1])
+                R = R @ rot.as_matrix()
             elif st.kind == "euler_xyz":
-                R = R @ _rot_batch(_X, q[:, 0]) @ _rot_batch(_Y, q[:, 1]) @ _rot_batch(_Z, q[:, 2])
+                R = R @ Rotation.from_euler("XYZ", q).as_matrix()  # intrinsic: Rx(q0) Ry(q1) Rz(q2)
             elif st.kind == "euler_zyx":
-                R = R @ _rot_batch(_Z, q[:, 0]) @ _rot_batch(_Y, q[:, 1]) @ _rot_batch(_X, q[:, 2])
+                R = R @ Rotation.from_euler("ZYX", q).as_matrix()
             elif st.kind == "ball":
-                R = R @ _exp_batch(q)
+                R = R @ Rotation.from_rotvec(q).as_matrix()
             else:  # pragma: no cover - guarded by self.supported
                 raise RuntimeError(f"no batched FK for joint kind {st.kind}")
             t = t + R @ st.post_t
@@ -146,10 +125,8 @@ def _euler_order(joint: Any) -> str:
     # comparing convertToRotation with both products for a generic angle triple.
     q = np.array([0.3, -0.5, 0.7])
     R = np.asarray(joint.convertToRotation(q))
-    xyz = _rot_batch(_X, q[:1])[0] @ _rot_batch(_Y, q[1:2])[0] @ _rot_batch(_Z, q[2:])[0]
-    if np.allclose(R, xyz, atol=1e-12):
+    if np.allclose(R, Rotation.from_euler("XYZ", q).as_matrix(), atol=1e-12):
         return "euler_xyz"
-    zyx = _rot_batch(_Z, q[:1])[0] @ _rot_batch(_Y, q[1:2])[0] @ _rot_batch(_X, q[2:])[0]
-    if np.allclose(R, zyx, atol=1e-12):
+    if np.allclose(R, Rotation.from_euler("ZYX", q).as_matrix(), atol=1e-12):
         return "euler_zyx"
     return "unsupported"

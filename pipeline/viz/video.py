@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.config import VideoConfig
 from pipeline.errors import InputError
@@ -179,16 +180,6 @@ def load_track(folder: str | Path) -> TrackData:
 # Geometry
 
 
-def _quat_to_R(q: np.ndarray) -> np.ndarray:
-    """(..., 4) [x y z w] -> (..., 3, 3)."""
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack([
-        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
 def _poses_at(times: np.ndarray, poses: np.ndarray, t: float) -> tuple[np.ndarray, np.ndarray]:
     """Body positions (B, 3) and rotations (B, 3, 3) at ``t``: linear in position, nlerp in rotation."""
     if len(times) == 1:
@@ -203,7 +194,7 @@ def _poses_at(times: np.ndarray, poses: np.ndarray, t: float) -> tuple[np.ndarra
         q = (1 - a) * q0 + a * q1
     n = np.linalg.norm(q, axis=-1, keepdims=True)
     q = np.where(n > 1e-12, q / np.maximum(n, 1e-12), np.array([0.0, 0.0, 0.0, 1.0]))
-    return p, _quat_to_R(q)
+    return p, Rotation.from_quat(q).as_matrix()
 
 
 @dataclass(frozen=True, eq=False)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.formats.mcapfile.tracks import Track
 
@@ -15,18 +16,7 @@ def quat_matrices(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     n = np.linalg.norm(q, axis=1)
     ok = np.isfinite(n) & (n > 1e-12)
     qn = np.where(ok[:, None], q / np.where(ok, n, 1.0)[:, None], np.array([0.0, 0.0, 0.0, 1.0]))
-    x, y, z, w = qn.T
-    r = np.empty((q.shape[0], 3, 3))
-    r[:, 0, 0] = 1 - 2 * (y * y + z * z)
-    r[:, 0, 1] = 2 * (x * y - z * w)
-    r[:, 0, 2] = 2 * (x * z + y * w)
-    r[:, 1, 0] = 2 * (x * y + z * w)
-    r[:, 1, 1] = 1 - 2 * (x * x + z * z)
-    r[:, 1, 2] = 2 * (y * z - x * w)
-    r[:, 2, 0] = 2 * (x * z - y * w)
-    r[:, 2, 1] = 2 * (y * z + x * w)
-    r[:, 2, 2] = 1 - 2 * (x * x + y * y)
-    return r, ok
+    return Rotation.from_quat(qn).as_matrix().reshape(-1, 3, 3), ok
 
 
 class Cycle(Exception):
