@@ -1,1 +1,1 @@
-"""Physics on DART: the character and its controllers; the only package that imports dartpy."""
+"""Physics on DART: the character, its controllers and their tasks; the only package that imports dartpy."""

@@ -1,7 +1,8 @@
 """Anthropometric tables of the built-in character: de Leva's segments, the fingers, joint ranges and postures.
 
-Every length is at the table's reference stature (the builder scales by height); angles in degrees, signs
-as in the builder's axis conventions (pipeline/sim/builder.py, ``Builder.arm``); torques in N·m.
+De Leva's lengths are in metres at the table's reference stature (the builder scales them by height),
+the hand's in fractions of hand length; angles in degrees, with the signs of the builder's axis
+conventions (pipeline/sim/builder.py, ``Builder.arm``); torques in N·m.
 """
 
 from __future__ import annotations

@@ -97,11 +97,11 @@ class Arm:
 class FastHandle:
     """DART's own calls, bound once, for the loops at the physics rate: the facade without its checks.
 
-    Why it exists: a physics step of the built-in character (54 DoF) takes about 0.1 ms, and the
-    controllers run at that rate (1 kHz) for the whole capture. Each validated facade call costs
-    microseconds on top of DART's: ``np.asarray`` and a shape check per array, the side's lookup with
-    its error that names the sides, and dartpy's method lookup on the skeleton. Over the 5-10 calls
-    of every step that is a measurable share of the budget, so the controllers
+    Why it exists: the 1 kHz budget. A physics step of the built-in character (54 DoF) takes about
+    70 us, and the controllers wrap 5-10 DART calls around every one of them, for every millisecond of
+    a capture. A validated facade call adds up to about a microsecond to DART's own 1-2 us (an
+    ``np.asarray`` and a shape check per array, the side's lookup with its error that names the sides,
+    dartpy's method lookup on the skeleton), so the controllers
     (:class:`~pipeline.sim.control.Controller`, :class:`~pipeline.sim.plan.PathFollower`), the
     planner, the recording loop of ``pipeline/track.py`` and ``dsmc bench step`` call these instead.
 

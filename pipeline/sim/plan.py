@@ -14,14 +14,15 @@ rate) until it is within ``track.plan_tol_rel`` of the arm length. A small pull 
 the joint ranges before each sample (``track.plan_posture_k``, the H(q) of the baseline's null-space
 term, dsmc.md 2.7) keeps the redundant arm away from its limits; the provider's next steps take back
 whatever it moves the end point, so what remains of it lies in the null space. The joint path is
-smoothed (zero-phase low-pass, ``track.plan_cutoff_hz``), because the map's answers carry a little
+smoothed (the zero-phase low-pass of pipeline/signal_filters.py, ``track.plan_cutoff_hz``), because the map's answers carry a little
 null-space noise from step to step, and the simulated body follows it with computed torques::
 
     tau = M(q) (qdd_d + Kd (qd_d - qd) + Kp (q_d - q) + Ki int (q_d - q)) + h(q, qd)
 
 clipped at the torque limits, where M and h are DART's mass matrix (refreshed at the kinematic rate)
 and Coriolis and gravity forces (the arm block: the fingers are passive springs): the feed-forward a
-motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking.bandwidth_hz``.
+motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking.bandwidth_hz``
+(the PID's law per unit inertia, :func:`pipeline.sim.control.triple_pole_gains`).
 
 Arrays: times ``(T,)`` s on the capture's clock; points ``(T, 3)`` m, world frame; joint paths
 ``(T, n_arm)`` rad in the arm's DoF order. Ball-joint coordinates (model-file characters) are
