@@ -38,6 +38,8 @@ MAX_FRAME_TIME_S = 3600.0
 #: Forward kinematics runs on pieces of about this many joint-frames (at least _FK_MIN_FRAMES frames).
 _FK_CELLS = 1 << 18
 _FK_MIN_FRAMES = 256
+#: Quaternions turned into matrices per scipy call (bounds scipy's temporaries).
+_QUAT_CHUNK = 1 << 14
 
 # A leading T-pose (drop_tpose=auto) needs all of these. On the staged files the CMU conversions
 # show a jump of 62-144x the median step, 0.19 body sizes, with 92-96% of frame 0's rotations at 0;
@@ -310,30 +312,47 @@ def _first_bad_value(lines: list[str], line_no: list[int], first_line: int) -> s
     return "motion values are not numbers"
 
 
-def _channel_quats(axes: list[int], angles_deg: np.ndarray) -> np.ndarray:
-    """``(T, 4)`` xyzw quaternions of one joint's rotation channels, composed intrinsically in file order.
+def _axis_quat(axis: int, angle_deg: np.ndarray) -> np.ndarray:
+    """``(T, 4)`` quaternions xyzw of rotations by ``angle_deg`` ``(T,)`` degrees about file axis ``axis``
+    (a non-finite angle gives a non-finite quaternion: a gap)."""
+    return Rotation.from_euler("xyz"[axis], angle_deg[:, None], degrees=True).as_quat()
 
-    ``axes``: the channels' file axes ``(k,)``; ``angles_deg``: ``(T, k)`` degrees. A frame with any
-    non-finite angle gets a NaN quaternion (a gap), since scipy refuses non-finite rotations.
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a ⊗ b`` of ``(..., 4)`` xyzw quaternions (the rotation ``R_a @ R_b``).
+
+    Not scipy's ``Rotation.__mul__``: that costs about 1.4 us per rotation (scipy 1.17), 30 times this,
+    and refuses the non-finite quaternions of gaps.
     """
-    ok = np.isfinite(angles_deg).all(axis=1)
-    angles = np.where(ok[:, None], angles_deg, 0.0)
-    rot = None
-    for k, axis in enumerate(axes):
-        rk = Rotation.from_euler("xyz"[axis], angles[:, k : k + 1], degrees=True)
-        rot = rk if rot is None else rot * rk
-    assert rot is not None
-    q = rot.as_quat()
-    q[~ok] = np.nan
-    return q
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
 
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """``(..., 4)`` unit xyzw quaternions -> ``(..., 3, 3)`` rotation matrices (NaN stays NaN)."""
-    ok = np.isfinite(q).all(axis=-1)
-    m = Rotation.from_quat(np.where(ok[..., None], q, _IDENTITY_QUAT)).as_matrix()
-    m[~ok] = np.nan
-    return m
+    flat = q.reshape(-1, 4)
+    out = np.empty((flat.shape[0], 3, 3))
+    # In pieces: scipy keeps several quaternion-sized temporaries, which on a long take would add
+    # more to the reader's peak than the matrices themselves.
+    for a in range(0, flat.shape[0], _QUAT_CHUNK):
+        part = flat[a : a + _QUAT_CHUNK]
+        ok = np.isfinite(part).all(axis=1)
+        if ok.all():
+            out[a : a + part.shape[0]] = Rotation.from_quat(part).as_matrix()
+        else:
+            m = Rotation.from_quat(np.where(ok[:, None], part, _IDENTITY_QUAT)).as_matrix()
+            m[~ok] = np.nan
+            out[a : a + part.shape[0]] = m
+    return out.reshape(q.shape[:-1] + (3, 3))
 
 
 def _local_motion(h: _Hierarchy, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -357,17 +376,17 @@ def _local_motion(h: _Hierarchy, data: np.ndarray) -> tuple[np.ndarray, np.ndarr
     for j, joint in enumerate(h.joints):
         assert joint.offset is not None
         trans[:, j, :] = joint.offset
-        axes, cols = [], []
+        q = None
         for name in joint.channels:
             axis = _AXIS[name[0]]
             if name[1:] == "position":
                 trans[:, j, axis] = data[:, col]
             else:
-                axes.append(axis)
-                cols.append(col)
+                qa = _axis_quat(axis, data[:, col])
+                q = qa if q is None else _qmul(q, qa)
             col += 1
-        if axes:
-            quats[:, j, :] = _channel_quats(axes, data[:, cols])
+        if q is not None:
+            quats[:, j, :] = q
     return trans, quats
 
 

@@ -13,6 +13,18 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+_X, _Y, _Z = np.eye(3)
+
+
+def _about(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` rotations by ``theta`` ``(N,)`` rad about the unit ``axis`` ``(3,)``.
+
+    Through rotation vectors and matrices, whose conversions scipy vectorises; its Euler-sequence
+    constructor and its composition of Rotations cost 1-3 us per rotation (scipy 1.17), far more than
+    numpy's batched matrix products.
+    """
+    return Rotation.from_rotvec(theta[:, None] * axis).as_matrix()
+
 
 def _skew(a: np.ndarray) -> np.ndarray:
     """``(3, 3)`` cross-product matrix of ``a`` ``(3,)``: ``_skew(a) @ b == cross(a, b)``."""
@@ -95,18 +107,16 @@ class Chain:
             t = t + R @ st.pre_t
             R = R @ st.pre_R
             q = Q[:, st.cols]
-            # Joint axes are unit vectors, so angle x axis is the rotation vector.
             if st.kind == "revolute":
-                R = R @ Rotation.from_rotvec(q[:, :1] * st.axes[0]).as_matrix()
+                R = R @ _about(st.axes[0], q[:, 0])
             elif st.kind == "prismatic":
                 t = t + np.einsum("nij,nj->ni", R, q[:, :1] * st.axes[0])
             elif st.kind == "universal":
-                rot = Rotation.from_rotvec(q[:, :1] * st.axes[0]) * Rotation.from_rotvec(q[:, 1:2] * st.axes[1])
-                R = R @ rot.as_matrix()
+                R = R @ _about(st.axes[0], q[:, 0]) @ _about(st.axes[1], q[:, 1])
             elif st.kind == "euler_xyz":
-                R = R @ Rotation.from_euler("XYZ", q).as_matrix()  # intrinsic: Rx(q0) Ry(q1) Rz(q2)
+                R = R @ _about(_X, q[:, 0]) @ _about(_Y, q[:, 1]) @ _about(_Z, q[:, 2])
             elif st.kind == "euler_zyx":
-                R = R @ Rotation.from_euler("ZYX", q).as_matrix()
+                R = R @ _about(_Z, q[:, 0]) @ _about(_Y, q[:, 1]) @ _about(_X, q[:, 2])
             elif st.kind == "ball":
                 R = R @ Rotation.from_rotvec(q).as_matrix()
             else:  # pragma: no cover - guarded by self.supported
@@ -125,7 +135,7 @@ def _euler_order(joint: Any) -> str:
     # comparing convertToRotation with both products for a generic angle triple.
     q = np.array([0.3, -0.5, 0.7])
     R = np.asarray(joint.convertToRotation(q))
-    if np.allclose(R, Rotation.from_euler("XYZ", q).as_matrix(), atol=1e-12):
+    if np.allclose(R, Rotation.from_euler("XYZ", q).as_matrix(), atol=1e-12):  # intrinsic: Rx Ry Rz
         return "euler_xyz"
     if np.allclose(R, Rotation.from_euler("ZYX", q).as_matrix(), atol=1e-12):
         return "euler_zyx"
