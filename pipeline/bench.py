@@ -160,7 +160,7 @@ def _reach_controller(ch, cfg: Config, provider):
 
 def _reach_once(ch, ctl, problems, side, track, progress):
     """Run every problem from its start posture (the other arm at neutral); outcomes in order."""
-    from pipeline.sim.control import reach
+    from pipeline.sim.tasks import reach
 
     arm = ch.arms[side]
     q_home = ch.neutral.copy()
@@ -177,7 +177,7 @@ def _reach_once(ch, ctl, problems, side, track, progress):
 def _summarise(outcomes, arm_length: float) -> dict[str, Any]:
     import numpy as np
 
-    from pipeline.sim.control import wilson_interval
+    from pipeline.sim.tasks import wilson_interval
 
     n = len(outcomes)
     failures = [o for o in outcomes if not o.success]
@@ -223,7 +223,7 @@ def bench_reach(
     import dataclasses
 
     from pipeline.sim.character import Character
-    from pipeline.sim.control import reach_problems
+    from pipeline.sim.tasks import reach_problems
 
     t_all = time.perf_counter()
     task = cfg.track.reach
@@ -330,7 +330,7 @@ def bench_step(
     zero = np.zeros(base.n_dofs)
 
     bare_ch = base.clone()
-    skel, world = bare_ch.skeleton, bare_ch.world
+    fast = bare_ch.fast
     q0 = bare_ch.positions().copy()
 
     def bare() -> float:
@@ -340,8 +340,8 @@ def bench_step(
         bare_ch.set_velocities(zero)
         t0 = time.process_time()
         for _ in range(block):
-            skel.setForces(zero)
-            world.step()
+            fast.set_forces(zero)
+            fast.step()
         return time.process_time() - t0
 
     def controlled(kind: str | None):
@@ -595,13 +595,12 @@ def _direction_quality(model, ch, side: str, X, eps_values: Sequence[float]) -> 
     import numpy as np
 
     arm = ch.arms[side]
-    idx = arm.dofs.tolist()
-    saved = np.asarray(ch.skeleton.getPositions(idx))
+    saved = ch.positions()[arm.dofs]
     J = []
     for x in X:
-        ch.skeleton.setPositions(idx, x[: arm.n])
+        ch.set_arm_positions(side, x[: arm.n])
         J.append(ch.jacobian(side))
-    ch.skeleton.setPositions(idx, saved)
+    ch.set_arm_positions(side, saved)
     out = []
     for eps in eps_values:
         t = np.empty(len(X))

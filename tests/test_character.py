@@ -11,7 +11,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import ConfigError, SimulationDiverged
-from pipeline.sim.character import DE_LEVA, FINGERS, Character, available_characters, check_state
+from pipeline.sim.anthropometry import DE_LEVA, FINGERS
+from pipeline.sim.character import Character, check_state
+from pipeline.sim.spec import available_characters
 
 H = 1.75  # the shipped characters' height
 SCALE = H / DE_LEVA["male"]["stature"]
@@ -279,11 +281,15 @@ def test_gravity_sign_compensation_adds_plus_g(default):
     assert c.coriolis_gravity() == pytest.approx(g, abs=1e-12)  # at rest c = 0
 
 
+def _check(c: Character, max_velocity: float = 100.0) -> None:
+    check_state(c.positions(), c.velocities(), max_velocity, c.dof_names)
+
+
 def _passive(c: Character, seconds: float) -> None:
     tau = np.zeros(c.n_dofs)
     for _ in range(int(round(seconds / c.dt))):
         c.step(tau)
-        check_state(c)
+        _check(c)
 
 
 def test_passive_second_is_finite_torso_still_fingers_held(default):
@@ -346,21 +352,49 @@ def test_clone_is_independent(default):
     assert a.world is not b.world and a.skeleton is not b.skeleton
 
 
+def test_fast_handle_gives_the_facades_state(default):
+    """The pre-bound DART calls of Character.fast read and drive the same state as the checked facade."""
+    a, b = default.clone(), default.clone()
+    taus = np.random.default_rng(11).normal(0.0, 2.0, size=(50, a.n_dofs))
+    for tau in taus:
+        a.step(tau)
+        b.fast.set_forces(tau)
+        b.fast.step()
+    assert np.array_equal(a.positions(), b.fast.positions())
+    assert np.array_equal(a.velocities(), b.fast.velocities())
+    assert a.time == b.time
+    assert np.array_equal(b.mass_matrix(), b.fast.mass_matrix())
+    assert np.array_equal(b.coriolis_gravity(), b.fast.coriolis_gravity())
+    assert np.array_equal(b.gravity_forces(), b.fast.gravity_forces())
+    for side, arm in b.arms.items():
+        q = np.clip(arm.neutral + 0.2, arm.lower, arm.upper)
+        expected = b.fk(side, q)
+        b.fast.set_arm_positions(side, q)
+        a.set_arm_positions(side, q)
+        assert np.array_equal(b.positions(), a.positions())
+        assert np.array_equal(b.fast.end_point(side), a.end_point(side))
+        assert np.array_equal(b.fast.end_point(side), expected)
+
+
 def test_check_state_raises_on_divergence(default):
     c = default.clone()
     c.reset()
-    check_state(c)
+    _check(c)
     qd = np.zeros(c.n_dofs)
     qd[c.arms["left"].dofs[3]] = 150.0
     c.set_velocities(qd)
     with pytest.raises(SimulationDiverged, match="left_elbow_flexion"):
-        check_state(c)
-    check_state(c, max_velocity=200.0)
+        _check(c)
+    _check(c, max_velocity=200.0)
+    # A norm above the limit whose largest component is within it is not a divergence.
+    qd[c.arms["left"].dofs[:4]] = 90.0
+    c.set_velocities(qd)
+    _check(c)
     q = c.positions()
     q[0] = np.nan
     c.set_positions(q)
     with pytest.raises(SimulationDiverged, match="non-finite"):
-        check_state(c)
+        _check(c)
 
 
 def test_stepping_speed(default):

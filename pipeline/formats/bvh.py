@@ -9,6 +9,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline import __version__
 from pipeline.config import IngestConfig
@@ -30,12 +31,15 @@ READER = f"pipeline.bvh {__version__}"
 FILE_UP = "y"
 
 _AXIS = {"x": 0, "y": 1, "z": 2}
+_IDENTITY_QUAT = np.array([0.0, 0.0, 0.0, 1.0])
 
 #: Longest Frame Time taken as meant (seconds); a larger one is a broken header.
 MAX_FRAME_TIME_S = 3600.0
 #: Forward kinematics runs on pieces of about this many joint-frames (at least _FK_MIN_FRAMES frames).
 _FK_CELLS = 1 << 18
 _FK_MIN_FRAMES = 256
+#: Quaternions turned into matrices per scipy call (bounds scipy's temporaries).
+_QUAT_CHUNK = 1 << 14
 
 # A leading T-pose (drop_tpose=auto) needs all of these. On the staged files the CMU conversions
 # show a jump of 62-144x the median step, 0.19 body sizes, with 92-96% of frame 0's rotations at 0;
@@ -309,16 +313,17 @@ def _first_bad_value(lines: list[str], line_no: list[int], first_line: int) -> s
 
 
 def _axis_quat(axis: int, angle_deg: np.ndarray) -> np.ndarray:
-    """``(T, 4)`` quaternions xyzw of rotations by ``angle_deg`` ``(T,)`` degrees about file axis ``axis``."""
-    half = np.deg2rad(angle_deg) * 0.5
-    q = np.zeros((angle_deg.shape[0], 4))
-    q[:, axis] = np.sin(half)
-    q[:, 3] = np.cos(half)
-    return q
+    """``(T, 4)`` quaternions xyzw of rotations by ``angle_deg`` ``(T,)`` degrees about file axis ``axis``
+    (a non-finite angle gives a non-finite quaternion: a gap)."""
+    return Rotation.from_euler("xyz"[axis], angle_deg[:, None], degrees=True).as_quat()
 
 
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a ⊗ b`` of ``(..., 4)`` xyzw quaternions (the rotation ``R_a @ R_b``)."""
+    """Hamilton product ``a ⊗ b`` of ``(..., 4)`` xyzw quaternions (the rotation ``R_a @ R_b``).
+
+    Not scipy's ``Rotation.__mul__``: that costs about 1.4 us per rotation (scipy 1.17), 30 times this,
+    and refuses the non-finite quaternions of gaps.
+    """
     ax, ay, az, aw = np.moveaxis(a, -1, 0)
     bx, by, bz, bw = np.moveaxis(b, -1, 0)
     return np.stack(
@@ -334,15 +339,20 @@ def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """``(..., 4)`` unit xyzw quaternions -> ``(..., 3, 3)`` rotation matrices (NaN stays NaN)."""
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], axis=-1),
-            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], axis=-1),
-            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
+    flat = q.reshape(-1, 4)
+    out = np.empty((flat.shape[0], 3, 3))
+    # In pieces: scipy keeps several quaternion-sized temporaries, which on a long take would add
+    # more to the reader's peak than the matrices themselves.
+    for a in range(0, flat.shape[0], _QUAT_CHUNK):
+        part = flat[a : a + _QUAT_CHUNK]
+        ok = np.isfinite(part).all(axis=1)
+        if ok.all():
+            out[a : a + part.shape[0]] = Rotation.from_quat(part).as_matrix()
+        else:
+            m = Rotation.from_quat(np.where(ok[:, None], part, _IDENTITY_QUAT)).as_matrix()
+            m[~ok] = np.nan
+            out[a : a + part.shape[0]] = m
+    return out.reshape(q.shape[:-1] + (3, 3))
 
 
 def _local_motion(h: _Hierarchy, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,5 +1,7 @@
 """Per-joint PID inverse dynamics, the outer reaching loop (dsmc.md section 2) and its Jacobian direction.
 
+The tasks this loop is set (a reach, a via-point schedule) and their scoring live in pipeline/sim/tasks.py.
+
 The loop is shared by every controller: each kinematic tick (``kin_every`` physics steps) senses the
 end point, asks a *direction provider* for a unit joint-space direction towards the target, turns
 the task-space step law into a joint step, and integrates a joint reference on a leash; between ticks
@@ -20,10 +22,22 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
-from pipeline.errors import SimulationDiverged
-from pipeline.sim.character import Arm, Character
+from pipeline.sim.character import Arm, Character, check_state
+
+
+def triple_pole_gains(inertia: np.ndarray | float, bandwidth_hz: float) -> tuple[np.ndarray | float, ...]:
+    """The gain law of both controllers: a triple real pole at ``-omega``, ``omega = 2 pi bandwidth_hz``.
+
+    ``m s^3 + Kd s^2 + Kp s + Ki = m (s + omega)^3`` gives ``Kp = 3 m omega^2``, ``Kd = 3 m omega``,
+    ``Ki = m omega^3``. ``inertia`` ``m``: ``(n,)`` kg·m² per joint (the PID's torques), or 1.0 for
+    the gains per unit inertia (the computed-torque law's accelerations). Returns ``(kp, kd, ki)``.
+    """
+    m = inertia
+    w = 2.0 * math.pi * bandwidth_hz
+    return 3.0 * m * w**2, 3.0 * m * w, m * w**3
 
 
 @dataclass(frozen=True)
@@ -39,7 +53,7 @@ class PIDGains:
     def from_inertia(
         cls, inertia: np.ndarray, bandwidth_hz: float, tau_max: np.ndarray, floor: float = 0.002
     ) -> PIDGains:
-        """Triple real pole at ``-omega``: ``m s^3 + Kd s^2 + Kp s + Ki = m (s + omega)^3``.
+        """Triple real pole at ``-omega``: ``m s^3 + Kd s^2 + Kp s + Ki = m (s + omega)^3`` (:func:`triple_pole_gains`).
 
         Args:
             inertia: ``(n,)`` kg·m², each joint's effective inertia (the mass matrix's diagonal).
@@ -48,34 +62,8 @@ class PIDGains:
             floor: smallest inertia used, so light distal joints keep usable gains.
         """
         m = np.maximum(np.asarray(inertia, dtype=np.float64), floor)
-        w = 2.0 * math.pi * bandwidth_hz
-        return cls(kp=3.0 * m * w**2, kd=3.0 * m * w, ki=m * w**3, tau_max=np.asarray(tau_max, dtype=np.float64))
-
-
-def _rotvec_to_matrix(r: np.ndarray) -> np.ndarray:
-    theta = float(np.linalg.norm(r))
-    if theta < 1e-12:
-        return np.eye(3)
-    k = r / theta
-    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + math.sin(theta) * kx + (1.0 - math.cos(theta)) * kx @ kx
-
-
-def _log_map(rot: np.ndarray) -> np.ndarray:
-    """Rotation matrix -> rotation vector (rad), for angles up to pi."""
-    cos = min(1.0, max(-1.0, (np.trace(rot) - 1.0) / 2.0))
-    theta = math.acos(cos)
-    if theta < 1e-9:
-        return np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]]) / 2.0
-    if theta > math.pi - 1e-6:
-        # Near pi the antisymmetric part vanishes: take the axis from the symmetric part.
-        axis = np.sqrt(np.maximum((np.diag(rot) + 1.0) / 2.0, 0.0))
-        i = int(np.argmax(axis))
-        axis[:] = (rot[i] + rot[:, i]) / 2.0
-        axis[i] = math.sqrt(max((rot[i, i] + 1.0) / 2.0, 0.0))
-        return theta * axis / np.linalg.norm(axis)
-    w = np.array([rot[2, 1] - rot[1, 2], rot[0, 2] - rot[2, 0], rot[1, 0] - rot[0, 1]])
-    return theta * w / (2.0 * math.sin(theta))
+        kp, kd, ki = triple_pole_gains(m, bandwidth_hz)
+        return cls(kp=kp, kd=kd, ki=ki, tau_max=np.asarray(tau_max, dtype=np.float64))
 
 
 def _find_clip():
@@ -130,6 +118,7 @@ class PID:
         self.wrap = None if wrap is None or not np.any(wrap) else np.asarray(wrap, dtype=bool)
         self.dt = float(dt)
         self.ball_groups = [np.asarray(g, dtype=np.int64) for g in ball_groups]
+        self._ball = np.array(self.ball_groups, dtype=np.int64).reshape(-1, 3)  # (G, 3): one row per ball joint
         n = len(gains.kp)
         self._ki_dt = gains.ki * self.dt
         self._half_tau = gains.tau_max / 2.0
@@ -154,8 +143,11 @@ class PID:
         e = q_d - q
         if self.wrap is not None:
             e = np.where(self.wrap, np.arctan2(np.sin(e), np.cos(e)), e)
-        for g in self.ball_groups:
-            e[g] = _log_map(_rotvec_to_matrix(q[g]).T @ _rotvec_to_matrix(q_d[g]))
+        if self.ball_groups:
+            # All ball joints in one batch (scipy's per-call cost, not the arithmetic, dominates at 1 kHz):
+            # log(R(q)^T R(q_d)), with R(q)^T = R(-q).
+            b = self._ball
+            e[b] = (Rotation.from_rotvec(-q[b]) * Rotation.from_rotvec(q_d[b])).as_rotvec()
         return e
 
     def torque(self, q_d: np.ndarray, qd_d: np.ndarray, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
@@ -339,6 +331,7 @@ class Controller:
     def __init__(self, character: Character, provider: DirectionProvider, loop: LoopSettings, pid: PIDConfig,
                  *, kin_every: int, max_joint_velocity: float):
         self.ch = character
+        self._fast = character.fast
         self.loop = loop
         self.pid_cfg = pid
         self.max_joint_velocity = float(max_joint_velocity)
@@ -456,7 +449,7 @@ class Controller:
     def _update_gravity(self) -> None:
         if self.pid_cfg.gravity_compensation:
             # Only the arms are servoed: the rest of the body gets no compensation either.
-            self._grav = self.ch.skeleton.getGravityForces() * self._actuated
+            self._grav = self._fast.gravity_forces() * self._actuated
 
     # -- the loop ----------------------------------------------------------------------------------
     def _tick(self, q_all: np.ndarray) -> None:
@@ -471,7 +464,7 @@ class Controller:
             if loop.target is None:
                 continue
             q_arm = q_all[arm.dofs]
-            s = ch.end_point(arm.side)
+            s = self._fast.end_point(arm.side)
             loop.s_prev, loop.q_prev_meas = loop.s_last, loop.q_last
             loop.s_last, loop.q_last = s, q_arm
             e = loop.target - s
@@ -533,9 +526,9 @@ class Controller:
         (``q_d`` advances by ``delta / kin_every`` per step), and the PID's integral is clamped at
         each tick, which bounds it to within one tick's growth of its anti-windup limit.
         """
-        skel = self.ch.skeleton
-        q_all = skel.getPositions()
-        qd_all = skel.getVelocities()
+        fast = self._fast
+        q_all = fast.positions()
+        qd_all = fast.velocities()
         if self.k % self._kin_every == 0:
             self._check(q_all, qd_all)
             self.pid.end_tick()
@@ -550,13 +543,12 @@ class Controller:
         q_d += self._q_step
         tau = self.pid.torque_ff(q_d, q_all, qd_all)
         self.tau = tau
-        # The character's step() validates its argument; at 1 kHz we call DART directly.
-        skel.setForces(tau)
-        self.ch.world.step()
+        fast.set_forces(tau)
+        fast.step()
         self.k += 1
 
     def _check(self, q_all: np.ndarray, qd_all: np.ndarray) -> None:
-        check_state(q_all, qd_all, self.max_joint_velocity)
+        check_state(q_all, qd_all, self.max_joint_velocity, self.ch.dof_names)
 
     def _pack(self) -> None:
         """This tick's reference, through the setpoint-weighting prefilter, as whole-skeleton vectors.
@@ -609,78 +601,10 @@ class Controller:
         self._alpha = alpha
 
 
-def check_state(q_all: np.ndarray, qd_all: np.ndarray, vlim: float) -> None:
-    """Raise :class:`SimulationDiverged` on a non-finite state ``(n_dofs,)`` or a joint faster than ``vlim`` rad/s."""
-    # One sum and one dot product tell finiteness and bound the speed; the exact max is taken only
-    # when the bound is exceeded (max |qd| <= ||qd||).
-    speed2 = float(qd_all @ qd_all)
-    if not (math.isfinite(float(q_all.sum())) and math.isfinite(speed2)):
-        raise SimulationDiverged("non-finite joint state")
-    if speed2 > vlim * vlim:
-        vmax = float(np.abs(qd_all).max())
-        if vmax > vlim:
-            raise SimulationDiverged(f"joint speed {vmax:.0f} rad/s exceeds {vlim:g} rad/s")
-
-
 def _groups(ball_dofs: Sequence[int]) -> list[list[int]]:
     """Consecutive triples of BallJoint DoF indices (within an arm)."""
     b = list(ball_dofs)
     return [b[i : i + 3] for i in range(0, len(b), 3)]
-
-
-@dataclass(frozen=True)
-class ReachResult:
-    """One reach: ``success``, first-passage ``time_s``, ``error_m`` at the end, the failure ``reason``
-    (``""``, ``"timeout"``, ``"stagnation"``, ``"diverged: ..."``), and how many arm joints ended at a limit."""
-
-    success: bool
-    time_s: float
-    error_m: float
-    reason: str
-    joints_at_limit: int
-    ticks: int
-
-
-def reach(
-    controller: Controller,
-    side: str,
-    target: np.ndarray,
-    cfg: ReachConfig,
-) -> ReachResult:
-    """Drive one arm's end point to ``target`` (``(3,)`` m, world) from the controller's current state.
-
-    Success: within ``success_tol * L`` (dsmc.md 2.4). Failure: the time limit, stagnation (less than
-    ``stagnation_frac * L`` of progress over ``stagnation_s``), or a diverging simulation.
-    """
-    ch = controller.ch
-    arm = ch.arms[side]
-    kin_every = controller.kin_every
-    tol = cfg.success_tol * arm.length
-    controller.set_target(side, target)
-    n_max = int(round(cfg.time_limit_s / ch.dt))
-    window = max(1, int(round(cfg.stagnation_s / (kin_every * ch.dt))))
-    history: list[float] = []
-    reason = "timeout"
-    try:
-        for _ in range(n_max):
-            controller.step()
-            if controller.k % kin_every == 1 or kin_every == 1:
-                r = controller.loops[side].distance
-                if r < tol:
-                    return ReachResult(True, controller.k * ch.dt, r, "", _at_limits(ch, arm), controller.ticks)
-                history.append(r)
-                if len(history) > window and history[-window - 1] - r < cfg.stagnation_frac * arm.length:
-                    reason = "stagnation"
-                    break
-    except SimulationDiverged as exc:
-        reason = f"diverged: {exc}"
-    r = float(np.linalg.norm(target - ch.end_point(side))) if "diverged" not in reason else float("nan")
-    return ReachResult(False, controller.k * ch.dt, r, reason, _at_limits(ch, arm), controller.ticks)
-
-
-def _at_limits(ch: Character, arm: Arm, margin: float = 0.02) -> int:
-    q = ch.positions()[arm.dofs]
-    return int(np.sum((q <= arm.lower + margin) | (q >= arm.upper - margin)))
 
 
 def make_provider(
@@ -700,60 +624,3 @@ def make_provider(
 
         return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=(dsmc or DSMCConfig()).search_eps)
     raise ValueError(f"unknown controller {method!r}")
-
-
-@dataclass(frozen=True)
-class ReachProblems:
-    """Seeded reaching problems: ``q0`` ``(N, n_arm)`` rad start postures, ``q_target`` ``(N, n_arm)``
-    the postures whose end points are the ``targets`` ``(N, 3)`` m (world)."""
-
-    q0: np.ndarray
-    q_target: np.ndarray
-    targets: np.ndarray
-    protocol: str
-    seed: int
-    extra: dict = field(default_factory=dict)
-
-
-def reach_problems(character: Character, side: str, n: int, protocol: str, seed: int) -> ReachProblems:
-    """Random reachable targets (FK of random postures) and random starts (dsmc.md 6.1).
-
-    ``central`` draws from the middle half of each joint range, ``full`` from the whole range; pairs
-    whose end points lie within 5% of the arm length are redrawn. The draws depend only on the
-    character, side, protocol and seed, so every controller gets the same problems.
-    """
-    arm = character.arms[side]
-    lo, hi = arm.lower.copy(), arm.upper.copy()
-    if protocol == "central":
-        mid, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        lo, hi = mid - 0.5 * half, mid + 0.5 * half
-    elif protocol != "full":
-        raise ValueError(f"unknown protocol {protocol!r}")
-    rng = np.random.default_rng(seed)
-    q0s, qts, tgs = [], [], []
-    have = 0
-    while have < n:
-        m = max(16, 2 * (n - have))
-        q0 = rng.uniform(lo, hi, size=(m, len(lo)))
-        qt = rng.uniform(lo, hi, size=(m, len(lo)))
-        s0 = character.fk_many(side, q0)
-        st = character.fk_many(side, qt)
-        keep = np.linalg.norm(st - s0, axis=1) >= 0.05 * arm.length
-        q0s.append(q0[keep])
-        qts.append(qt[keep])
-        tgs.append(st[keep])
-        have += int(keep.sum())
-    return ReachProblems(
-        np.concatenate(q0s)[:n], np.concatenate(qts)[:n], np.concatenate(tgs)[:n], protocol, seed
-    )
-
-
-def wilson_interval(failures: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a failure rate (dsmc.md 6.1)."""
-    if n == 0:
-        return (0.0, 1.0)
-    f = failures / n
-    den = 1.0 + z * z / n
-    centre = (f + z * z / (2 * n)) / den
-    half = z * math.sqrt(f * (1 - f) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, centre - half), min(1.0, centre + half))

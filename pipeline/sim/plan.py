@@ -14,14 +14,15 @@ rate) until it is within ``track.plan_tol_rel`` of the arm length. A small pull 
 the joint ranges before each sample (``track.plan_posture_k``, the H(q) of the baseline's null-space
 term, dsmc.md 2.7) keeps the redundant arm away from its limits; the provider's next steps take back
 whatever it moves the end point, so what remains of it lies in the null space. The joint path is
-smoothed (zero-phase low-pass, ``track.plan_cutoff_hz``), because the map's answers carry a little
+smoothed (the zero-phase low-pass of pipeline/signal_filters.py, ``track.plan_cutoff_hz``), because the map's answers carry a little
 null-space noise from step to step, and the simulated body follows it with computed torques::
 
     tau = M(q) (qdd_d + Kd (qd_d - qd) + Kp (q_d - q) + Ki int (q_d - q)) + h(q, qd)
 
 clipped at the torque limits, where M and h are DART's mass matrix (refreshed at the kinematic rate)
 and Coriolis and gravity forces (the arm block: the fingers are passive springs): the feed-forward a
-motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking.bandwidth_hz``.
+motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking.bandwidth_hz``
+(the PID's law per unit inertia, :func:`pipeline.sim.control.triple_pole_gains`).
 
 Arrays: times ``(T,)`` s on the capture's clock; points ``(T, 3)`` m, world frame; joint paths
 ``(T, n_arm)`` rad in the arm's DoF order. Ball-joint coordinates (model-file characters) are
@@ -37,8 +38,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.config import PlanConfig, TrackingConfig
-from pipeline.sim.character import Character
-from pipeline.sim.control import check_state
+from pipeline.signal_filters import zero_phase_lowpass
+from pipeline.sim.character import Character, check_state
+from pipeline.sim.control import triple_pole_gains
+
+PATH_FILTER_ORDER = 2
+"""Butterworth order of the planned joint path's zero-phase low-pass (``track.plan.cutoff_hz``)."""
 
 
 @dataclass(frozen=True)
@@ -104,8 +109,7 @@ def plan_arm(
         kin_every: the path is sampled every ``kin_every`` physics steps (the kinematic rate).
     """
     arm = character.arms[side]
-    idx = arm.dofs.tolist()
-    skel = character.skeleton
+    fast = character.fast
     L = arm.length
     rate = 1.0 / (kin_every * character.dt)
     n = max(1, int(math.floor((times[-1] - times[0]) * rate + 1e-9)) + 1)
@@ -125,8 +129,8 @@ def plan_arm(
         provider.reset()
 
     def end_point(q: np.ndarray) -> np.ndarray:
-        skel.setPositions(idx, q)
-        return character.end_point(side)
+        fast.set_arm_positions(side, q)
+        return fast.end_point(side)
 
     q = np.clip(np.asarray(q_start, dtype=np.float64), arm.lower, arm.upper)
     gain = 0.5 * L
@@ -156,11 +160,9 @@ def plan_arm(
                 gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / dq
             q, s = q_new, s_new
         Q[i] = q
-    if plan.cutoff_hz > 0.0 and n > 12 and plan.cutoff_hz < 0.5 * rate:
-        from scipy.signal import butter, filtfilt
-
-        b, a = butter(2, plan.cutoff_hz / (0.5 * rate))
-        Q = np.clip(filtfilt(b, a, Q, axis=0), arm.lower, arm.upper)
+    Q, smoothed = zero_phase_lowpass(Q, rate, plan.cutoff_hz, PATH_FILTER_ORDER)
+    if smoothed:
+        Q = np.clip(Q, arm.lower, arm.upper)
     err = np.array([math.sqrt(float(((end_point(qq) - p) ** 2).sum())) for qq, p in zip(Q, ref, strict=True)])
     return JointPath(side, grid, Q, err, steps)
 
@@ -181,9 +183,9 @@ class PathFollower:
         bandwidth_hz: float, kin_every: int, max_joint_velocity: float,
     ):
         self.ch = character
+        self._fast = character.fast
         self.max_joint_velocity = float(max_joint_velocity)
-        skel = character.skeleton
-        q_now = np.asarray(skel.getPositions(), dtype=np.float64)
+        q_now = character.positions()
         t = t0 + np.arange(n_steps + 1) * character.dt
         self.dofs = np.concatenate([character.arms[s].dofs for s in character.sides])
         parts = []
@@ -197,7 +199,7 @@ class PathFollower:
         self._q_d, self._qd_d, self._qdd_d = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
         self._tau_max = np.concatenate([character.arms[s].torque_limits for s in character.sides])
         w = 2.0 * math.pi * bandwidth_hz
-        self._kp, self._kd, self._ki = 3.0 * w * w, 3.0 * w, w**3
+        self._kp, self._kd, self._ki = triple_pole_gains(1.0, bandwidth_hz)  # per unit inertia: M(q) scales them
         # Anti-windup: the integral may ask for at most this much acceleration (rad/s^2).
         self._i_max = w * w
         self._integral = np.zeros(len(self.dofs))
@@ -209,11 +211,10 @@ class PathFollower:
 
     def step(self) -> None:
         """One physics step: the computed torques, clipped, then DART's step."""
-        ch, k = self.ch, self.k
-        skel = ch.skeleton
-        q_all = skel.getPositions()
-        qd_all = skel.getVelocities()
-        check_state(q_all, qd_all, self.max_joint_velocity)
+        ch, k, fast = self.ch, self.k, self._fast
+        q_all = fast.positions()
+        qd_all = fast.velocities()
+        check_state(q_all, qd_all, self.max_joint_velocity, ch.dof_names)
         dofs = self.dofs
         e = self._q_d[k] - q_all[dofs]
         ed = self._qd_d[k] - qd_all[dofs]
@@ -223,13 +224,13 @@ class PathFollower:
         if k % self._m_every == 0:
             # DART rebuilds the whole body's mass matrix after every step (0.13 ms at 54 DoF, three times
             # the step itself); the arm block changes little in one kinematic tick, so it is refreshed per tick.
-            self._m = skel.getMassMatrix()[self._ix]
-        tau_a = self._m @ acc + np.asarray(skel.getCoriolisAndGravityForces())[dofs]
+            self._m = fast.mass_matrix()[self._ix]
+        tau_a = self._m @ acc + fast.coriolis_gravity()[dofs]
         np.clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
         tau = np.zeros(ch.n_dofs)
         tau[dofs] = tau_a
         self.tau = tau
-        skel.setForces(tau)
-        ch.world.step()
+        fast.set_forces(tau)
+        fast.step()
         self.k += 1
 

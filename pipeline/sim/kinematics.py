@@ -1,0 +1,142 @@
+"""Batched forward kinematics in numpy (``Character.fk_many``) and the SO(3) right Jacobian (``Character.jacobian``).
+
+The chain of joints from an arm's shoulder body to its end point is read from DART once (joint frames
+and axes); postures are then evaluated in batches without touching the skeleton's state.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+_X, _Y, _Z = np.eye(3)
+
+
+def _about(axis: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """``(N, 3, 3)`` rotations by ``theta`` ``(N,)`` rad about the unit ``axis`` ``(3,)``.
+
+    Through rotation vectors and matrices, whose conversions scipy vectorises; its Euler-sequence
+    constructor and its composition of Rotations cost 1-3 us per rotation (scipy 1.17), far more than
+    numpy's batched matrix products.
+    """
+    return Rotation.from_rotvec(theta[:, None] * axis).as_matrix()
+
+
+def _skew(a: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` cross-product matrix of ``a`` ``(3,)``: ``_skew(a) @ b == cross(a, b)``."""
+    return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+
+
+def right_jacobian(r: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` right Jacobian of SO(3) at rotation vector ``r``: w_body = J_r(r) r'."""
+    th2 = float(r @ r)
+    K = _skew(r)
+    if th2 < 1e-12:
+        return np.eye(3) - 0.5 * K + K @ K / 6.0
+    th = math.sqrt(th2)
+    return np.eye(3) - (1.0 - math.cos(th)) / th2 * K + (th - math.sin(th)) / (th2 * th) * (K @ K)
+
+
+@dataclass
+class _Step:
+    pre_R: np.ndarray
+    pre_t: np.ndarray
+    kind: str  # revolute | prismatic | universal | euler_xyz | euler_zyx | ball
+    cols: np.ndarray  # columns of the arm's q this joint reads
+    axes: tuple[np.ndarray, ...]
+    post_R: np.ndarray  # inverse of the joint's child-body-to-joint transform
+    post_t: np.ndarray
+
+
+class Chain:
+    """The kinematic chain from an arm's shoulder body to its end point, for batched FK in numpy.
+
+    Non-arm joints on the path are frozen at their values when the chain is built (refresh() on a
+    state change); the shoulder body's world pose is read from DART at call time.
+    """
+
+    def __init__(self, skel: Any, base: Any, path: list[Any], arm_dofs: list[int], end_offset: np.ndarray):
+        self.skel, self.base = skel, base
+        self.path, self.arm_dofs, self.end_offset = path, arm_dofs, end_offset
+        self.supported = all(j.getType() in _FAST_JOINTS or j.getNumDofs() == 0 or not self._is_arm(j) for j in path)
+        self.refresh()
+
+    def _is_arm(self, joint: Any) -> bool:
+        return any(joint.getIndexInSkeleton(i) in self.arm_dofs for i in range(joint.getNumDofs()))
+
+    def refresh(self) -> None:
+        col = {d: i for i, d in enumerate(self.arm_dofs)}
+        steps: list[_Step] = []
+        acc = np.eye(4)  # fixed transform accumulated since the last arm joint
+        for j in self.path:
+            if not self._is_arm(j):
+                acc = acc @ j.getRelativeTransform().matrix()
+                continue
+            Tp = acc @ j.getTransformFromParentBodyNode().matrix()
+            Tc = np.linalg.inv(j.getTransformFromChildBodyNode().matrix())
+            cols = np.array([col[j.getIndexInSkeleton(i)] for i in range(j.getNumDofs())])
+            jt = j.getType()
+            if jt in ("RevoluteJoint", "PrismaticJoint"):
+                axes = (np.asarray(j.getAxis(), float),)
+                kind = "revolute" if jt == "RevoluteJoint" else "prismatic"
+            elif jt == "UniversalJoint":
+                axes = (np.asarray(j.getAxis1(), float), np.asarray(j.getAxis2(), float))
+                kind = "universal"
+            elif jt == "EulerJoint":
+                axes, kind = (), _euler_order(j)
+            elif jt == "BallJoint":
+                axes, kind = (), "ball"
+            else:
+                axes, kind = (), "unsupported"
+            steps.append(_Step(Tp[:3, :3].copy(), Tp[:3, 3].copy(), kind, cols, axes, Tc[:3, :3].copy(), Tc[:3, 3].copy()))
+            acc = np.eye(4)
+        self.steps = steps
+        self.tail = acc  # fixed transform from the last arm joint's child body to the end body
+
+    def __call__(self, Q: np.ndarray) -> np.ndarray:
+        """End points ``(N, 3)`` (world, m) for arm postures ``Q`` ``(N, n_arm)`` (rad)."""
+        n = Q.shape[0]
+        Tb = self.base.getWorldTransform().matrix()
+        R = np.broadcast_to(Tb[:3, :3], (n, 3, 3))
+        t = np.broadcast_to(Tb[:3, 3], (n, 3))
+        for st in self.steps:
+            t = t + R @ st.pre_t
+            R = R @ st.pre_R
+            q = Q[:, st.cols]
+            if st.kind == "revolute":
+                R = R @ _about(st.axes[0], q[:, 0])
+            elif st.kind == "prismatic":
+                t = t + np.einsum("nij,nj->ni", R, q[:, :1] * st.axes[0])
+            elif st.kind == "universal":
+                R = R @ _about(st.axes[0], q[:, 0]) @ _about(st.axes[1], q[:, 1])
+            elif st.kind == "euler_xyz":
+                R = R @ _about(_X, q[:, 0]) @ _about(_Y, q[:, 1]) @ _about(_Z, q[:, 2])
+            elif st.kind == "euler_zyx":
+                R = R @ _about(_Z, q[:, 0]) @ _about(_Y, q[:, 1]) @ _about(_X, q[:, 2])
+            elif st.kind == "ball":
+                R = R @ Rotation.from_rotvec(q).as_matrix()
+            else:  # pragma: no cover - guarded by self.supported
+                raise RuntimeError(f"no batched FK for joint kind {st.kind}")
+            t = t + R @ st.post_t
+            R = R @ st.post_R
+        p = self.tail[:3, :3] @ self.end_offset + self.tail[:3, 3]
+        return t + R @ p
+
+
+_FAST_JOINTS = ("RevoluteJoint", "PrismaticJoint", "UniversalJoint", "EulerJoint", "BallJoint")
+
+
+def _euler_order(joint: Any) -> str:
+    # dartpy cannot return EulerJoint::AxisOrder (an unregistered enum), so tell XYZ from ZYX by
+    # comparing convertToRotation with both products for a generic angle triple.
+    q = np.array([0.3, -0.5, 0.7])
+    R = np.asarray(joint.convertToRotation(q))
+    if np.allclose(R, Rotation.from_euler("XYZ", q).as_matrix(), atol=1e-12):  # intrinsic: Rx Ry Rz
+        return "euler_xyz"
+    if np.allclose(R, Rotation.from_euler("ZYX", q).as_matrix(), atol=1e-12):
+        return "euler_zyx"
+    return "unsupported"
