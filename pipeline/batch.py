@@ -222,7 +222,7 @@ def run_batch(
     work = out / ".dsmc"
     work.mkdir(exist_ok=True)
     cfg_file = work / "config.json"
-    from pipeline.types import write_bytes_atomic
+    from pipeline.canonical import write_bytes_atomic
 
     write_bytes_atomic(cfg_file, json.dumps(cfg.to_json(), indent=1).encode())
 

@@ -236,7 +236,7 @@ def cmd_landmarks(args: argparse.Namespace) -> int:
 
 
 def cmd_characters(args: argparse.Namespace) -> int:
-    from pipeline.sim.character import available_characters, load_spec, resolve_character_path
+    from pipeline.sim.spec import available_characters, load_spec, resolve_character_path
 
     for name in available_characters():
         print(f"{name:<12} {load_spec(resolve_character_path(name)).description}")
@@ -417,7 +417,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     else:
         raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track, batch")
     if args.json:
-        from pipeline.types import write_bytes_atomic
+        from pipeline.canonical import write_bytes_atomic
 
         write_bytes_atomic(Path(args.json), (json.dumps(result, indent=2) + "\n").encode())
         print(f"results: {args.json}")
@@ -511,7 +511,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     cmp = compare_runs(Path(args.dir_a), Path(args.dir_b), html)
     print(format_comparison(cmp))
     if args.json:
-        from pipeline.types import write_bytes_atomic
+        from pipeline.canonical import write_bytes_atomic
 
         write_bytes_atomic(Path(args.json), (json.dumps(cmp, indent=2) + "\n").encode())
         print(f"differences: {args.json}")

@@ -25,8 +25,8 @@ from typing import Any, ClassVar, Literal
 
 import yaml
 
+from pipeline.canonical import LANDMARKS
 from pipeline.errors import ConfigError
-from pipeline.types import LANDMARKS
 
 UNITS = ("auto", "m", "cm", "mm", "inch", "cmu")
 """Length units a file may be read in. ``cmu`` is the CMU ASF unit (inch / 0.45, 5.64 cm)."""

@@ -542,7 +542,7 @@ class Outcome:
 
 def capture_problem(cap: Any) -> str | None:
     """Why ``cap`` breaks the Capture contract, or None."""
-    from pipeline.types import Capture
+    from pipeline.canonical import Capture
 
     if not isinstance(cap, Capture):
         return f"read_capture returned {type(cap).__name__}"

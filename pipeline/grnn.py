@@ -13,9 +13,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from pipeline.canonical import load_npz_safe, read_meta, save_npz_atomic
 from pipeline.errors import SchemaError
 from pipeline.neighbours import IncrementalKNN, Rows
-from pipeline.types import load_npz_safe, read_meta, save_npz_atomic
 
 GRNN_SCHEMA = "dsmc.grnn"
 GRNN_SCHEMA_VERSION = 1

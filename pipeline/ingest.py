@@ -12,10 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import landmarks, provenance
+from pipeline.canonical import Capture, write_bytes_atomic
 from pipeline.config import Config
 from pipeline.errors import PipelineError, UsageError
 from pipeline.formats import READERS, read_capture
-from pipeline.types import Capture, write_bytes_atomic
 
 
 def expand_inputs(inputs: Sequence[str]) -> list[tuple[Path, Path]]:

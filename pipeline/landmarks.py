@@ -15,9 +15,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.canonical import LANDMARKS, SIDES, Capture, CaptureFigure, LandmarkTable
 from pipeline.config import LandmarksConfig
 from pipeline.errors import ConfigError, LandmarkError
-from pipeline.types import LANDMARKS, SIDES, Capture, CaptureFigure, LandmarkTable
 
 REQUIRED_ARM = ("shoulder", "elbow", "wrist")
 

@@ -15,14 +15,14 @@ from typing import Any
 import numpy as np
 
 import pipeline
+from pipeline.canonical import SIDES, write_bytes_atomic
 from pipeline.config import LearnConfig
 from pipeline.errors import ConfigError, InputError, SchemaError
 from pipeline.grnn import GRNNRegressor, unit_rows
 from pipeline.provenance import code_version
 from pipeline.sim.character import Character
-from pipeline.types import SIDES, write_bytes_atomic
 
-MAP_SOURCES = ("learn.py", "grnn.py", "neighbours.py", "types.py", "sim", "characters")
+MAP_SOURCES = ("learn.py", "grnn.py", "neighbours.py", "canonical.py", "sim", "characters")
 """The package files that shape a learned map (the learners, the map, its file format, the character and its
 kinematics): their code version is part of the cache key, so a change to any of them relearns the map."""
 

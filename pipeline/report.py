@@ -25,9 +25,9 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
+from pipeline.canonical import TrackRecord, write_bytes_atomic
 from pipeline.config import Config, VideoConfig
 from pipeline.errors import ConfigError, InputError
-from pipeline.types import TrackRecord, write_bytes_atomic
 
 METHOD_ORDER = ("dsmc", "jacobian")
 ARM_ORDER = ("left", "right")

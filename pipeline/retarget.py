@@ -12,7 +12,7 @@ Points beyond ``reach_fraction`` of the character's arm length from its shoulder
 that sphere (and counted); short gaps are interpolated and long ones split the path into segments.
 
 Arrays: times ``(N,)`` seconds from the capture's first frame; points ``(N, 3)`` metres in the
-character's world frame (right-handed, Z up), as everywhere in the pipeline (see ``pipeline.types``).
+character's world frame (right-handed, Z up), as everywhere in the pipeline (see ``pipeline.canonical``).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.canonical import ARM, LandmarkTable
 from pipeline.config import RetargetConfig
 from pipeline.errors import InputError
-from pipeline.types import ARM, LandmarkTable
 
 _OTHER = {"left": "right", "right": "left"}
 

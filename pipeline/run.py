@@ -33,13 +33,13 @@ from typing import Any
 import numpy as np
 
 from pipeline import landmarks, metrics, provenance
+from pipeline.canonical import LandmarkTable, MethodTrack, TrackRecord, finite_json, write_bytes_atomic
 from pipeline.config import RUN_METHODS as METHODS
 from pipeline.config import Config
 from pipeline.errors import PipelineError, UsageError
 from pipeline.export.foxglove import write_track_mcap
 from pipeline.ingest import expand_inputs, ingest_one
 from pipeline.provenance import readable_sha256, versions
-from pipeline.types import LandmarkTable, MethodTrack, TrackRecord, finite_json, write_bytes_atomic
 
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",

@@ -14,11 +14,11 @@ import pytest
 from dsmc_testutil import ROOT, SAMPLES, dsmc
 
 from pipeline import learn
+from pipeline.canonical import load_npz_safe
 from pipeline.config import LearnConfig
 from pipeline.errors import InputError, SchemaError
 from pipeline.grnn import GRNNRegressor
 from pipeline.sim.character import Character
-from pipeline.types import load_npz_safe
 
 CFG = LearnConfig(samples=120)
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 from dsmc_testutil import SAMPLES, dsmc
 
-from pipeline.types import Capture
+from pipeline.canonical import Capture
 
 BVH = SAMPLES / "cmu_13_26_direct_traffic_wave.bvh"
 

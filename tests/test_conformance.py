@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from dsmc_testutil import SAMPLES, shared_file
 
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.formats import read_capture
-from pipeline.types import Capture
 
 
 def _bare(name: str) -> str:

@@ -15,11 +15,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError
 from pipeline.formats import bvh, read_capture
 from pipeline.formats._common import UNIT_SCALE
-from pipeline.types import Capture
 
 #: What MANIFEST.md lists for every BVH under shared/data/bvh:
 #: (joints, End Sites, channels, frames in the file, fps rounded to 3 decimals).

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from dsmc_testutil import SAMPLES, ids, shared_file, shared_files
 
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, ConfigError
 from pipeline.formats import read_capture
 from pipeline.provenance import file_sha256
-from pipeline.types import Capture
 
 SAMPLE = SAMPLES / "ktk_kinematics_tennis_serve.c3d"
 DEFAULT = IngestConfig()

@@ -16,11 +16,11 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 from scipy.spatial.transform import Rotation
 
+from pipeline.canonical import Capture, Source
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, SchemaError
 from pipeline.formats import mcapfile as fmt
 from pipeline.formats import read_capture
-from pipeline.types import Capture, Source
 
 BASE_NS = 1_700_000_000 * 10**9  # a realistic wall-clock epoch for the stamps we write
 NS = 10**9

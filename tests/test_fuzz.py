@@ -19,10 +19,10 @@ import pytest
 from dsmc_testutil import SAMPLES, SHARED, dsmc
 
 from pipeline import fuzz
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, ConfigError
 from pipeline.formats.trc import read as _REAL_TRC_READ
-from pipeline.types import Capture
 
 #: Examples per (reader, mutation kind); the C3D reader costs a worker process per file.
 EXAMPLES = {"bvh": 4, "c3d": 3, "trc": 4, "csv": 3, "mcap": 3}

@@ -657,5 +657,5 @@ def _imports(module) -> set[str]:
 
 
 def test_grnn_imports_only_numpy_scipy_and_the_base_modules():
-    assert _imports(grnn) == {"numpy", "pipeline.errors", "pipeline.neighbours", "pipeline.types"}
+    assert _imports(grnn) == {"numpy", "pipeline.errors", "pipeline.neighbours", "pipeline.canonical"}
     assert _imports(neighbours) == {"numpy", "scipy.spatial"}

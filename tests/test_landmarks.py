@@ -7,10 +7,10 @@ import pytest
 from dsmc_testutil import SAMPLES, shared_file
 
 from pipeline import landmarks
+from pipeline.canonical import Capture, Source
 from pipeline.config import IngestConfig, LandmarksConfig
 from pipeline.errors import LandmarkError
 from pipeline.formats import read_capture
-from pipeline.types import Capture, Source
 
 
 def _synthetic(names, n=4) -> Capture:

@@ -2,7 +2,7 @@
 
 The layers, bottom up (README, "Architecture"):
 
-* base: ``errors``, ``types``, ``provenance``, ``config``, ``neighbours``, ``grnn``, ``mcap_common`` and the
+* base: ``errors``, ``canonical``, ``provenance``, ``config``, ``neighbours``, ``grnn``, ``mcap_common`` and the
   signal helpers: each imports only the base modules below it;
 * libraries: ``formats/`` (the readers), ``sim/`` (the only importer of dartpy), ``viz/`` (the only importer
   of cv2 and matplotlib), ``export/`` (the exporters), ``landmarks``, ``metrics``;
@@ -23,7 +23,7 @@ import pipeline
 
 ROOT = Path(pipeline.__file__).resolve().parent
 
-BASE = {"errors", "types", "provenance", "config", "neighbours", "grnn", "mcap_common", "signal_filters"}
+BASE = {"errors", "canonical", "provenance", "config", "neighbours", "grnn", "mcap_common", "signal_filters"}
 STAGES = {"ingest", "retarget", "subsample", "learn", "track", "report"}
 ORCHESTRATION = {"run", "batch", "worker", "bench", "fuzz", "cli", "__main__"}
 LIBRARY_PACKAGES = {"formats", "sim", "viz", "export"}
@@ -32,10 +32,10 @@ LIBRARY_PACKAGES = {"formats", "sim", "viz", "export"}
 BASE_ALLOWED = {
     "errors": set(),
     "provenance": {"pipeline"},
-    "types": {"errors", "provenance"},
-    "config": {"errors", "types"},
+    "canonical": {"errors", "provenance"},
+    "config": {"errors", "canonical"},
     "neighbours": set(),
-    "grnn": {"errors", "types", "neighbours"},
+    "grnn": {"errors", "canonical", "neighbours"},
     "mcap_common": {"pipeline"},
     "signal_filters": set(),
 }
@@ -122,11 +122,7 @@ def test_base_modules_import_nothing_above_them(name):
 
 @pytest.mark.parametrize("name", sorted(n for n in MODULES if n.split(".")[0] in LIBRARY_PACKAGES | {"landmarks", "metrics"}))
 def test_libraries_import_no_stage_orchestration_or_other_library(name):
-    own = name.split(".")[0]
-    allowed = BASE | ({"landmarks"} if own == "formats" else set()) | {"pipeline"}
-    if own == "sim":
-        allowed = BASE | {"pipeline"}
-    bad = _ours(name) - allowed
+    bad = _ours(name) - BASE - {"pipeline"}
     assert not bad, f"{name} imports {sorted(bad)}"
 
 

@@ -9,13 +9,13 @@ import pytest
 from dsmc_testutil import SAMPLES
 from scipy.spatial.transform import Rotation
 
+from pipeline.canonical import Capture, Source
 from pipeline.config import IngestConfig, LandmarksConfig, RetargetConfig
 from pipeline.errors import InputError
 from pipeline.formats import read_capture
 from pipeline.landmarks import resolve, table
 from pipeline.retarget import Retargeted
 from pipeline.retarget import retarget as _retarget_table
-from pipeline.types import Capture, Source
 
 SHOULDERS = {"left": np.array([0.0, 0.175, 1.42]), "right": np.array([0.0, -0.175, 1.42])}
 LENGTHS = {"left": 0.64, "right": 0.64}

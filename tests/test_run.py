@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from dsmc_testutil import SAMPLES, dsmc
 
+from pipeline.canonical import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, load_npz_safe, read_meta
 from pipeline.export.foxglove import read_track_mcap_summary
-from pipeline.types import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, load_npz_safe, read_meta
 from pipeline.viz.plots import PLOT_FILES
 
 SMALL = ["--set", "learn.samples=1500", "--no-progress"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import json
 from collections import defaultdict
@@ -17,9 +16,8 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.schema import build_file_descriptor_set
 
-import pipeline
+from pipeline.canonical import CaptureFigure, MethodTrack, TrackRecord
 from pipeline.export.foxglove import read_track_mcap_summary, write_track_mcap
-from pipeline.types import CaptureFigure, MethodTrack, TrackRecord
 
 S, BODIES, METHODS, SIDES = 50, ("torso", "upper_arm", "forearm"), ("dsmc", "jacobian"), ("left", "right")
 N_TARGETS = 4
@@ -328,21 +326,3 @@ def test_methods_on_different_timelines_share_tf(tmp_path):
     for _, _, d in tf:
         methods = {x["child_frame_id"].split("/")[0] for x in d["transforms"]}
         assert len(methods) == 1 and len(d["transforms"]) == len(BODIES)
-
-
-def _pipeline_imports(folder: Path) -> set[str]:
-    """The ``pipeline.*`` modules that the modules under ``folder`` import."""
-    found = set()
-    for f in folder.rglob("*.py"):
-        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
-                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
-            )
-            found |= {n for n in names if n.split(".")[0] == "pipeline"}
-    return found
-
-
-def test_export_and_formats_do_not_import_each_other():
-    root = Path(pipeline.__file__).parent
-    assert _pipeline_imports(root / "export") == {"pipeline.mcap_common", "pipeline.types"}
-    assert not {m for m in _pipeline_imports(root / "formats") if m.startswith("pipeline.export")}

@@ -8,8 +8,8 @@ import zipfile
 import numpy as np
 import pytest
 
+from pipeline.canonical import Capture, Skeleton, Source, load_npz_safe, unique_names
 from pipeline.errors import SchemaError
-from pipeline.types import Capture, Skeleton, Source, load_npz_safe, unique_names
 
 
 def _capture(t=5, p=3, skeleton=False) -> Capture:

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from dsmc_testutil import SAMPLES, dsmc
 
+from pipeline.canonical import load_npz_safe
 from pipeline.config import VideoConfig
 from pipeline.errors import ConfigError, InputError
-from pipeline.types import load_npz_safe
 from pipeline.viz.video import load_track, render_frame, render_video
 
 SMALL = VideoConfig(width=640, height=360)

@@ -33,8 +33,8 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap.reader import make_reader
 from mcap_protobuf.schema import register_schema
 
+from pipeline.canonical import RESERVED_SOURCES, SIDES, MethodTrack, TrackRecord, write_atomic
 from pipeline.mcap_common import NS, TF_TOPIC, start_writer
-from pipeline.types import RESERVED_SOURCES, SIDES, MethodTrack, TrackRecord, write_atomic
 
 #: Tracking MCAP: the metadata record's ``schema`` and ``schema_version``, and the record's name.
 TRACK_SCHEMA = "dsmc.track.mcap"

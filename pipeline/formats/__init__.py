@@ -1,7 +1,7 @@
 """Capture readers, one module (or package) per format; the only importers of ezc3d.
 
 ``read_capture(path, cfg)`` picks the reader from the file's extension and returns the canonical
-:class:`pipeline.types.Capture`. Every reader raises :class:`pipeline.errors.CaptureFormatError`
+:class:`pipeline.canonical.Capture`. Every reader raises :class:`pipeline.errors.CaptureFormatError`
 (one line naming the file and the problem) for anything that is the file's fault.
 """
 
@@ -10,9 +10,9 @@ from __future__ import annotations
 import importlib
 from pathlib import Path
 
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, InputError
-from pipeline.types import Capture
 
 #: extension -> reader module (each has ``read(path: Path, cfg: IngestConfig) -> Capture``).
 READERS: dict[str, str] = {

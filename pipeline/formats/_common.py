@@ -10,10 +10,10 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.canonical import Capture, Skeleton, Source, unique_names
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError
 from pipeline.provenance import file_sha256
-from pipeline.types import Capture, Skeleton, Source, unique_names
 
 #: Metres per file unit.
 UNIT_SCALE: dict[str, float] = {

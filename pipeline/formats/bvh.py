@@ -12,6 +12,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline import __version__
+from pipeline.canonical import Capture, Skeleton, unique_names
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError
 from pipeline.formats._common import (
@@ -23,7 +24,6 @@ from pipeline.formats._common import (
     to_canonical,
     up_axis_matrix,
 )
-from pipeline.types import Capture, Skeleton, unique_names
 
 READER = f"pipeline.bvh {__version__}"
 

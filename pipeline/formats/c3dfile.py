@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, ConfigError
 from pipeline.formats import _c3d_worker as worker
@@ -29,7 +30,6 @@ from pipeline.formats._common import (
     to_canonical,
 )
 from pipeline.provenance import file_sha256
-from pipeline.types import Capture
 
 BLOCK = 512
 """C3D files are made of 512-byte blocks; pointers in the header count blocks from 1."""

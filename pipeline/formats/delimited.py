@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 import pipeline
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError
 from pipeline.formats._common import (
@@ -31,7 +32,6 @@ from pipeline.formats._common import (
     resolve_rate,
     resolve_units,
 )
-from pipeline.types import Capture
 
 READER = f"pipeline csv parser {pipeline.__version__}"
 

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 import pipeline
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError
 from pipeline.formats._common import (
@@ -27,7 +28,6 @@ from pipeline.formats._common import (
     resolve_rate,
     resolve_units,
 )
-from pipeline.types import Capture
 
 READER = f"pipeline trc parser {pipeline.__version__}"
 

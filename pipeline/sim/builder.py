@@ -17,6 +17,7 @@ import dartpy as dart
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pipeline.canonical import SIDES
 from pipeline.errors import ConfigError
 from pipeline.sim.anthropometry import (
     ARM_LAYOUTS,
@@ -34,7 +35,6 @@ from pipeline.sim.anthropometry import (
     Segment,
 )
 from pipeline.sim.spec import CharacterSpec
-from pipeline.types import SIDES
 
 # ---------------------------------------------------------------------------------------------
 # Small geometry helpers

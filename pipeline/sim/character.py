@@ -34,7 +34,7 @@ from pipeline.sim.spec import CharacterSpec, ModelArmSpec, load_spec, resolve_ch
 __all__ = ["GRAVITY", "Arm", "Character", "FastHandle", "Shape", "check_state"]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
-"""World gravity, m/s^2 (Z up: the pipeline's canonical frame, see pipeline/types.py)."""
+"""World gravity, m/s^2 (Z up: the pipeline's canonical frame, see pipeline/canonical.py)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,7 +153,7 @@ class FastHandle:
 class Character:
     """A DART world holding one character, with named accessors for its arms.
 
-    Frames and units: world frame right-handed, Z up, metres, radians, seconds (pipeline/types.py).
+    Frames and units: world frame right-handed, Z up, metres, radians, seconds (pipeline/canonical.py).
     The built-in character faces +X with its left on +Y; its torso frame sits at the mid-hip joint
     centres, and its shoulder joint centres are at ``0.810 x height`` (male table; 1.418 m for
     1.75 m), ``shoulder_width x height`` apart. Each worker process builds its own Character:

@@ -13,6 +13,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
+from pipeline.canonical import SIDES
 from pipeline.config import build_dataclass, read_yaml
 from pipeline.errors import ConfigError
 from pipeline.sim.anthropometry import (
@@ -25,7 +26,6 @@ from pipeline.sim.anthropometry import (
     FINGER_NEUTRAL_DEG,
     THUMB_DOFS,
 )
-from pipeline.types import SIDES
 
 BUILTIN_CHARACTERS = "characters"
 """The package-data folder (``pipeline/characters``) holding the built-in characters' ``<name>.yaml``."""

@@ -6,7 +6,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from pipeline.types import TrackRecord, write_atomic
+from pipeline.canonical import TrackRecord, write_atomic
 
 
 def plot_reach(results: Mapping[str, Any] | Sequence[Mapping[str, Any]], path: Path) -> Path:

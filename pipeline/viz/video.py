@@ -41,9 +41,9 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from pipeline.canonical import TrackRecord
 from pipeline.config import VideoConfig
 from pipeline.errors import InputError
-from pipeline.types import TrackRecord
 
 # Container -> (fourcc, codec name for messages).
 _CODECS = {"webm": ("VP90", "VP9"), "mp4": ("mp4v", "MPEG-4 part 2 (mp4v)")}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.formats.mcapfile.assemble import foreign_capture
 from pipeline.formats.mcapfile.capture_channel import (
@@ -22,7 +23,6 @@ from pipeline.formats.mcapfile.capture_channel import (
 from pipeline.formats.mcapfile.decoders import SUPPORTED
 from pipeline.formats.mcapfile.records import MAX_CHUNK_BYTES
 from pipeline.formats.mcapfile.tracks import scan
-from pipeline.types import Capture
 
 
 def read(path: Path, cfg: IngestConfig) -> Capture:

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.canonical import Capture
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, listing
 from pipeline.formats._common import (
@@ -21,7 +22,6 @@ from pipeline.formats.mcapfile.decoders import SUPPORTED
 from pipeline.formats.mcapfile.tftree import Composer, Cycle
 from pipeline.formats.mcapfile.tracks import DecodedChannel, Scan, Track
 from pipeline.mcap_common import package_version
-from pipeline.types import Capture
 
 
 def finish_tracks(scan: Scan, warnings: list[str]) -> None:

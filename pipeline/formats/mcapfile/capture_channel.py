@@ -12,11 +12,11 @@ from typing import BinaryIO
 import numpy as np
 from mcap.records import Channel, Schema
 
+from pipeline.canonical import CAPTURE_SCHEMA, CAPTURE_SCHEMA_VERSION, Capture, Skeleton, Source, write_atomic
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, SchemaError, one_line
 from pipeline.formats.mcapfile.decoders import number
 from pipeline.mcap_common import NS, TF_TOPIC, start_writer
-from pipeline.types import CAPTURE_SCHEMA, CAPTURE_SCHEMA_VERSION, Capture, Skeleton, Source, write_atomic
 
 #: Our own capture MCAP: the metadata record's ``schema`` and ``schema_version`` (checked on read).
 MCAP_SCHEMA = "dsmc.capture.mcap"
