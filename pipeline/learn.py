@@ -15,19 +15,18 @@ from typing import Any
 import numpy as np
 
 import pipeline
-from pipeline.canonical import SIDES, write_bytes_atomic
+from pipeline.canonical import write_bytes_atomic
 from pipeline.config import LearnConfig
 from pipeline.errors import ConfigError, InputError, SchemaError
 from pipeline.grnn import GRNNRegressor, unit_rows
 from pipeline.provenance import code_version
 from pipeline.sim.character import Character
+from pipeline.sim.dsmc import mirror_direction
 
 MAP_SOURCES = ("learn.py", "grnn.py", "neighbours.py", "canonical.py", "sim", "characters")
 """The package files that shape a learned map (the learners, the map, its file format, the character and its
 kinematics): their code version is part of the cache key, so a change to any of them relearns the map."""
 
-MIRROR = np.array([1.0, -1.0, 1.0])
-"""The sagittal (x-z plane) mirror, diagonal: a direction seen by one arm is ``MIRROR * d`` for the other."""
 
 QUALITY_PAIRS = 2000
 """Held-out (posture, direction) pairs of the map-quality measure (dsmc.md §3.7)."""
@@ -67,31 +66,6 @@ def check_config(character: Character, cfg: LearnConfig) -> None:
         raise ConfigError(
             "config", f"learn.side: {character.name} has no {cfg.side!r} arm; sides: {', '.join(character.sides)}"
         )
-
-
-def mirror_direction(side_from: str, side_to: str, d: np.ndarray) -> np.ndarray:
-    """A world direction seen by the ``side_from`` arm, as the mirror-image ``side_to`` arm sees it.
-
-    The arms are mirror images about the sagittal x-z plane with the same joint-angle conventions
-    (a positive angle is the same anatomical motion on both sides), so the left arm at posture q moves
-    its hand along ``d`` exactly when the right arm at the same q moves its hand along
-    ``diag(1, -1, 1) d``: a map learned on one arm answers the other's query ``[q, mirror(d)]``, and its
-    joint direction applies unchanged. (World frame = torso frame: a fixed, unrotated torso.)
-
-    Args:
-        side_from, side_to: ``"left"`` or ``"right"``.
-        d: ``(3,)`` or ``(N, 3)`` directions (any length; unit for map queries).
-
-    Returns:
-        a new array of ``d``'s shape: ``d`` with y negated if the sides differ, else a copy.
-    """
-    for s in (side_from, side_to):
-        if s not in SIDES:
-            raise ValueError(f"side must be one of {', '.join(SIDES)}, got {s!r}")
-    d = np.array(d, dtype=np.float64)
-    if d.shape[-1:] != (3,) or d.ndim > 2:
-        raise ValueError(f"d must be (3,) or (N, 3), got {d.shape}")
-    return d * MIRROR if side_from != side_to else d
 
 
 def _cos_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -18,7 +18,6 @@ from pipeline.canonical import load_npz_safe
 from pipeline.config import LearnConfig
 from pipeline.errors import InputError, SchemaError
 from pipeline.grnn import GRNNRegressor
-from pipeline.sim.character import Character
 
 CFG = LearnConfig(samples=120)
 
@@ -108,11 +107,6 @@ def _rewrite_meta_bytes(path: Path, blob: bytes) -> None:
     arrays["meta"] = np.frombuffer(blob, dtype=np.uint8)
     with open(path, "wb") as fh:
         np.savez(fh, **arrays)
-
-
-@pytest.fixture(scope="module")
-def paper():
-    return Character.load("paper6dof")
 
 
 @pytest.fixture(scope="module")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,16 +16,6 @@ from pipeline.sim.spec import available_characters
 
 H = 1.75  # the shipped characters' height
 SCALE = H / DE_LEVA["male"]["stature"]
-
-
-@pytest.fixture(scope="module")
-def default() -> Character:
-    return Character.load("default")
-
-
-@pytest.fixture(scope="module")
-def paper() -> Character:
-    return Character.load("paper6dof")
 
 
 def _random_postures(arm, n: int, seed: int = 0) -> np.ndarray:
@@ -222,7 +211,7 @@ def test_anatomical_signs(default):
         assert direction(wrist_deviation=20)[0] > 0
 
 
-def test_fk_many_equals_fk_and_is_fast(default):
+def test_fk_many_equals_fk(default):
     c = default.clone()
     before = c.positions()
     for side in c.sides:
@@ -233,11 +222,6 @@ def test_fk_many_equals_fk_and_is_fast(default):
         assert many.shape == (300, 3)
         assert np.abs(many - one).max() < 1e-12
     assert np.array_equal(c.positions(), before)  # neither disturbs the state
-    Q = _random_postures(c.arms["right"], 10_000, seed=4)
-    t0 = time.perf_counter()
-    c.fk_many("right", Q)
-    dt = time.perf_counter() - t0
-    print(f"\nfk_many: {dt * 1e3:.1f} ms per 10k postures ({Q.shape[1]}-DoF arm)")
 
 
 def test_jacobian_matches_finite_differences(default, paper):
@@ -395,21 +379,6 @@ def test_check_state_raises_on_divergence(default):
     c.set_positions(q)
     with pytest.raises(SimulationDiverged, match="non-finite"):
         _check(c)
-
-
-def test_stepping_speed(default):
-    c = default.clone()
-    c.reset()
-    tau = np.zeros(c.n_dofs)
-    n = 2000
-    t0 = time.perf_counter()
-    for _ in range(n):
-        c.step(tau)
-    rate = n / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    Character.load("default")
-    load_ms = (time.perf_counter() - t0) * 1e3
-    print(f"\nbare default character ({c.n_dofs} DoF) at {c.dt * 1e3:g} ms: {rate:,.0f} steps/s; load {load_ms:.0f} ms")
 
 
 def test_array_arguments_are_checked(default):

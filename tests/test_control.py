@@ -17,24 +17,19 @@ from pipeline.sim.tasks import reach, reach_problems, wilson_interval
 CFG = TrackConfig()
 
 
-def _controller(character: Character, pid: PIDConfig = CFG.pid) -> Controller:
+def _controller(default: Character, pid: PIDConfig = CFG.pid) -> Controller:
     """The baseline under the reach benchmark's loop (``track.reach``)."""
-    return Controller(character, JacobianDirection(), CFG.reach, pid, kin_every=CFG.kin_every,
+    return Controller(default, JacobianDirection(), CFG.reach, pid, kin_every=CFG.kin_every,
                       max_joint_velocity=CFG.max_joint_velocity)
 
 
-def _home(character: Character) -> np.ndarray:
+def _home(default: Character) -> np.ndarray:
     """Every DoF at its neutral posture (fingers included), so runs start from the same state."""
-    ch = Character.load(character.name)
+    ch = Character.load(default.name)
     q = ch.positions().copy()
     for s in ch.sides:
         q[ch.arms[s].dofs] = ch.arms[s].neutral
     return q
-
-
-@pytest.fixture(scope="module")
-def character() -> Character:
-    return Character.load("default")
 
 
 def test_gains_place_a_triple_pole():
@@ -89,11 +84,11 @@ def test_pid_integral_is_of_the_error_and_clamped():
     assert tau[0] <= 2.0
 
 
-def _elbow_step(character: Character, pid: PIDConfig, step: float = 0.3) -> tuple[float, float, float]:
+def _elbow_step(default: Character, pid: PIDConfig, step: float = 0.3) -> tuple[float, float, float]:
     """A step of the elbow's reference: ``(overshoot fraction, 2% settling time s, final error rad)``."""
-    ctl = _controller(character, pid)
-    ctl.reset(_home(character))
-    arm = character.arms["right"]
+    ctl = _controller(default, pid)
+    ctl.reset(_home(default))
+    arm = default.arms["right"]
     j = next(i for i, n in enumerate(arm.dof_names) if "elbow" in n.lower())
     loop = ctl.loops["right"]
     start = float(loop.q_ref[j])
@@ -104,34 +99,34 @@ def _elbow_step(character: Character, pid: PIDConfig, step: float = 0.3) -> tupl
     trace = []
     for _ in range(1000):
         ctl.step()
-        trace.append(character.positions()[arm.dofs[j]])
+        trace.append(default.positions()[arm.dofs[j]])
     trace = np.array(trace)
     frac = (trace - start) / (goal - start)
     overshoot = max(0.0, float(frac.max()) - 1.0)
     late = np.nonzero(np.abs(frac - 1.0) > 0.02)[0]
-    settling = (late[-1] + 1) * character.dt if late.size else 0.0
+    settling = (late[-1] + 1) * default.dt if late.size else 0.0
     return overshoot, settling, abs(float(trace[-1]) - goal)
 
 
-def test_elbow_step_response(character):
+def test_elbow_step_response(default):
     """PID + gravity compensation on the real arm: a critically damped step, settling in about 4/omega."""
-    overshoot, settling, final = _elbow_step(character, CFG.pid)
+    overshoot, settling, final = _elbow_step(default, CFG.pid)
     omega = 2 * math.pi * CFG.reach.bandwidth_hz
     assert overshoot < 0.05, overshoot
     assert settling < 1.6 * 4 / omega, settling
     assert final < 0.003
     # Without the setpoint weighting the integral's zero gives the textbook PID overshoot.
-    plain, _, _ = _elbow_step(character, dataclasses.replace(CFG.pid, reference_weight=1.0))
+    plain, _, _ = _elbow_step(default, dataclasses.replace(CFG.pid, reference_weight=1.0))
     assert plain > 0.1 and plain > overshoot
 
 
-def test_reaching_run_succeeds_and_is_deterministic(character):
-    problems = reach_problems(character, "right", 4, "central", seed=3)
-    again = reach_problems(character, "right", 4, "central", seed=3)
+def test_reaching_run_succeeds_and_is_deterministic(default):
+    problems = reach_problems(default, "right", 4, "central", seed=3)
+    again = reach_problems(default, "right", 4, "central", seed=3)
     np.testing.assert_array_equal(problems.targets, again.targets)
-    ctl = _controller(character)
-    arm = character.arms["right"]
-    home = _home(character)
+    ctl = _controller(default)
+    arm = default.arms["right"]
+    home = _home(default)
 
     def run(i):
         q = home.copy()
@@ -146,32 +141,32 @@ def test_reaching_run_succeeds_and_is_deterministic(character):
     assert run(1) == results[1]
 
 
-def test_divergence_is_detected(character):
-    ctl = _controller(character)
-    qd = np.zeros(character.n_dofs)
-    qd[character.arms["right"].dofs[0]] = 500.0
-    character.set_velocities(qd)
+def test_divergence_is_detected(default):
+    ctl = _controller(default)
+    qd = np.zeros(default.n_dofs)
+    qd[default.arms["right"].dofs[0]] = 500.0
+    default.set_velocities(qd)
     with pytest.raises(SimulationDiverged, match="rad/s"):
         ctl.step()
-    q = character.positions().copy()
+    q = default.positions().copy()
     q[0] = np.nan
     ctl.reset()
-    character.set_positions(q)
+    default.set_positions(q)
     with pytest.raises(SimulationDiverged):
         ctl.step()
-    ctl.reset(np.zeros(character.n_dofs))
+    ctl.reset(np.zeros(default.n_dofs))
 
 
-def test_gravity_compensation_switch_changes_the_sag(character):
+def test_gravity_compensation_switch_changes_the_sag(default):
     """Holding the neutral posture: PID-only sags more than PID + gravity compensation early on."""
     sags = {}
     for gc in (True, False):
-        ctl = _controller(character, dataclasses.replace(CFG.pid, gravity_compensation=gc))
-        ctl.reset(_home(character))
-        p0 = character.end_point("right").copy()
+        ctl = _controller(default, dataclasses.replace(CFG.pid, gravity_compensation=gc))
+        ctl.reset(_home(default))
+        p0 = default.end_point("right").copy()
         for _ in range(100):
             ctl.step()
-        sags[gc] = float(np.linalg.norm(character.end_point("right") - p0))
+        sags[gc] = float(np.linalg.norm(default.end_point("right") - p0))
     assert sags[True] < sags[False]
 
 
@@ -184,22 +179,22 @@ def test_inv3_matches_numpy():
         np.testing.assert_allclose(_inv3(a), np.linalg.inv(a), rtol=1e-10, atol=1e-12)
 
 
-def test_gain_schedule_follows_the_inertia(character):
+def test_gain_schedule_follows_the_inertia(default):
     """With track.gain_schedule_every the PID gains follow the current posture's inertia (from the first
     tick on, every so many ticks); with 0 they stay those of the reset posture."""
-    arm = character.arms["right"]
-    home = _home(character)
+    arm = default.arms["right"]
+    home = _home(default)
     bent, straight = home.copy(), home.copy()
     bent[arm.dofs[3]] = 2.0  # elbow flexed: small shoulder inertia
     straight[arm.dofs[3]] = 0.0  # extended: large
     for schedule in (1, 10, 0):
         pid = dataclasses.replace(CFG.pid, gain_schedule_every=schedule)
-        ctl = _controller(character, pid)
+        ctl = _controller(default, pid)
         ctl.reset(bent)
         kp0 = ctl.pid.gains.kp.copy()
-        character.set_positions(straight)
+        default.set_positions(straight)
         want = PIDGains.from_inertia(
-            np.diag(character.mass_matrix()), CFG.reach.bandwidth_hz, ctl.pid.gains.tau_max, pid.inertia_floor
+            np.diag(default.mass_matrix()), CFG.reach.bandwidth_hz, ctl.pid.gains.tau_max, pid.inertia_floor
         ).kp
         ctl.step()  # a tick: the gains are re-derived here, at the posture before the physics step
         got = ctl.pid.gains.kp[arm.dofs]

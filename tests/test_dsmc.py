@@ -49,6 +49,34 @@ def test_left_arm_uses_the_mirrored_map():
     np.testing.assert_allclose(ch.fk("left", q), ch.fk("right", q) * MIRROR, atol=1e-9)
 
 
+def test_the_provider_steers_the_left_hand_with_the_right_arms_map():
+    """DSMCDirection itself, asked for the left arm, mirrors its query into the right arm's map: the left
+    hand then moves along the direction asked, as well as the right hand does; without the mirror it does not."""
+    from pipeline.learn import learn_map
+
+    ch = Character.load("paper6dof")
+    model, _ = learn_map(ch, LearnConfig(learner="active", samples=2000, seed=3))
+    rng = np.random.default_rng(5)
+
+    def median_angle_deg(provider: DSMCDirection, side: str) -> float:
+        arm = ch.arms[side]
+        angles = []
+        for _ in range(300):
+            q = rng.uniform(arm.lower, arm.upper)
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            u, _ = provider.direction(ch, arm, q, d)
+            moved = ch.fk(side, np.clip(q + 1e-3 * u, arm.lower, arm.upper)) - ch.fk(side, q)
+            angles.append(np.degrees(np.arccos(np.clip(moved @ d / np.linalg.norm(moved), -1, 1))))
+        return float(np.median(angles))
+
+    right = median_angle_deg(DSMCDirection(model, side="right"), "right")
+    left = median_angle_deg(DSMCDirection(model, side="right"), "left")
+    unmirrored = median_angle_deg(DSMCDirection(model, side="left"), "left")  # the wrong way round
+    assert right < 30.0 and abs(left - right) < 5.0, (right, left)
+    assert unmirrored > left + 20.0, (left, unmirrored)
+
+
 def test_bench_reach_dsmc_json_and_plot(tmp_path):
     out, png = tmp_path / "r.json", tmp_path / "r.png"
     env = dict(os.environ, PYTHONPATH=str(ROOT))

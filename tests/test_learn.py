@@ -20,28 +20,17 @@ from pipeline.config import LearnConfig
 from pipeline.errors import ConfigError, SchemaError
 from pipeline.grnn import GRNNRegressor
 from pipeline.learn import (
-    MIRROR,
     default_models_dir,
     learn_map,
     load_or_learn,
     map_quality,
-    mirror_direction,
     model_key,
     model_path,
 )
 from pipeline.sim.character import Character
+from pipeline.sim.dsmc import MIRROR, mirror_direction
 
 LEARNERS = ("naive", "active")
-
-
-@pytest.fixture(scope="module")
-def paper() -> Character:
-    return Character.load("paper6dof")
-
-
-@pytest.fixture(scope="module")
-def default() -> Character:
-    return Character.load("default")
 
 
 @pytest.fixture(scope="module")

@@ -15,11 +15,6 @@ from pipeline.sim.control import make_provider
 from pipeline.track import Plan, track
 
 
-@pytest.fixture(scope="module")
-def paper6dof():
-    return Character.load("paper6dof")
-
-
 def _circle(ch: Character, side: str, duration: float = 2.0, rate: float = 100.0, radius: float = 0.08):
     """A slow circle (0.5 Hz, ~0.25 m/s) in front of the shoulder: ``(times (N,), points (N, 3))``."""
     t = np.arange(int(duration * rate) + 1) / rate
@@ -33,57 +28,57 @@ def _jacobian_cfg() -> tuple[Config, object]:
     return cfg, make_provider("jacobian", jacobian=cfg.track.jacobian)
 
 
-def test_tracks_a_slow_circle_with_both_arms(paper6dof):
+def test_tracks_a_slow_circle_with_both_arms(paper):
     cfg, provider = _jacobian_cfg()
-    paths = {s: _circle(paper6dof, s) for s in ("left", "right")}
+    paths = {s: _circle(paper, s) for s in ("left", "right")}
     # Every 5th sample as a target: via points 50 ms apart.
     plans = {s: Plan(s, [(t[::5], p[::5])]) for s, (t, p) in paths.items()}
-    res = track(paper6dof, provider, plans, cfg, "jacobian")
+    res = track(paper, provider, plans, cfg, "jacobian")
     assert res.status == "ok" and res.error == ""
-    assert res.q.shape == (len(res.times), paper6dof.n_dofs) and res.tau.shape == res.q.shape
-    assert res.body_poses.shape[1:] == (len(paper6dof.body_names), 7)
+    assert res.q.shape == (len(res.times), paper.n_dofs) and res.tau.shape == res.q.shape
+    assert res.body_poses.shape[1:] == (len(paper.body_names), 7)
     np.testing.assert_allclose(np.linalg.norm(res.body_poses[..., 3:], axis=-1), 1.0, atol=1e-9)
     assert abs(np.diff(res.times).mean() - 1 / cfg.run.record_hz) < 1e-9
     for s, (t, p) in paths.items():
-        L = paper6dof.arms[s].length
+        L = paper.arms[s].length
         m = metrics.arm_metrics(res.times, res.end_points[s], [(t, p)], res.arms[s].targets, L)
         assert m["rmse_lag_rel"] < 0.02, (s, m)
         assert m["targets_reached"] >= 0.95 * m["targets"], (s, m)
         assert m["rmse_lag_m"] <= m["rmse_m"] + 1e-12 and abs(m["lag_s"]) <= metrics.LAG_MAX_S
 
 
-def test_character_state_untouched_and_deterministic(paper6dof):
+def test_character_state_untouched_and_deterministic(paper):
     cfg, provider = _jacobian_cfg()
-    q0 = paper6dof.positions().copy()
-    t, p = _circle(paper6dof, "right", duration=0.5)
+    q0 = paper.positions().copy()
+    t, p = _circle(paper, "right", duration=0.5)
     plans = {"right": Plan("right", [(t[::5], p[::5])])}
-    a = track(paper6dof, provider, plans, cfg, "jacobian")
-    b = track(paper6dof, make_provider("jacobian", jacobian=cfg.track.jacobian), plans, cfg, "jacobian")
-    np.testing.assert_array_equal(paper6dof.positions(), q0)
+    a = track(paper, provider, plans, cfg, "jacobian")
+    b = track(paper, make_provider("jacobian", jacobian=cfg.track.jacobian), plans, cfg, "jacobian")
+    np.testing.assert_array_equal(paper.positions(), q0)
     np.testing.assert_array_equal(a.q, b.q)
     # The arm without a plan holds its neutral posture.
-    left = paper6dof.arms["left"].dofs
+    left = paper.arms["left"].dofs
     assert np.abs(a.q[:, left] - q0[left]).max() < 0.02
 
 
-def test_gap_between_segments_is_crossed_unscored(paper6dof):
+def test_gap_between_segments_is_crossed_unscored(paper):
     cfg, provider = _jacobian_cfg()
-    t, p = _circle(paper6dof, "right", duration=3.0)
+    t, p = _circle(paper, "right", duration=3.0)
     first, second = slice(0, 101), slice(200, 301)  # a 1 s gap between them
     plans = {"right": Plan("right", [(t[first][::5], p[first][::5]), (t[second][::5], p[second][::5])])}
-    res = track(paper6dof, provider, plans, cfg, "jacobian")
+    res = track(paper, provider, plans, cfg, "jacobian")
     segs = {r["segment"] for r in res.arms["right"].targets}
     assert segs == {0, 1}
     m = metrics.arm_metrics(res.times, res.end_points["right"], [(t[first], p[first]), (t[second], p[second])],
-                            res.arms["right"].targets, paper6dof.arms["right"].length)
+                            res.arms["right"].targets, paper.arms["right"].length)
     assert m["samples"] == 202 and m["rmse_lag_rel"] < 0.03
 
 
-def test_diverging_simulation_marks_the_method_failed(paper6dof):
+def test_diverging_simulation_marks_the_method_failed(paper):
     cfg, provider = _jacobian_cfg()
     cfg = dataclasses.replace(cfg, track=dataclasses.replace(cfg.track, max_joint_velocity=0.05))
-    t, p = _circle(paper6dof, "right", duration=1.0)
-    res = track(paper6dof, provider, {"right": Plan("right", [(t[::5], p[::5])])}, cfg, "jacobian")
+    t, p = _circle(paper, "right", duration=1.0)
+    res = track(paper, provider, {"right": Plan("right", [(t[::5], p[::5])])}, cfg, "jacobian")
     assert res.status == "failed" and "diverged" in res.error and "jacobian" in res.error
     assert len(res.times) < 100  # the recording stops where the simulation did
 
@@ -109,24 +104,24 @@ def _fast_circle(ch: Character, side: str, duration: float = 3.0, rate: float = 
 
 
 @pytest.fixture(scope="module")
-def small_map(tmp_path_factory, paper6dof):
+def small_map(tmp_path_factory, paper):
     from pipeline.config import LearnConfig
     from pipeline.learn import load_or_learn
 
-    model, _ = load_or_learn(paper6dof, LearnConfig(learner="active", samples=3000, seed=1),
+    model, _ = load_or_learn(paper, LearnConfig(learner="active", samples=3000, seed=1),
                              models_dir=tmp_path_factory.mktemp("models"))
     return model
 
 
-def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper6dof):
+def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper):
     from pipeline.sim.plan import plan_arm
 
     tc = Config().track
-    t, p = _fast_circle(paper6dof, "right", duration=1.0)
-    kin = paper6dof.clone()
-    q0 = paper6dof.ik("right", p[0])
+    t, p = _fast_circle(paper, "right", duration=1.0)
+    kin = paper.clone()
+    q0 = paper.ik("right", p[0])
     path = plan_arm(kin, make_provider("jacobian"), "right", t[::6], p[::6], q0, tc.plan, tc.tracking, tc.kin_every)
-    arm = paper6dof.arms["right"]
+    arm = paper.arms["right"]
     L = arm.length
     assert np.allclose(np.diff(path.times)[:-1], 0.01) and 0 < np.diff(path.times)[-1] <= 0.01 + 1e-12
     assert path.times[0] == t[0] and path.times[-1] == t[::6][-1]
@@ -139,16 +134,16 @@ def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper6dof):
 
 
 @pytest.mark.parametrize("method", ["dsmc", "jacobian"])
-def test_planned_loop_tracks_a_fast_circle_the_sensory_loop_lags_behind(paper6dof, small_map, method):
+def test_planned_loop_tracks_a_fast_circle_the_sensory_loop_lags_behind(paper, small_map, method):
     cfg = Config()
     tc = cfg.track
-    t, p = _fast_circle(paper6dof, "right")
+    t, p = _fast_circle(paper, "right")
     plans = {"right": Plan("right", [(t[::4], p[::4])])}
-    L = paper6dof.arms["right"].length
+    L = paper.arms["right"].length
     out = {}
     for loop in ("planned", "sensory"):
         c = dataclasses.replace(cfg, track=dataclasses.replace(tc, loop=loop))
-        res = track(paper6dof, make_provider(method, model=small_map), plans, c, method)
+        res = track(paper, make_provider(method, model=small_map), plans, c, method)
         assert res.status == "ok" and res.loop == loop
         out[loop] = metrics.arm_metrics(res.times, res.end_points["right"], [(t, p)], res.arms["right"].targets, L)
     planned, sensory = out["planned"], out["sensory"]

@@ -13,11 +13,39 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.canonical import SIDES
 from pipeline.grnn import GRNNRegressor
 from pipeline.sim.character import Arm, Character
 
-#: The sagittal mirror: left and right arms see each other's directions with y negated.
 MIRROR = np.array([1.0, -1.0, 1.0])
+"""The sagittal (x-z plane) mirror, diagonal: a direction seen by one arm is ``MIRROR * d`` for the other."""
+
+
+def mirror_direction(side_from: str, side_to: str, d: np.ndarray) -> np.ndarray:
+    """A world direction seen by the ``side_from`` arm, as the mirror-image ``side_to`` arm sees it.
+
+    The arms are mirror images about the sagittal x-z plane with the same joint-angle conventions
+    (a positive angle is the same anatomical motion on both sides), so the left arm at posture q moves
+    its hand along ``d`` exactly when the right arm at the same q moves its hand along
+    ``diag(1, -1, 1) d``: a map learned on one arm answers the other's query ``[q, mirror(d)]``, and its
+    joint direction applies unchanged. (World frame = torso frame: a fixed, unrotated torso.)
+
+    Args:
+        side_from, side_to: ``"left"`` or ``"right"``.
+        d: ``(3,)`` or ``(N, 3)`` directions (any length; unit for map queries).
+
+    Returns:
+        a new array of ``d``'s shape: ``d`` with y negated if the sides differ, else a copy.
+    """
+    for s in (side_from, side_to):
+        if s not in SIDES:
+            raise ValueError(f"side must be one of {', '.join(SIDES)}, got {s!r}")
+    d = np.array(d, dtype=np.float64)
+    if d.shape[-1:] != (3,) or d.ndim > 2:
+        raise ValueError(f"d must be (3,) or (N, 3), got {d.shape}")
+    return d * MIRROR if side_from != side_to else d
+
+
 
 
 @dataclass
@@ -64,6 +92,7 @@ class DSMCDirection:
         dss: Sequence[np.ndarray],
     ) -> list[tuple[np.ndarray, float | None]]:
         """One map query for every arm at once: ``(u (n_arm,), gain m/rad or None)`` per arm."""
+        # mirror_direction's arithmetic, unchecked: this runs every kinematic tick.
         rows = [
             np.concatenate((q, d if arm.side == self.side else d * MIRROR))
             for arm, q, d in zip(arms, q_arms, dss, strict=True)
