@@ -29,10 +29,10 @@ demo: $(STAMP)  ## Run the whole pipeline on the bundled sample captures and pri
 	$(DSMC) run $(SAMPLES) --out $(OUT)/demo
 	@echo "demo report: $(OUT)/demo/report.html (per capture: metrics.json, plots, video.webm, track.mcap for Foxglove)"
 
-test: $(STAMP)  ## Run the test suite
-	$(BIN)/python -m pytest -q
+test: $(STAMP)  ## Run the test suite (its files in 2 worker processes)
+	$(BIN)/python -m pytest -q -n 2 --dist loadfile
 
-TOOLS_DEB := chromium
+TOOLS_DEB := chromium blender
 
 tools:  ## Install the system tools some tests drive (Debian: $(TOOLS_DEB)), where apt-get is available
 	@if ! command -v apt-get >/dev/null; then echo "tools: no apt-get here; the tests that need $(TOOLS_DEB) will skip"; \
@@ -49,6 +49,7 @@ bench: $(STAMP)  ## Run the benchmarks (about 2 hours on 2 cores) and write JSON
 	$(DSMC) bench step --json $(OUT)/bench/step.json
 	$(DSMC) bench step --character paper6dof --json $(OUT)/bench/step_paper6dof.json
 	$(DSMC) bench track $(SAMPLES)/cmu_13_26_direct_traffic_wave.bvh --json $(OUT)/bench/track.json
+	$(DSMC) bench export $(SAMPLES) --json $(OUT)/bench/export.json
 	$(DSMC) bench batch $(SAMPLES) --workers 1,2 --set video.enabled=false --json $(OUT)/bench/batch.json
 	$(DSMC) bench reach --controller jacobian --protocol central --targets 1000 --json $(OUT)/bench/reach_jacobian_central.json
 	$(DSMC) bench reach --controller jacobian --protocol full --targets 1000 --json $(OUT)/bench/reach_jacobian_full.json
