@@ -114,5 +114,13 @@ video:  # Stage 6: the rendered video of each capture (drawn from the recorded b
   method: dsmc  # Which simulated character is drawn (the other method's end-point path is drawn too).
   formats: [webm, mp4]  # Containers written: webm (VP9, plays in browsers) and mp4 (mp4v).
 
+export:  # Stage 6: the simulated motion as files for other tools, per capture and method in ``<capture>/export/``.
+  enabled: true  # Export every method's motion in dsmc run (dsmc export RUN_DIR does it again later).
+  formats: [bvh, csv, mot]  # Files written: bvh (the character's skeleton and motion, for animation tools), csv (time and one column per DoF), mot (the same table as an OpenSim Storage file).
+  up_axis: y  # The BVH's up axis: y, as animation tools expect (x stays forward), or z (the pipeline's own frame).
+  units: cm  # The BVH's length unit.
+  rate_hz: null  # Frames per second of every export; null: the capture's own rate.
+  angles: deg  # The CSV's angle unit (the .mot is in degrees, as OpenSim's motions are; translations are in metres in both).
+
 experiment:  # Switches that exist for experiments and ablations, not for ordinary use.
   dsmc_gain: online  # DSMC step size from the task-space gain measured online (dsmc.md 2.2 step 5), or from the map's stored gains (which the null-space part of random exploration biases low: 2-4 times the reach failures).

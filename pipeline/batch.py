@@ -158,6 +158,10 @@ def up_to_date(folder: Path, input_path: Path, cfg: Config) -> dict[str, Any] | 
     needed = ["track.npz", "track.mcap", "targets.json", "plots/thumbnail.png"]
     if cfg.video.enabled:
         needed += [f"video.{f}" for f in cfg.video.formats]
+    if cfg.export.enabled:
+        from pipeline.export.motion import files_of
+
+        needed += [f"export/{n}" for m in cfg.run.methods for n in files_of(m, cfg.export.formats).values()]
     return m if all((folder / n).is_file() for n in needed) else None
 
 

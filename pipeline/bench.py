@@ -621,6 +621,34 @@ def _direction_quality(model, ch, side: str, X, eps_values: Sequence[float]) -> 
     return out
 
 
+def bench_export(cfg: Config, inputs: Sequence[str], *, models: str | None = None) -> dict[str, Any]:
+    """What the motion export adds to a capture's processing without video: per input, ``dsmc run``'s own
+    stage timings (one process; the map loaded or learned first), ``export_s`` and its share of the rest."""
+    import dataclasses
+    import tempfile
+
+    from pipeline.ingest import expand_inputs
+    from pipeline.run import _folder_names, _Stages, run_capture
+
+    cfg = dataclasses.replace(cfg, video=dataclasses.replace(cfg.video, enabled=False),
+                              export=dataclasses.replace(cfg.export, enabled=True))
+    st = _Stages(cfg, models)
+    if "dsmc" in cfg.run.methods:
+        st.model()
+    files = expand_inputs(inputs)
+    results = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for (path, _), name in zip(files, _folder_names(files), strict=True):
+            m = run_capture(path, name, Path(tmp), st)
+            timings = {k: v for k, v in (m.get("timings") or {}).items() if k != "learn_s"}
+            export = float(timings.get("export_s", 0.0))
+            rest = sum(timings.values()) - export
+            results.append({"file": path.name, "status": m["status"], "duration_s": m.get("duration_s"),
+                            "export_s": export, "other_stages_s": rest,
+                            "export_share": export / rest if rest > 0 else None, "formats": list(cfg.export.formats)})
+    return {"benchmark": "export", "character": st.character.name, "results": results, "machine": _machine()}
+
+
 def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None) -> dict[str, Any]:
     """Wall time of tracking whole captures, per method, on one core (one process, one thread).
 

@@ -489,6 +489,52 @@ class LandmarkTable:
 
 
 # ---------------------------------------------------------------------------------------------
+# The character's skeleton, as the exporters see it
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class BodyTree:
+    """The bodies that move (the root, and every body whose joint to its parent has DoFs), parents first.
+
+    A body welded to its parent moves with it: it is left out, and its children hang from the nearest
+    kept ancestor. Made by :func:`pipeline.sim.bodies.body_tree` (DART's joint types name the joints).
+
+    Attributes:
+        dof_names: the character's DoFs, in DART's order (what postures ``(F, n_dofs)`` index).
+        names: the ``K`` body names.
+        parents: ``(K,)`` index of each body's kept parent, -1 for the root.
+        bodies: ``(K,)`` index of each into the character's ``body_names``.
+        joints: the name of each body's joint to its parent; joint_types: its DART type.
+        dofs: per body, the DoF indices (into the character's DoFs) of that joint.
+        axes: per body, ``(n, 3)`` the world direction at rest (all DoFs zero) of each rotation axis of
+            a 1- or 2-DoF joint (Revolute, Universal) and of an Euler joint's three, else ``(0, 3)``.
+        rest: ``(K, 4, 4)`` each body's world transform at rest.
+    """
+
+    dof_names: tuple[str, ...]
+    names: tuple[str, ...]
+    parents: np.ndarray
+    bodies: np.ndarray
+    joints: tuple[str, ...]
+    joint_types: tuple[str, ...]
+    dofs: tuple[tuple[int, ...], ...]
+    axes: tuple[np.ndarray, ...]
+    rest: np.ndarray
+
+    def translational(self) -> np.ndarray:
+        """``(n_dofs,)`` bool: the DoFs that are lengths (a prismatic joint's, a free root's translation:
+        DART orders a FreeJoint's coordinates rotation first), not angles."""
+        out = np.zeros(len(self.dof_names), dtype=bool)
+        for kind, dofs in zip(self.joint_types, self.dofs, strict=True):
+            if kind == "PrismaticJoint":
+                out[list(dofs)] = True
+            elif kind == "FreeJoint":
+                out[list(dofs[3:])] = True
+        return out
+
+
+# ---------------------------------------------------------------------------------------------
 # track.npz: what a run recorded per capture
 # ---------------------------------------------------------------------------------------------
 

@@ -96,6 +96,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("dir", metavar="DIR", help="a dsmc run --out folder")
     p.add_argument("--no-video", action="store_true", help="keep the videos as they are (faster)")
 
+    p = sub.add_parser("export", parents=[common], help="export the simulated motion of a dsmc run folder again (BVH, CSV, .mot)")
+    p.add_argument("dir", metavar="RUN_DIR", help="a dsmc run --out folder")
+    p.add_argument("--format", metavar="F[,F...]", help="bvh, csv, mot (default: export.formats)")
+    p.add_argument("--method", metavar="M[,M...]", help="dsmc, jacobian (default: every method the run tracked)")
+
     p = sub.add_parser("compare", parents=[common], help="per-capture metric differences between two runs")
     p.add_argument("dir_a", metavar="DIR_A")
     p.add_argument("dir_b", metavar="DIR_B")
@@ -133,6 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("track", parents=[common], help="wall time of tracking whole captures, per method")
     b.add_argument("inputs", nargs="+", metavar="INPUT")
+    b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
+    b.add_argument("--json", metavar="FILE", help="write the results here")
+    b = bsub.add_parser("export", parents=[common], help="what the motion export adds to each capture's processing")
+    b.add_argument("inputs", nargs="*", metavar="INPUT", help="files or folders (default: data/samples)")
     b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
     b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("batch", parents=[common], help="dsmc run throughput with 1 and 2 workers, scaling efficiency")
@@ -378,6 +387,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
             print(f"{r['workers']} worker(s): {r['capture_seconds']:.1f} capture-s in {r['wall_s']:.1f} s = "
                   f"{r['capture_seconds_per_wall_second']:.2f} capture-s per s"
                   + (f", scaling efficiency {100 * eff:.0f}%" if eff is not None and r["workers"] > 1 else ""))
+    elif args.bench == "export":
+        result = bench.bench_export(cfg, args.inputs or [samples_dir], models=args.models)
+        for r in result["results"]:
+            share = r["export_share"]
+            print(f"{r['file']} ({r['duration_s']:.1f} s): export {r['export_s']:.2f} s against "
+                  f"{r['other_stages_s']:.1f} s for the other stages" + (f" (+{100 * share:.1f}%)" if share else ""))
     elif args.bench == "track":
         result = bench.bench_track(cfg, args.inputs, models=args.models)
         for r in result["results"]:
@@ -415,7 +430,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for r in result["synthetic"]["insert"]:
             print(f"GRNN alone, growing a synthetic map in chunks of {r['chunk']}: {r['points_per_s']:.0f} samples/s")
     else:
-        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track, batch")
+        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track, export, batch")
     if args.json:
         from pipeline.canonical import write_bytes_atomic
 
@@ -504,6 +519,41 @@ def cmd_report(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _names(flag: str, text: str | None, valid: Sequence[str]) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    names = tuple(x.strip() for x in text.split(",") if x.strip())
+    bad = [n for n in names if n not in valid]
+    if not names or bad or len(set(names)) != len(names):
+        raise UsageError(flag, f"{text!r}: expected distinct names from {', '.join(valid)}")
+    return names
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from pipeline.config import EXPORT_FORMATS, RUN_METHODS
+    from pipeline.run import export_run
+
+    cfg = _config(args)
+    formats = _names("--format", args.format, EXPORT_FORMATS)
+    if formats:
+        cfg = dataclasses.replace(cfg, export=dataclasses.replace(cfg.export, formats=formats))
+    rows = export_run(args.dir, cfg, methods=_names("--method", args.method, RUN_METHODS),
+                      progress=_progress(not args.no_progress, "export"))
+    for r in rows:
+        if r["status"] != "ok":
+            print(f"{'error' if r['status'] == 'failed' else 'skipped'}: {r['error']}", file=sys.stderr)
+        else:
+            n = sum(len(v) - 1 for v in r["files"].values())
+            print(f"{r['capture']}: {n} file(s) in {Path(args.dir) / r['capture'] / 'export'}")
+    ok = sum(r["status"] == "ok" for r in rows)
+    print(f"{ok} of {len(rows)} captures exported")
+    if ok == len(rows):
+        return EXIT_OK
+    return EXIT_PARTIAL if ok else EXIT_INPUT
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from pipeline.report import compare_runs, format_comparison
 
@@ -529,6 +579,7 @@ COMMANDS = {
     "subsample": cmd_subsample,
     "run": cmd_run,
     "report": cmd_report,
+    "export": cmd_export,
     "compare": cmd_compare,
     "bench": cmd_bench,
 }

@@ -442,6 +442,28 @@ class VideoConfig(Section):
                                    distinct(VIDEO_FORMATS))
 
 
+EXPORT_FORMATS = ("bvh", "csv", "mot")
+"""What ``export.formats`` may name: the BVH, the joint-angle CSV, the OpenSim .mot."""
+
+
+@dataclass(frozen=True)
+class ExportConfig(Section):
+    """Stage 6: the simulated motion as files for other tools, per capture and method in ``<capture>/export/``."""
+
+    PATH = "export"
+    enabled: bool = key(True, "Export every method's motion in dsmc run (dsmc export RUN_DIR does it again later).")
+    formats: tuple[str, ...] = key(EXPORT_FORMATS, "Files written: bvh (the character's skeleton and motion, for "
+                                                   "animation tools), csv (time and one column per DoF), mot "
+                                                   "(the same table as an OpenSim Storage file).",
+                                   distinct(EXPORT_FORMATS))
+    up_axis: Literal["y", "z"] = key("y", "The BVH's up axis: y, as animation tools expect (x stays forward), or z (the pipeline's own frame).")
+    units: Literal["cm", "m", "mm", "inch"] = key("cm", "The BVH's length unit.")
+    rate_hz: float | None = key(None, "Frames per second of every export; null: the capture's own rate.",
+                                optional(between(0.0, 10_000.0, "Hz", open_lo=True)))
+    angles: Literal["deg", "rad"] = key("deg", "The CSV's angle unit (the .mot is in degrees, as OpenSim's motions are; "
+                                               "translations are in metres in both).")
+
+
 @dataclass(frozen=True)
 class ExperimentConfig(Section):
     """Switches that exist for experiments and ablations, not for ordinary use."""
@@ -463,6 +485,7 @@ SECTIONS: dict[str, type[Section]] = {
     "subsample": SubsampleConfig,
     "run": RunConfig,
     "video": VideoConfig,
+    "export": ExportConfig,
     "experiment": ExperimentConfig,
 }
 """The top-level sections, by name."""
@@ -481,6 +504,7 @@ class Config:
     subsample: SubsampleConfig = field(default_factory=SubsampleConfig)
     run: RunConfig = field(default_factory=RunConfig)
     video: VideoConfig = field(default_factory=VideoConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
     experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
 
     def __post_init__(self) -> None:

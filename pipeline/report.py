@@ -324,6 +324,19 @@ def _videos(folder: Path) -> list[dict[str, str]]:
     return [{"src": _href(name), "type": mime} for name, mime in VIDEOS if (folder / name).is_file()]
 
 
+_EXPORT_KINDS = {".bvh": "BVH (animation tools)", ".csv": "joint angles, CSV", ".mot": "joint angles, OpenSim .mot",
+                 ".json": "what made it"}
+
+
+def _exports(folder: Path) -> list[dict[str, str]]:
+    """The motion export's files (``export/``), by method: name, link and what each is for."""
+    out = folder / "export"
+    if not out.is_dir():
+        return []
+    files = sorted(p for p in out.iterdir() if p.is_file() and p.suffix in _EXPORT_KINDS and not p.name.startswith("."))
+    return [{"src": _href("export", p.name), "name": p.name, "kind": _EXPORT_KINDS[p.suffix]} for p in files]
+
+
 def _methods_arms(captures: Iterable[Mapping[str, Any]]) -> tuple[list[str], list[str]]:
     methods: list[str] = []
     arms: list[str] = []
@@ -486,6 +499,7 @@ def build_report(run_dir: Path) -> Path:
             name=m["capture"], status=_status(m), badge=_status(m) if _status(m) in ("ok", "failed") else "other",
             error=str(m.get("error") or ""), traceback=str(m.get("traceback") or ""),
             facts=_capture_facts(m), plots=_plots(folder), videos=_videos(folder),
+            exports=_exports(folder),
             table=_metric_table(m), groups=_fact_groups(m), warnings=[str(w) for w in warnings],
         )
     rows = [_index_row(run_dir, m, methods, arms) for m in captures]

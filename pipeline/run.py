@@ -33,13 +33,22 @@ from typing import Any
 import numpy as np
 
 from pipeline import landmarks, metrics, provenance
-from pipeline.canonical import LandmarkTable, MethodTrack, TrackRecord, finite_json, write_bytes_atomic
+from pipeline.canonical import (
+    BodyTree,
+    LandmarkTable,
+    MethodTrack,
+    TrackRecord,
+    finite_json,
+    write_bytes_atomic,
+)
 from pipeline.config import RUN_METHODS as METHODS
 from pipeline.config import Config
-from pipeline.errors import PipelineError, UsageError
+from pipeline.errors import InputError, PipelineError, UsageError
 from pipeline.export.foxglove import write_track_mcap
+from pipeline.export.motion import export_capture
 from pipeline.ingest import expand_inputs, ingest_one
 from pipeline.provenance import readable_sha256, versions
+from pipeline.sim.bodies import body_tree, posed
 
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
@@ -105,7 +114,14 @@ class _Stages:
         self.progress_file: str | None = None
         self.character = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
         self._model = None
+        self._tree = None
         self.learn_info: dict[str, Any] = {}
+
+    def body_tree(self) -> BodyTree:
+        """The character's moving bodies (:func:`pipeline.sim.bodies.body_tree`), made once, for the exports."""
+        if self._tree is None:
+            self._tree = body_tree(self.character)
+        return self._tree
 
     def model(self):
         if self._model is None:
@@ -235,6 +251,12 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
     record.save(folder / "track.npz")
     write_track_mcap(folder / "track.mcap", record)
     timings["write_s"] = time.perf_counter() - t
+    if cfg.export.enabled:
+        t = time.perf_counter()
+        tree = st.body_tree()
+        export_capture(folder, record, tree, lambda Q: posed(ch, tree, Q), cfg.export,
+                       provenance=provenance.record(path, cfg, capture.source.sha256))
+        timings["export_s"] = time.perf_counter() - t
     # Stage 6, drawn from the record: plots and (where enabled) the video.
     from pipeline.report import render_capture
 
@@ -405,3 +427,51 @@ def write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: _
         "seconds": seconds,
     }
     write_bytes_atomic(out_dir / "run.json", (json.dumps(finite_json(doc), indent=2) + "\n").encode())
+
+
+def export_run(run_dir: str | Path, cfg: Config, *, methods: Sequence[str] | None = None,
+               progress: Callable[[Iterable], Iterable] | None = None) -> list[dict[str, Any]]:
+    """`dsmc export RUN_DIR`: every capture's motion export again, from its recorded ``track.npz`` (no
+    simulation), with ``cfg.export``'s settings, on the character the run used (its ``run.json``).
+
+    Returns one row per capture folder: ``capture``, ``status`` (``ok``, ``failed`` or ``skipped``: the
+    capture itself failed), ``error`` and ``files`` (method -> format -> name). A damaged or missing
+    ``track.npz`` fails that capture alone.
+    """
+    import dataclasses
+
+    from pipeline.sim.character import Character
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise UsageError("RUN_DIR", f"{run_dir}: no such results folder")
+    folders = sorted(p.parent for p in run_dir.glob("*/metrics.json"))
+    if not folders:
+        raise InputError(run_dir, "holds no capture results (no <capture>/metrics.json)")
+    char = cfg.character
+    try:
+        ran = json.loads((run_dir / "run.json").read_text())["config"]["character"]
+        char = dataclasses.replace(char, name=ran["name"], height_m=ran.get("height_m"))
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # no run.json (or not ours): the config's character
+    ch = Character.load(char.name, dt=cfg.track.dt, height_m=char.height_m)
+    tree = body_tree(ch)
+    rows = []
+    for folder in progress(folders) if progress else folders:
+        row: dict[str, Any] = {"capture": folder.name, "status": "ok", "error": "", "files": {}}
+        try:
+            m = json.loads((folder / "metrics.json").read_text())
+            if m.get("status") != "ok":
+                row.update(status="skipped", error=f"{folder}: the capture failed ({m.get('error') or 'no reason'})")
+            else:
+                record = TrackRecord.load(folder)
+                if record.character != ch.name:
+                    raise InputError(folder, f"track.npz is of character {record.character!r}, not {ch.name!r}")
+                row["files"] = export_capture(folder, record, tree, lambda Q: posed(ch, tree, Q), cfg.export,
+                                              methods=methods, provenance=m.get("provenance") or {})
+        except (OSError, ValueError) as exc:
+            row.update(status="failed", error=f"{folder}: {exc}")
+        except InputError as exc:
+            row.update(status="failed", error=str(exc))
+        rows.append(row)
+    return rows

@@ -192,6 +192,10 @@ def test_capture_pages(run_dir):
     text = " ".join(walk.text)
     assert "dsmc − jacobian" in text and "retarget · left" in text and "simulation · dsmc" in text
     assert "no video" in " ".join(_parse(run_dir / "pyomeca_markers" / "index.html").text)
+    # The exported motion, linked (and every link resolves, above): a BVH, two tables and a sidecar per method.
+    exported = {a["href"] for t, a in walk.tags if t == "a" and a.get("href", "").startswith("export/")}
+    assert exported == {f"export/{m}{ext}" for m in ("dsmc", "jacobian")
+                        for ext in (".bvh", "_angles.csv", ".mot", ".json")}
 
     broken = _parse(run_dir / "broken" / "index.html")
     text = " ".join(broken.text)

@@ -130,13 +130,19 @@ class Chain:
 _FAST_JOINTS = ("RevoluteJoint", "PrismaticJoint", "UniversalJoint", "EulerJoint", "BallJoint")
 
 
-def _euler_order(joint: Any) -> str:
-    # dartpy cannot return EulerJoint::AxisOrder (an unregistered enum), so tell XYZ from ZYX by
-    # comparing convertToRotation with both products for a generic angle triple.
+def euler_order(joint: Any) -> str | None:
+    """An EulerJoint's axis order, ``"XYZ"`` (``Rx Ry Rz``) or ``"ZYX"``, None for another.
+
+    dartpy cannot return EulerJoint::AxisOrder (an unregistered enum), so the joint's rotation of a
+    generic angle triple is compared with both products."""
     q = np.array([0.3, -0.5, 0.7])
     R = np.asarray(joint.convertToRotation(q))
-    if np.allclose(R, Rotation.from_euler("XYZ", q).as_matrix(), atol=1e-12):  # intrinsic: Rx Ry Rz
-        return "euler_xyz"
-    if np.allclose(R, Rotation.from_euler("ZYX", q).as_matrix(), atol=1e-12):
-        return "euler_zyx"
-    return "unsupported"
+    for order in ("XYZ", "ZYX"):  # intrinsic: "XYZ" is Rx Ry Rz
+        if np.allclose(R, Rotation.from_euler(order, q).as_matrix(), atol=1e-12):
+            return order
+    return None
+
+
+def _euler_order(joint: Any) -> str:
+    order = euler_order(joint)
+    return "unsupported" if order is None else f"euler_{order.lower()}"
