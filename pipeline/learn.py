@@ -23,7 +23,7 @@ from pipeline.provenance import code_version
 from pipeline.sim.character import Character
 from pipeline.sim.dsmc import mirror_direction
 
-MAP_SOURCES = ("learn.py", "grnn.py", "neighbours.py", "canonical.py", "sim", "characters")
+MAP_SOURCES = ("learn.py", "grnn.py", "neighbours.py", "canonical", "sim", "characters")
 """The package files that shape a learned map (the learners, the map, its file format, the character and its
 kinematics): their code version is part of the cache key, so a change to any of them relearns the map."""
 

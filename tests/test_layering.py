@@ -2,8 +2,8 @@
 
 The layers, bottom up (README, "Architecture"):
 
-* base: ``errors``, ``canonical``, ``provenance``, ``config``, ``neighbours``, ``grnn``, ``mcap_common`` and the
-  signal helpers: each imports only the base modules below it;
+* base: ``errors``, ``canonical``, ``provenance``, ``config``, ``neighbours``, ``grnn``, ``mcap_common``
+  and the signal helpers: each imports only the base modules below it;
 * libraries: ``formats/`` (the readers), ``sim/`` (the only importer of dartpy), ``viz/`` (the only importer
   of cv2 and matplotlib), ``export/`` (the exporters), ``landmarks``, ``metrics``;
 * stages: ``ingest``, ``retarget``, ``subsample``, ``learn``, ``track``, ``report``: side by side, never
@@ -117,7 +117,8 @@ def test_one_part_of_the_package_imports_each_heavy_dependency(dep, owner):
 
 @pytest.mark.parametrize("name", sorted(n for n in MODULES if n.split(".")[0] in BASE))
 def test_base_modules_import_nothing_above_them(name):
-    assert _ours(name) <= BASE_ALLOWED[name], sorted(_ours(name) - BASE_ALLOWED[name])
+    allowed = BASE_ALLOWED[name.split(".")[0]]
+    assert _ours(name) <= allowed, sorted(_ours(name) - allowed)
 
 
 @pytest.mark.parametrize("name", sorted(n for n in MODULES if n.split(".")[0] in LIBRARY_PACKAGES | {"landmarks", "metrics"}))

@@ -17,7 +17,7 @@ import dartpy as dart
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.canonical import SIDES
+from pipeline.canonical import SIDES, readonly
 from pipeline.errors import ConfigError
 from pipeline.sim.anthropometry import (
     ARM_LAYOUTS,
@@ -61,13 +61,6 @@ def _cylinder_inertia(m: float, r: float, length: float) -> np.ndarray:
     return np.diag([it, it, 0.5 * m * r * r])
 
 
-def frozen_array(a: Any, dtype: Any = np.float64) -> np.ndarray:
-    """A read-only copy of ``a`` as ``dtype`` (the plain data handed out must not be changed in place)."""
-    out = np.array(a, dtype=dtype, copy=True)
-    out.flags.writeable = False
-    return out
-
-
 @dataclass(frozen=True, eq=False)
 class Shape:
     """One drawable/collidable primitive attached to a body, as plain data (no DART needed to draw).
@@ -91,7 +84,7 @@ class Shape:
     mesh: str = ""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "transform", frozen_array(self.transform))
+        object.__setattr__(self, "transform", readonly(self.transform, np.float64))
         object.__setattr__(self, "size", tuple(float(s) for s in self.size))
 
 

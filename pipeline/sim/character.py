@@ -17,13 +17,13 @@ from typing import Any
 import dartpy as dart
 import numpy as np
 
+from pipeline.canonical import readonly
 from pipeline.errors import ConfigError, SimulationDiverged
 from pipeline.sim.builder import (
     ArmDef,
     Builder,
     Shape,
     contact_pairs,
-    frozen_array,
     iso,
     load_model,
     read_shapes,
@@ -34,7 +34,7 @@ from pipeline.sim.spec import CharacterSpec, ModelArmSpec, load_spec, resolve_ch
 __all__ = ["GRAVITY", "Arm", "Character", "FastHandle", "Shape", "check_state"]
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
-"""World gravity, m/s^2 (Z up: the pipeline's canonical frame, see pipeline/canonical.py)."""
+"""World gravity, m/s^2 (Z up: the pipeline's canonical frame, see pipeline/canonical/)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,9 +76,9 @@ class Arm:
 
     def __post_init__(self) -> None:
         for key in ("dofs", "ball_dofs"):
-            object.__setattr__(self, key, frozen_array(getattr(self, key), np.int64))
+            object.__setattr__(self, key, readonly(getattr(self, key), np.int64))
         for key in ("lower", "upper", "neutral", "end_offset", "torque_limits"):
-            object.__setattr__(self, key, frozen_array(getattr(self, key)))
+            object.__setattr__(self, key, readonly(getattr(self, key), np.float64))
         n = self.dofs.shape[0]
         if any(getattr(self, k).shape != (n,) for k in ("lower", "upper", "neutral", "torque_limits")):
             raise ValueError(f"arm {self.side}: per-DoF arrays must be ({n},)")
@@ -153,7 +153,7 @@ class FastHandle:
 class Character:
     """A DART world holding one character, with named accessors for its arms.
 
-    Frames and units: world frame right-handed, Z up, metres, radians, seconds (pipeline/canonical.py).
+    Frames and units: world frame right-handed, Z up, metres, radians, seconds (pipeline/canonical/).
     The built-in character faces +X with its left on +Y; its torso frame sits at the mid-hip joint
     centres, and its shoulder joint centres are at ``0.810 x height`` (male table; 1.418 m for
     1.75 m), ``shoulder_width x height`` apart. Each worker process builds its own Character:
@@ -222,9 +222,9 @@ class Character:
         self.dof_names = tuple(skel.getDof(i).getName() for i in range(self.n_dofs))
         where = str(self.source) if self.source is not None else name
         dof_index = {n: i for i, n in enumerate(self.dof_names)}
-        self.finger_dofs = frozen_array([dof_index[n] for n in built.finger_dofs], np.int64)
+        self.finger_dofs = readonly([dof_index[n] for n in built.finger_dofs], np.int64)
         rj = skel.getJoint(built.root_joint)
-        self.root_dofs = frozen_array([rj.getIndexInSkeleton(i) for i in range(rj.getNumDofs())], np.int64)
+        self.root_dofs = readonly([rj.getIndexInSkeleton(i) for i in range(rj.getNumDofs())], np.int64)
 
         neutral = np.zeros(self.n_dofs)
         for i in range(self.n_dofs):
@@ -241,7 +241,7 @@ class Character:
             neutral[arm.dofs] = arm.neutral
             self.arms[side] = arm
         self.sides = tuple(self.arms)
-        self.neutral = frozen_array(neutral)
+        self.neutral = readonly(neutral, np.float64)
         self.shapes = tuple(read_shapes(self._bodies))
         self.fast = FastHandle(skel, world, {s: a.dofs.tolist() for s, a in self.arms.items()}, self._end_frame)
         self.reset()
