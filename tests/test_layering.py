@@ -2,8 +2,8 @@
 
 The layers, bottom up (README, "Architecture"):
 
-* base: ``errors``, ``canonical``, ``provenance``, ``config``, ``neighbours``, ``grnn``, ``mcap_common``
-  and the signal helpers: each imports only the base modules below it;
+* base: ``errors``, ``canonical``, ``provenance``, ``config``, ``neighbours``, ``grnn``, ``mcap_common``,
+  ``anatomy`` and the signal helpers: each imports only the base modules below it;
 * libraries: ``formats/`` (the readers), ``sim/`` (the only importer of dartpy), ``viz/`` (the only importer
   of cv2 and matplotlib), ``export/`` (the exporters), ``landmarks``, ``metrics``;
 * stages: ``ingest``, ``retarget``, ``subsample``, ``learn``, ``track``, ``report``: side by side, never
@@ -23,7 +23,7 @@ import pipeline
 
 ROOT = Path(pipeline.__file__).resolve().parent
 
-BASE = {"errors", "canonical", "provenance", "config", "neighbours", "grnn", "mcap_common", "signal_filters"}
+BASE = {"errors", "canonical", "provenance", "config", "neighbours", "grnn", "mcap_common", "signal_filters", "anatomy"}
 STAGES = {"ingest", "retarget", "subsample", "learn", "track", "report"}
 ORCHESTRATION = {"run", "batch", "worker", "bench", "fuzz", "cli", "__main__"}
 LIBRARY_PACKAGES = {"formats", "sim", "viz", "export"}
@@ -38,6 +38,7 @@ BASE_ALLOWED = {
     "grnn": {"errors", "canonical", "neighbours"},
     "mcap_common": {"pipeline"},
     "signal_filters": set(),
+    "anatomy": set(),
 }
 
 #: Third-party packages that only one part of the package may import.

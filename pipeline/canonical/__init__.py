@@ -14,8 +14,9 @@ Conventions (every array in the pipeline follows them unless its docstring says 
 Artefacts are saved as ``.npz`` with ``allow_pickle=False`` and carry a JSON header with a schema
 version that is checked on load. Arrays handed out after construction or load are read-only.
 
-The types live in :mod:`.capture` (captures, landmarks), :mod:`.tracking` (the body tree,
-``track.npz``) and :mod:`.files` (atomic, pickle-free files); this package hands them all on.
+The types live in :mod:`.capture` (captures, landmarks), :mod:`.channels` (the upper body's retargeted
+channels), :mod:`.tracking` (the body tree, ``track.npz``) and :mod:`.files` (atomic, pickle-free files);
+this package hands them all on.
 """
 
 from pipeline.canonical.capture import (
@@ -31,6 +32,7 @@ from pipeline.canonical.capture import (
     Source,
     unique_names,
 )
+from pipeline.canonical.channels import ARM_LANDMARKS, ArmChannels, BodyChannels
 from pipeline.canonical.files import (
     MAX_MEMBER_BYTES,
     finite_json,
@@ -54,8 +56,8 @@ from pipeline.canonical.tracking import (
 )
 
 __all__ = [
-    "ARM", "CAPTURE_SCHEMA", "CAPTURE_SCHEMA_VERSION", "LANDMARKS", "MAX_MEMBER_BYTES", "METHOD_NAME",
-    "RESERVED_SOURCES", "SIDES", "TORSO", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION",
+    "ARM", "ARM_LANDMARKS", "CAPTURE_SCHEMA", "CAPTURE_SCHEMA_VERSION", "LANDMARKS", "MAX_MEMBER_BYTES", "METHOD_NAME",
+    "RESERVED_SOURCES", "SIDES", "TORSO", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION", "ArmChannels", "BodyChannels",
     "BodyTree", "Capture", "CaptureFigure", "LandmarkTable", "MethodTrack", "Segments", "Skeleton", "Source",
     "TrackRecord", "finite_json", "load_npz_safe", "read_meta", "readonly", "save_npz_atomic", "unique_names",
     "write_atomic", "write_bytes_atomic",

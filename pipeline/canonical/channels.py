@@ -1,0 +1,70 @@
+"""The upper body's channels beyond the hand path, retargeted from a capture (arms, torso, head)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pipeline.canonical.capture import ARM
+
+# ---------------------------------------------------------------------------------------------
+# The upper body's channels beyond the hand path (retarget -> subsample -> track -> metrics)
+# ---------------------------------------------------------------------------------------------
+
+ARM_LANDMARKS = ARM
+"""The landmarks of :attr:`ArmChannels.landmarks`, in order (shoulder, elbow, wrist, hand)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ArmChannels:
+    """One arm's retargeted channels beyond its hand path, on the capture's clock.
+
+    Frame: the character's **torso-fixed frame**, its world frame as it is with the torso at its
+    neutral posture (where the hand path lives too); where the torso turns, these turn with it.
+    Frames and angles follow :mod:`pipeline.anatomy`.
+
+    Attributes:
+        side: the arm.
+        time: ``(T,)`` s, the capture's clock.
+        landmarks: ``(T, 4, 3)`` m: shoulder, elbow, wrist, hand (:data:`ARM_LANDMARKS`), the capture's
+            bone directions chained from the character's shoulder with the character's bone lengths.
+        landmarks_valid: ``(T, 4)`` bool.
+        swivel: ``(T,)`` rad, the elbow's swivel (NaN where undefined); swivel_valid: ``(T,)`` bool.
+        hand_rotation: ``(T, 3, 3)`` the hand frame in the torso frame; hand_rotation_valid: ``(T,)`` bool.
+        radial_cue: how the hand's radial direction was found (:data:`pipeline.anatomy.RADIAL_CUES`),
+            None where the capture has no cue (no hand orientation then).
+    """
+
+    side: str
+    time: np.ndarray
+    landmarks: np.ndarray
+    landmarks_valid: np.ndarray
+    swivel: np.ndarray
+    swivel_valid: np.ndarray
+    hand_rotation: np.ndarray
+    hand_rotation_valid: np.ndarray
+    radial_cue: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class BodyChannels:
+    """The torso's orientation relative to the pelvis and the head's relative to the torso, per frame.
+
+    Attributes:
+        time: ``(T,)`` s, the capture's clock.
+        torso: ``(T, 3, 3)`` the torso frame in the pelvis frame (:mod:`pipeline.anatomy`); torso_valid ``(T,)``.
+        head: ``(T, 3, 3)`` the head frame in the torso frame; head_valid ``(T,)``.
+        sources: ``{"torso": ..., "head": ...}``: what gave each (``"points"``, ``"joints"``), None where
+            the capture lacks it (the character then holds that joint at its neutral posture).
+    """
+
+    time: np.ndarray
+    torso: np.ndarray
+    torso_valid: np.ndarray
+    head: np.ndarray
+    head_valid: np.ndarray
+    sources: Mapping[str, str | None] = field(default_factory=dict)
+
+
