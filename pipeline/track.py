@@ -38,10 +38,22 @@ from pipeline.sim.tasks import ViaPoints
 
 @dataclass(frozen=True)
 class Plan:
-    """One arm's targets, per segment: ``segments`` is a list of ``(times (K,), points (K, 3))``."""
+    """One arm's targets, per segment.
+
+    Attributes:
+        side: the arm.
+        segments: ``(times (K,) s, points (K, 3) m)`` per segment, the hand path's via-points in the
+            character's torso-fixed frame.
+        rotations: per segment ``(K, 3, 3)``, the hand frame's target at those times in the torso-fixed
+            frame (:func:`pipeline.anatomy.hand_frame`), NaN rows where not captured; empty: no such channel.
+        swivel: per segment ``(K,)`` rad, the elbow's swivel target (:func:`pipeline.anatomy.swivel`), NaN
+            where undefined; empty: no such channel.
+    """
 
     side: str
     segments: Sequence[tuple[np.ndarray, np.ndarray]]
+    rotations: Sequence[np.ndarray] = ()
+    swivel: Sequence[np.ndarray] = ()
 
 
 @dataclass
