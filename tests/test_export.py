@@ -191,3 +191,23 @@ def test_export_settings(tmp_path):
     assert proc.returncode == 0 and not (tmp_path / "off" / "pyomeca_markers" / "export").exists()
     with pytest.raises(Exception, match="export.formats"):
         ExportConfig(formats=("fbx",))
+
+
+@pytest.mark.parametrize("root", ["fixed", "free"])
+def test_batched_posing_equals_darts_own_kinematics(root, tmp_path):
+    """The exporters pose the bodies in numpy (pipeline.sim.kinematics.BodyFK): at random postures, and for
+    a welded and a free root, every body's world transform is DART's within 1e-12."""
+    text = (ROOT / "pipeline" / "characters" / "default.yaml").read_text()
+    spec = tmp_path / "c.yaml"
+    spec.write_text(text.replace("\nroot: fixed", f"\nroot: {root}"))
+    ch = Character.load(str(spec))
+    tree = body_tree(ch)
+    Q = np.random.default_rng(0).uniform(-1.0, 1.0, (16, ch.n_dofs))
+    fast = posed(ch, tree, Q)
+    skel = ch.skeleton
+    ref = []
+    for q in Q:
+        skel.setPositions(q)
+        ref.append([skel.getBodyNode(int(i)).getWorldTransform().matrix() for i in tree.bodies])
+    assert fast.shape == (16, len(tree.bodies), 4, 4)
+    assert np.abs(fast - np.array(ref)).max() < 1e-12

@@ -18,6 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.canonical import write_bytes_atomic
+from pipeline.export.tables import format_rows
 
 AXES = "XYZ"
 
@@ -102,8 +103,7 @@ def bvh_text(joints: Sequence[Joint], root_positions: np.ndarray, channels: np.n
     # The file's channel order: the root's position, then every joint's rotations in hierarchy order.
     order = hierarchy_order(joints)
     values = np.concatenate([root_positions, channels[:, order].reshape(n_frames, -1)], axis=1)
-    body = "\n".join(" ".join(row) for row in np.char.mod("%.6f", values)) if n_frames else ""
-    return "\n".join(lines) + "\n" + body + ("\n" if n_frames else "")
+    return "\n".join(lines) + "\n" + format_rows(values, "%.6f", " ")
 
 
 def hierarchy_order(joints: Sequence[Joint]) -> list[int]:

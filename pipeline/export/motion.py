@@ -127,11 +127,11 @@ def bvh_motion(sk: Skeleton, posed: np.ndarray, rest: np.ndarray) -> tuple[np.nd
     world transforms ``posed`` ``(F, J, 4, 4)`` and their rest transforms ``rest`` ``(J, 4, 4)``."""
     A = sk.axes
     # Each body's rotation from its rest, in the file's axes: W = A R(t) R_rest^T A^T.
-    W = np.einsum("ij,fbjk,blk,ml->fbim", A, posed[..., :3, :3], rest[:, :3, :3], A)
+    W = A @ posed[..., :3, :3] @ np.swapaxes(rest[:, :3, :3], -1, -2) @ A.T
     local = W.copy()
     for k, j in enumerate(sk.joints):
         if j.parent >= 0:
-            local[:, k] = np.einsum("fji,fjk->fik", W[:, j.parent], W[:, k])
+            local[:, k] = np.swapaxes(W[:, j.parent], -1, -2) @ W[:, k]
     channels = euler_channels(local, [j.order for j in sk.joints])
     root = sk.scale * np.einsum("ij,fj->fi", A, posed[:, 0, :3, 3])
     return root, channels

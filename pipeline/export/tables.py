@@ -11,9 +11,17 @@ import numpy as np
 from pipeline.canonical import write_bytes_atomic
 
 
+def format_rows(values: np.ndarray, fmt: str, sep: str) -> str:
+    """The rows of ``values`` ``(F, N)`` as text, each number by ``fmt``, a line per row (ending in a newline)."""
+    if not len(values):
+        return ""
+    # One format string per row: formatting a row at once costs a tenth of numpy's element-wise np.char.mod.
+    line = sep.join([fmt] * values.shape[1])
+    return "\n".join(line % tuple(row) for row in values.tolist()) + "\n"
+
+
 def _rows(times: np.ndarray, values: np.ndarray, sep: str) -> str:
-    table = np.column_stack([times, values])
-    return "\n".join(sep.join(row) for row in np.char.mod("%.9g", table)) + ("\n" if len(table) else "")
+    return format_rows(np.column_stack([times, values]), "%.9g", sep)
 
 
 def _check(times: np.ndarray, names: Sequence[str], values: np.ndarray) -> None:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from pipeline.canonical import BodyTree
-from pipeline.sim.kinematics import euler_order
+from pipeline.sim.kinematics import BodyFK, euler_order
 
 
 def body_tree(character) -> BodyTree:
@@ -70,13 +70,20 @@ def _rest_axes(joint, child_rest: np.ndarray) -> np.ndarray:
 
 def posed(character, tree: BodyTree, Q: np.ndarray) -> np.ndarray:
     """``(F, K, 4, 4)`` world transforms of the tree's bodies at each posture of ``Q`` ``(F, n_dofs)``
-    (the character's state is left as it was)."""
+    (the character's state is left as it was).
+
+    Batched in numpy (:class:`pipeline.sim.kinematics.BodyFK`); a skeleton with a joint that has no batched
+    form is posed through DART, one posture at a time."""
     skel = character.skeleton
+    Q = np.asarray(Q, dtype=np.float64)
+    fk = BodyFK(skel, [int(i) for i in tree.bodies])
+    if fk.supported:
+        return fk(Q)
     saved = np.asarray(skel.getPositions()).copy()
     nodes = [skel.getBodyNode(int(i)) for i in tree.bodies]
     out = np.empty((len(Q), len(nodes), 4, 4))
     try:
-        for f, q in enumerate(np.asarray(Q, dtype=np.float64)):
+        for f, q in enumerate(Q):
             skel.setPositions(q)
             for k, b in enumerate(nodes):
                 out[f, k] = b.getWorldTransform().matrix()
