@@ -1,4 +1,5 @@
-"""Landmark presets: which capture points are each side's shoulder, elbow, wrist and hand, and the torso's.
+"""Landmark presets: which capture points are each side's shoulder, elbow, wrist, hand and radial cue, and the
+torso's, head's and pelvis's.
 
 A landmark is found by an *expression*: a point name, or ``A+B`` for the mean of several points (a
 wrist between its radial and ulnar markers). Names match exactly first, then without a subject
@@ -15,7 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.canonical import LANDMARKS, SIDES, Capture, CaptureFigure, LandmarkTable
+from pipeline.canonical import CORE_LANDMARKS, LANDMARKS, SIDES, Capture, CaptureFigure, LandmarkTable
 from pipeline.config import LandmarksConfig
 from pipeline.errors import ConfigError, LandmarkError
 
@@ -34,8 +35,9 @@ class Preset:
     Attributes:
         name: the preset's name, as given to ``landmarks.preset``.
         description: the skeletons or marker sets it is for.
-        arm: arm landmark -> alternative expression templates (both sides).
-        torso: torso landmark -> alternative expressions.
+        arm: arm landmark (:data:`pipeline.canonical.ARM` and :data:`pipeline.canonical.HAND_CUES`) ->
+            alternative expression templates (both sides).
+        torso: torso, head, pelvis and thorax landmark -> alternative expressions.
         signature: names that must all be present for ``auto`` to choose this preset.
         single_arm: for one-arm marker sets without L/R in the names: the side is the one whose
             reference point (``(left_ref, right_ref)``) lies nearer the shoulder.
@@ -58,8 +60,9 @@ PRESETS: tuple[Preset, ...] = (
             "elbow": ["{Left}ForeArm"],
             "wrist": ["{Left}Hand"],
             "hand": ["{Left}HandIndex1", "{Left}FingerBase", "{L}Fingers"],
+            "thumb": ["{L}Thumb"],
         },
-        torso={"spine": ["Spine1", "Spine"], "pelvis": ["Hips"]},
+        torso={"spine": ["Spine1", "Spine"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"]},
         signature=("LowerBack", "LeftFingerBase"),
     ),
     Preset(
@@ -71,7 +74,7 @@ PRESETS: tuple[Preset, ...] = (
             "wrist": ["Hand{_L}"],
             "hand": ["Hand{_L}_End"],
         },
-        torso={"spine": ["Chest", "Spine"], "pelvis": ["Hips"]},
+        torso={"spine": ["Chest", "Spine"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"]},
     ),
     Preset(
         "bvh_standard",
@@ -81,8 +84,10 @@ PRESETS: tuple[Preset, ...] = (
             "elbow": ["{Left}ForeArm", "{Left}LowArm"],
             "wrist": ["{Left}Hand"],
             "hand": ["{Left}HandMiddle1", "{Left}HandIndex1", "{Left}HandIndex", "{Left}Hand_End"],
+            "thumb": ["{Left}HandThumb1", "{Left}Thumb1", "{L}Thumb"],
         },
-        torso={"spine": ["Spine2", "Spine1", "Chest", "Spine"], "pelvis": ["Hips"]},
+        torso={"spine": ["Spine2", "Spine1", "Chest", "Spine"], "pelvis": ["Hips"], "head": ["Head"],
+               "neck": ["Neck"]},
     ),
     Preset(
         "bvh_collar",
@@ -93,7 +98,7 @@ PRESETS: tuple[Preset, ...] = (
             "wrist": ["{Left}Wrist"],
             "hand": ["{Left}Wrist_End"],
         },
-        torso={"spine": ["Chest2", "Chest"], "pelvis": ["Hips"]},
+        torso={"spine": ["Chest2", "Chest"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"]},
         signature=("LeftCollar",),
     ),
     Preset(
@@ -105,11 +110,24 @@ PRESETS: tuple[Preset, ...] = (
             "elbow": ["{L}ELB"],
             "wrist": ["{L}WRA+{L}WRB", "{L}WRI", "{L}WRA", "{L}WRB"],
             "hand": ["{L}FIN", "{L}HND"],
+            "radial": ["{L}WRA"],
+            "ulnar": ["{L}WRB"],
         },
         torso={
             "sternum": ["STRN", "CLAV"],
             "spine": ["C7", "T10"],
             "pelvis": ["LASI+RASI+LPSI+RPSI", "LASI+RASI"],
+            "head_right": ["RFHD+RBHD"],
+            "head_left": ["LFHD+LBHD"],
+            "head_front": ["LFHD+RFHD"],
+            "head_back": ["LBHD+RBHD"],
+            "pelvis_right": ["RASI"],
+            "pelvis_left": ["LASI"],
+            "pelvis_back": ["LPSI+RPSI", "SACR", "VSAC"],
+            "clav": ["CLAV"],
+            "strn": ["STRN"],
+            "c7": ["C7"],
+            "t10": ["T10"],
         },
     ),
     Preset(
@@ -120,11 +138,22 @@ PRESETS: tuple[Preset, ...] = (
             "elbow": ["{L}.Elbow", "{L}.Elbow.Lat+{L}.Elbow.Med", "{l}_humerus_epicondyle"],
             "wrist": ["{L}.Wrist", "{L}.Wrist.Med+{L}.Wrist.Lat", "{l}_radius_styloid"],
             "hand": ["{L}.Hand", "{L}.Finger"],
+            # Lateral and medial in the anatomical position (palms forward): radial and ulnar.
+            "radial": ["{L}.Wrist.Lat", "{l}_radius_styloid"],
+            "ulnar": ["{L}.Wrist.Med", "{l}_ulna_styloid"],
         },
         torso={
             "sternum": ["Sternum", "L.Clavicle+R.Clavicle"],
             "spine": ["C7", "Top.Head"],
             "pelvis": ["L.ASIS+R.ASIS+V.Sacral", "L.ASIS+R.ASIS+L.PSIS+R.PSIS", "L.ASIS+R.ASIS"],
+            "head_right": ["R.Temple"],
+            "head_left": ["L.Temple"],
+            "head_top": ["Top.Head"],
+            "pelvis_right": ["R.ASIS"],
+            "pelvis_left": ["L.ASIS"],
+            "pelvis_back": ["V.Sacral", "L.PSIS+R.PSIS", "S2"],
+            "clav": ["Sternum"],
+            "c7": ["C7"],
         },
     ),
     Preset(
@@ -135,8 +164,13 @@ PRESETS: tuple[Preset, ...] = (
             "elbow": ["{L}_HLE+{L}_HME", "{L}_HLE"],
             "wrist": ["{L}_RSP+{L}_UHE", "{L}_RSP"],
             "hand": ["{L}_HM2+{L}_HM5", "{L}_HM2"],
+            "radial": ["{L}_RSP"],
+            "ulnar": ["{L}_UHE"],
         },
-        torso={"sternum": ["SNJ", "SXS"], "spine": ["CV7", "TV8"], "pelvis": ["L_IAS+R_IAS+L_IPS+R_IPS"]},
+        torso={"sternum": ["SNJ", "SXS"], "spine": ["CV7", "TV8"], "pelvis": ["L_IAS+R_IAS+L_IPS+R_IPS"],
+               "head_right": ["R_HDF+R_HDB"], "head_left": ["L_HDF+L_HDB"], "head_front": ["L_HDF+R_HDF"],
+               "head_back": ["L_HDB+R_HDB"], "pelvis_right": ["R_IAS"], "pelvis_left": ["L_IAS"],
+               "pelvis_back": ["L_IPS+R_IPS"], "clav": ["SNJ"], "strn": ["SXS"], "c7": ["CV7"]},
     ),
     Preset(
         "xsens",
@@ -146,8 +180,13 @@ PRESETS: tuple[Preset, ...] = (
             "elbow": ["p{Left}ArmLatEpicondyle+p{Left}ArmMedEpicondyle", "p{Left}ArmLatEpicondyle"],
             "wrist": ["p{Left}UlnarStyloid+p{Left}RadialStyloid"],
             "hand": ["p{Left}TopOfHand", "p{Left}BallHand"],
+            "radial": ["p{Left}RadialStyloid"],
+            "ulnar": ["p{Left}UlnarStyloid"],
         },
-        torso={"sternum": ["pIJ", "pPX"], "spine": ["pC7SpinalProcess"], "pelvis": ["pHipOrigin"]},
+        torso={"sternum": ["pIJ", "pPX"], "spine": ["pC7SpinalProcess"], "pelvis": ["pHipOrigin"],
+               "head_right": ["pRightAuricularis"], "head_left": ["pLeftAuricularis"], "head_back": ["pBackOfHead"],
+               "head_top": ["pTopOfHead"], "pelvis_right": ["pRightASI"], "pelvis_left": ["pLeftASI"],
+               "pelvis_back": ["pSacrum"], "clav": ["pIJ"], "strn": ["pPX"], "c7": ["pC7SpinalProcess"]},
     ),
     Preset(
         "art_human",
@@ -158,7 +197,7 @@ PRESETS: tuple[Preset, ...] = (
             "wrist": ["{L}LAR"],
             "hand": ["{L}HAN"],
         },
-        torso={"spine": ["UTSP", "NECK"], "pelvis": ["PELV"]},
+        torso={"spine": ["UTSP", "NECK"], "pelvis": ["PELV"], "head": ["HEAD"], "neck": ["NECK"]},
         signature=("PELV", "UTSP"),
     ),
     Preset(
@@ -179,8 +218,12 @@ PRESETS: tuple[Preset, ...] = (
             "elbow": ["EPICl+EPICm", "EPICl"],
             "wrist": ["STYLr+STYLu", "WRIST"],
             "hand": ["INDEX"],
+            "radial": ["STYLr"],
+            "ulnar": ["STYLu"],
         },
-        torso={"sternum": ["STER", "XIPH"], "spine": ["T1", "T10"], "pelvis": ["ASISl+ASISr+PSISl+PSISr"]},
+        torso={"sternum": ["STER", "XIPH"], "spine": ["T1", "T10"], "pelvis": ["ASISl+ASISr+PSISl+PSISr"],
+               "pelvis_right": ["ASISr"], "pelvis_left": ["ASISl"], "pelvis_back": ["PSISl+PSISr"],
+               "clav": ["STER"], "strn": ["XIPH"], "t10": ["T10"]},
         single_arm=("ASISl", "ASISr"),
     ),
 )
@@ -330,13 +373,15 @@ def resolve(
 
     # Score by complete arms (the user's mapping included), then by what the preset itself found,
     # so that a mapping alone is reported as "config" rather than as whichever preset came first.
+    # Only the hand path's landmarks count (CORE_LANDMARKS): the radial cues, head and pelvis points a preset
+    # also names must not change which preset a capture resolves to.
     best: tuple[tuple[int, int], str, dict[str, tuple[str, ...]]] = ((len(_complete_sides(user)), 0), "config", user)
     for p in candidates:
         own = _resolve_preset(p, look, capture)
         if not own:
             continue
         pts = {**own, **user}
-        score = (len(_complete_sides(pts)), len(own))
+        score = (len(_complete_sides(pts)), sum(k in CORE_LANDMARKS for k in own))
         if score > best[0]:
             best = (score, p.name, pts)
     _, name, pts = best
@@ -367,6 +412,9 @@ FIGURE_BONES = (
     ("left_shoulder", "right_shoulder"), ("left_shoulder", "left_elbow"), ("left_elbow", "left_wrist"),
     ("left_wrist", "left_hand"), ("right_shoulder", "right_elbow"), ("right_elbow", "right_wrist"),
     ("right_wrist", "right_hand"), ("sternum", "spine"), ("spine", "pelvis"),
+    ("left_wrist", "left_thumb"), ("right_wrist", "right_thumb"), ("left_radial", "left_ulnar"),
+    ("right_radial", "right_ulnar"), ("spine", "neck"), ("neck", "head"), ("head_left", "head_right"),
+    ("head_back", "head_front"), ("pelvis_left", "pelvis_right"), ("clav", "strn"), ("c7", "t10"),
 )
 """The stick figure's bones between landmarks, for drawing the capture beside the simulation."""
 

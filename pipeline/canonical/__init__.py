@@ -23,8 +23,13 @@ from pipeline.canonical.capture import (
     ARM,
     CAPTURE_SCHEMA,
     CAPTURE_SCHEMA_VERSION,
+    CORE_LANDMARKS,
+    HAND_CUES,
+    HEAD,
     LANDMARKS,
+    PELVIS,
     SIDES,
+    THORAX,
     TORSO,
     Capture,
     LandmarkTable,
@@ -56,7 +61,8 @@ from pipeline.canonical.tracking import (
 )
 
 __all__ = [
-    "ARM", "ARM_LANDMARKS", "CAPTURE_SCHEMA", "CAPTURE_SCHEMA_VERSION", "LANDMARKS", "MAX_MEMBER_BYTES", "METHOD_NAME",
+    "ARM", "ARM_LANDMARKS", "CAPTURE_SCHEMA", "CAPTURE_SCHEMA_VERSION", "CORE_LANDMARKS", "HAND_CUES", "HEAD",
+    "LANDMARKS", "PELVIS", "THORAX", "MAX_MEMBER_BYTES", "METHOD_NAME",
     "RESERVED_SOURCES", "SIDES", "TORSO", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION", "ArmChannels", "BodyChannels",
     "BodyTree", "Capture", "CaptureFigure", "LandmarkTable", "MethodTrack", "Segments", "Skeleton", "Source",
     "TrackRecord", "finite_json", "load_npz_safe", "read_meta", "readonly", "save_npz_atomic", "unique_names",

@@ -19,8 +19,21 @@ ARM = ("shoulder", "elbow", "wrist", "hand")
 """The landmarks of each arm, proximal to distal."""
 TORSO = ("sternum", "spine", "pelvis")
 """The torso's landmarks."""
-LANDMARKS = tuple(f"{s}_{a}" for s in SIDES for a in ARM) + TORSO
-"""Every landmark name: ``left_shoulder`` ... ``right_hand``, then ``sternum``, ``spine``, ``pelvis``."""
+HAND_CUES = ("radial", "ulnar", "thumb")
+"""Each hand's radial cue points (:data:`pipeline.anatomy.RADIAL_CUES`): its radial and ulnar wrist points
+(Plug-in Gait ``WRA``/``WRB``, styloids), or the thumb's base (a skeleton's thumb joint)."""
+HEAD = ("head_right", "head_left", "head_front", "head_back", "head_top", "head", "neck")
+"""The head's landmarks: its right, left, front and back points (head markers, or their midpoints), its
+top, and a skeleton's head and neck joints."""
+PELVIS = ("pelvis_right", "pelvis_left", "pelvis_back")
+"""The pelvis frame's points: the right and left ASIS (or hips), and the back (PSIS midpoint, sacrum)."""
+THORAX = ("clav", "strn", "c7", "t10")
+"""The thorax markers, by their Plug-in Gait names: jugular notch, xiphoid, C7 and T10 (or the nearest)."""
+CORE_LANDMARKS = tuple(f"{s}_{a}" for s in SIDES for a in ARM) + TORSO
+"""The landmarks that choose a preset (the hand path's): ``left_shoulder`` ... ``right_hand``, the torso's."""
+LANDMARKS = CORE_LANDMARKS + tuple(f"{s}_{c}" for s in SIDES for c in HAND_CUES) + HEAD + PELVIS + THORAX
+"""Every landmark name: :data:`CORE_LANDMARKS`, then per side the :data:`HAND_CUES` (``left_radial`` ...),
+then :data:`HEAD`, :data:`PELVIS` and :data:`THORAX`."""
 
 CAPTURE_SCHEMA = "dsmc.capture"
 CAPTURE_SCHEMA_VERSION = 1
