@@ -82,7 +82,8 @@ learn:  # How the sensory-motor map is learned by exploring the character's own 
   min_acceptance: 0.01  # Active: when fewer than this share of 1000 candidates is stored, the threshold shrinks by 0.85 (down to 2 deg).
   max_candidates_factor: 40  # Active: give up, with a warning, after samples x this many candidates (when eps_sensory_deg makes acceptance too rare).
 
-retarget:  # Stage 2: each captured hand path in the character's shoulder frame, scaled to its arm (dsmc.md 6.2).
+retarget:  # Stage 2: each captured hand path in the character's torso-fixed frame, fitted to its arm (dsmc.md 6.2), and the upper body's other channels (swivel, hand orientation, torso, head).
+  hand_path: scaled  # How the hand path fits the character: scaled (the captured end point about the shoulder, times the character's arm length over the capture's) or chained (the captured bone directions chained from the character's shoulder with its own bone lengths).
   end: auto  # Captured point that the character's end point follows: hand (where the capture has one), wrist, or auto (hand, else wrist).
   torso_frame: true  # Remove whole-body motion (walking, turning): paths relative to a torso frame from both shoulders (and pelvis or spine when present).
   reach_fraction: 0.97  # Targets farther from the shoulder than this fraction of the character's arm length are pulled back to it (and counted).

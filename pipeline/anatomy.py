@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import numpy as np
 
-RADIAL_CUES = ("pair", "thumb")
+RADIAL_CUES = ("pair", "thumb", "rest")
 """How a hand's radial direction is found: ``pair``, from an ulnar to a radial point (wrist markers
 ``WRB -> WRA``, styloids ``STYLu -> STYLr``, or the little finger's base to the index's); ``thumb``, from
-the wrist to the thumb's base (a skeleton whose hand has only a thumb and one finger joint)."""
+the wrist to the thumb's base (a skeleton whose hand has only a thumb and one finger joint); ``rest``, a
+skeleton without a thumb: forward in its rest pose (a T-pose's palms face down, hanging arms' palms face
+the thighs: the thumb points forward either way), carried by the wrist joint's rotation."""
 
 SWIVEL_REFERENCE = np.array([-1.0, 0.0, -1.0]) / np.sqrt(2.0)
 """The swivel angle's zero (torso frame): back and down."""

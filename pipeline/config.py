@@ -373,9 +373,14 @@ class LearnConfig(Section):
 
 @dataclass(frozen=True)
 class RetargetConfig(Section):
-    """Stage 2: each captured hand path in the character's shoulder frame, scaled to its arm (dsmc.md 6.2)."""
+    """Stage 2: each captured hand path in the character's torso-fixed frame, fitted to its arm (dsmc.md 6.2),
+    and the upper body's other channels (swivel, hand orientation, torso, head)."""
 
     PATH = "retarget"
+    hand_path: Literal["scaled", "chained"] = key(
+        "scaled", "How the hand path fits the character: scaled (the captured end point about the shoulder, times "
+                  "the character's arm length over the capture's) or chained (the captured bone directions chained "
+                  "from the character's shoulder with its own bone lengths).")
     end: Literal["auto", "hand", "wrist"] = key(
         "auto", "Captured point that the character's end point follows: hand (where the capture has one), wrist, or "
                 "auto (hand, else wrist).")

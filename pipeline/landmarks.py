@@ -60,7 +60,8 @@ PRESETS: tuple[Preset, ...] = (
             "elbow": ["{Left}ForeArm"],
             "wrist": ["{Left}Hand"],
             "hand": ["{Left}HandIndex1", "{Left}FingerBase", "{L}Fingers"],
-            "thumb": ["{L}Thumb"],
+            # The thumb joint sits on the wrist (a zero offset): its End Site gives the direction.
+            "thumb": ["{L}Thumb_End", "{L}Thumb"],
         },
         torso={"spine": ["Spine1", "Spine"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"]},
         signature=("LowerBack", "LeftFingerBase"),

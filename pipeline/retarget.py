@@ -1,12 +1,21 @@
-"""Stage 2, retarget: each captured hand path in the character's shoulder frame, scaled to its arm.
+"""Stage 2, retarget: each captured hand path in the character's torso-fixed frame, and the upper body's other channels.
 
 Per side, the captured end point (hand, or wrist) is taken relative to the capture's shoulder and
 expressed in a torso frame built from the capture itself, which removes whole-body motion (walking,
 turning): ``y`` from the right shoulder to the left, ``z`` up (from the pelvis or spine to the
 mid-shoulder point, made orthogonal to ``y``; world Z where the capture has neither), ``x = y × z``
 forward. The character's own torso frame is its world frame (it faces +X with its left on +Y, Z up),
-so the path lands on the character at ``shoulder + scale * (R_torso^T (p - p_shoulder))`` with
-``scale`` = the character's arm length over the capture's, measured on the capture's own landmarks.
+so with ``retarget.hand_path = scaled`` the path lands on the character at
+``shoulder + scale * (R_torso^T (p - p_shoulder))`` with ``scale`` = the character's arm length over the
+capture's, measured on the capture's own landmarks; with ``chained``, it is the end of the capture's bone
+directions (shoulder -> elbow -> wrist -> hand, in that torso frame) chained from the character's shoulder
+with the character's own bone lengths (GMR's local scaling).
+
+Beyond the hand path, each arm gets :class:`pipeline.canonical.ArmChannels` (the chained landmarks, the
+elbow's swivel and the hand's orientation, :mod:`pipeline.anatomy`'s definitions) and the capture gets
+:class:`pipeline.canonical.BodyChannels` (the torso relative to the pelvis, the head relative to the torso),
+each from the capture's points or, for a skeleton, its joint rotations; what a capture lacks is absent
+(None, or invalid frames with NaN), never zeros.
 
 Points beyond ``reach_fraction`` of the character's arm length from its shoulder are pulled back onto
 that sphere (and counted); short gaps are interpolated and long ones split the path into segments.
@@ -23,7 +32,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.canonical import ARM, LandmarkTable
+from pipeline import anatomy
+from pipeline.canonical import ARM, ArmChannels, BodyChannels, LandmarkTable, Skeleton
 from pipeline.config import RetargetConfig
 from pipeline.errors import InputError
 
@@ -59,7 +69,8 @@ class ArmPath:
         side: ``"left"`` or ``"right"``.
         end: the captured landmark followed (``hand`` or ``wrist``).
         segments: the gap-free segments, in time order (possibly none).
-        stats: JSON-ready: ``end``, ``scale``, ``capture_arm_length_m``, ``character_arm_length_m``,
+        stats: JSON-ready: ``end``, ``hand_path`` (``scaled`` or ``chained``), ``scale`` (the scaled path's),
+            ``capture_arm_length_m``, ``character_arm_length_m``,
             ``torso_frame`` (``"shoulders+pelvis"``, ``"shoulders+spine"``, ``"shoulders"``,
             ``"none"``), ``frames_used``, ``frames_interpolated``, ``clamped`` (points pulled back),
             ``segments``, ``segments_dropped``.
@@ -73,10 +84,30 @@ class ArmPath:
 
 @dataclass(frozen=True)
 class Retargeted:
-    """The retargeted paths of one capture: ``arms`` side -> :class:`ArmPath`, and what was noticed."""
+    """The retargeted channels of one capture.
+
+    Attributes:
+        arms: side -> :class:`ArmPath`, the hand paths.
+        warnings: what was noticed.
+        channels: side -> :class:`pipeline.canonical.ArmChannels` (the same sides as ``arms``).
+        body: the torso's and head's orientations, None where the capture has neither.
+        found: JSON-ready, which channels were found and from what (:func:`channels_found`): the
+            ``retarget.channels`` of ``metrics.json``.
+    """
 
     arms: dict[str, ArmPath]
     warnings: list[str] = field(default_factory=list)
+    channels: dict[str, ArmChannels] = field(default_factory=dict)
+    body: BodyChannels | None = None
+    found: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        """``metrics.json``'s ``retarget`` block: per side the hand path's stats, and ``channels``."""
+        return {**{s: a.stats for s, a in self.arms.items()}, "channels": self.found}
+
+
+BONES = ("upper_arm", "forearm", "hand")
+"""The arm's bones, proximal to distal: shoulder -> elbow, elbow -> wrist, wrist -> hand (end point)."""
 
 
 def retarget(
@@ -85,6 +116,8 @@ def retarget(
     shoulders: Mapping[str, np.ndarray],
     arm_lengths: Mapping[str, float],
     *,
+    bone_lengths: Mapping[str, tuple[float, float, float] | None] | None = None,
+    skeleton: Skeleton | None = None,
     where: str = "capture",
 ) -> Retargeted:
     """Retarget every arm that both the capture (complete landmarks) and the character have.
@@ -94,6 +127,9 @@ def retarget(
         cfg: the retarget settings.
         shoulders: side -> ``(3,)`` m, the character's shoulder joint centre (world).
         arm_lengths: side -> the character's arm length, m (shoulder to end point, extended).
+        bone_lengths: side -> the character's :data:`BONES` lengths, m; without them (or None for a
+            side) that arm has no chained landmarks and its hand path is scaled, with a warning.
+        skeleton: the capture's skeleton (BVH), for orientations from its joint rotations.
         where: what errors name (the capture's file).
 
     Raises:
@@ -106,10 +142,15 @@ def retarget(
     if not sides:
         raise InputError(where, f"no arm in common: the capture has {list(lm.sides)}, the character {list(shoulders)}")
     warnings: list[str] = []
-    arms = {}
+    arms, channels = {}, {}
+    joints = _Joints(skeleton, lm) if skeleton is not None else None
+    torso: dict[str, tuple[np.ndarray, np.ndarray, str] | None] = {}
     for side in sides:
+        torso[side] = _torso_frames(lm, side) if cfg.torso_frame else None
+        bones = (bone_lengths or {}).get(side)
+        channels[side] = _arm_channels(lm, side, np.asarray(shoulders[side], float), bones, torso[side], joints)
         arms[side] = _retarget_arm(lm, cfg, side, np.asarray(shoulders[side], float), float(arm_lengths[side]),
-                                   warnings, where)
+                                   warnings, where, torso[side], channels[side], bones)
         own = {n for lmk in ARM for n in lm.sources.get(f"{side}_{lmk}", ())}
         arms[side].stats["spikes"] = int(sum(lm.spikes.get(n, 0) for n in own))
     if not any(a.segments for a in arms.values()):
@@ -117,7 +158,10 @@ def retarget(
             where,
             f"no path segment of at least {cfg.min_segment_s:g} s on any arm (gaps longer than {cfg.max_gap_s:g} s split it)",
         )
-    return Retargeted(arms, warnings)
+    frame = next((torso[s] for s in sides if torso[s] is not None), None)
+    body = _body_channels(lm, frame, joints)
+    found = channels_found(arms, channels, body, warnings)
+    return Retargeted(arms, warnings, channels, body, found)
 
 
 def _path(lm: LandmarkTable, name: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -131,7 +175,8 @@ def _median_norm(d: np.ndarray, valid: np.ndarray) -> float:
 
 def _retarget_arm(
     lm: LandmarkTable, cfg: RetargetConfig, side: str, shoulder_c: np.ndarray, length_c: float,
-    warnings: list[str], file: str,
+    warnings: list[str], file: str, frames: tuple[np.ndarray, np.ndarray, str] | None,
+    chan: ArmChannels, bones: tuple[float, float, float] | None,
 ) -> ArmPath:
     sh, v_sh = lm.path(f"{side}_shoulder")
     el, v_el = lm.path(f"{side}_elbow")
@@ -156,7 +201,6 @@ def _retarget_arm(
     rel = end - sh
     frame_kind = "none"
     if cfg.torso_frame:
-        frames = _torso_frames(lm, side)
         if frames is not None:
             R, v_R, frame_kind = frames
             valid &= v_R
@@ -166,7 +210,23 @@ def _retarget_arm(
                 f"{side} arm: neither both shoulders nor sternum and spine points in the capture, so whole-body "
                 "turning is not removed (paths are taken relative to the shoulder in the capture's own axes)"
             )
-    local = scale * rel
+    method = cfg.hand_path
+    if method == "chained" and bones is None:
+        warnings.append(f"{side} arm: the character's bone lengths are unknown, so its hand path is scaled, not chained")
+        method = "scaled"
+    if method == "chained":
+        # The chain's end: the hand landmark, or (a capture without one, or one on the wrist) the
+        # forearm's direction carried on by the character's hand length.
+        chain_hand = use_hand and bool(chan.landmarks_valid[:, 3].any())
+        k = 3 if chain_hand else 2
+        local = chan.landmarks[:, k] - shoulder_c
+        valid = chan.landmarks_valid[:, k].copy()
+        if not chain_hand:
+            fore = chan.landmarks[:, 2] - chan.landmarks[:, 1]
+            local = local + bones[2] * fore / np.where(valid, np.linalg.norm(fore, axis=1), 1.0)[:, None]
+    else:
+        local = scale * rel
+    local = np.array(local, dtype=np.float64)
     local[~valid] = np.nan
 
     t = lm.time
@@ -208,6 +268,7 @@ def _retarget_arm(
         )
     stats = {
         "end": "hand" if use_hand else "wrist",
+        "hand_path": method,
         "scale": scale,
         "capture_arm_length_m": length_cap,
         "character_arm_length_m": length_c,
@@ -294,3 +355,329 @@ def _runs(valid: np.ndarray, t: np.ndarray, max_gap_s: float) -> list[tuple[int,
     starts = np.concatenate(([idx[0]], idx[breaks + 1]))
     ends = np.concatenate((idx[breaks], [idx[-1]])) + 1
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+# ---------------------------------------------------------------------------------------------
+# The channels beyond the hand path
+# ---------------------------------------------------------------------------------------------
+
+_PARTIAL = 0.9
+"""A channel seen on fewer than this fraction of the frames its arm's hand path uses gets a warning."""
+
+
+class _Joints:
+    """A skeleton's world rotations, for the landmarks that are its joints (each computed once)."""
+
+    def __init__(self, skeleton: Skeleton, lm: LandmarkTable):
+        self.skel = skeleton
+        self.lm = lm
+        self.index = {n: j for j, n in enumerate(skeleton.joint_names)}
+        self._world: dict[int, np.ndarray] = {}
+        # The rest pose (every rotation the identity): each joint at its parent plus its offset.
+        rest = np.zeros((len(skeleton.joint_names), 3))
+        for j, p in enumerate(skeleton.parents):
+            rest[j] = skeleton.offsets[j] + (rest[p] if p >= 0 else 0.0)
+        self.rest = rest
+
+    def joint(self, landmark: str) -> int | None:
+        """The joint a landmark is (a single point that is one of the skeleton's joints), else None."""
+        src = self.lm.sources.get(landmark, ())
+        return self.index.get(src[0]) if len(src) == 1 else None
+
+    def world(self, j: int) -> np.ndarray:
+        """``(T, 3, 3)`` joint ``j``'s world rotation (``R_world[parent] @ R_local``)."""
+        if j not in self._world:
+            from scipy.spatial.transform import Rotation
+
+            local = Rotation.from_quat(self.skel.rotations[:, j]).as_matrix()
+            p = int(self.skel.parents[j])
+            self._world[j] = local if p < 0 else self.world(p) @ local
+        return self._world[j]
+
+    def ancestors(self, j: int) -> list[int]:
+        out = [j]
+        while self.skel.parents[out[-1]] >= 0:
+            out.append(int(self.skel.parents[out[-1]]))
+        return out
+
+    def rest_point(self, landmark: str) -> np.ndarray | None:
+        """``(3,)`` m, a landmark's rest-pose position: a joint's, or an End Site's (``<joint>_End``: its
+        offset read back from the frames through its joint's rotation, the joint placed from the nearest
+        ancestor that is a landmark); None for anything else."""
+        j = self.joint(landmark)
+        if j is not None:
+            return self.rest[j]
+        src = self.lm.sources.get(landmark, ())
+        if len(src) != 1 or not src[0].endswith("_End") or src[0][:-4] not in self.index:
+            return None
+        e = self.index[src[0][:-4]]
+        anchors = {self.joint(n): n for n in self.lm.names if self.joint(n) is not None}
+        chain = self.ancestors(e)
+        k = next((i for i, a in enumerate(chain) if a in anchors), None)
+        if k is None:
+            return None
+        q, vq = self.lm.path(anchors[chain[k]])
+        pe = q.copy()
+        for c in reversed(chain[:k]):  # down from the anchor to the End Site's joint
+            pe = pe + np.einsum("tij,j->ti", self.world(int(self.skel.parents[c])), self.skel.offsets[c])
+        p, v = self.lm.path(landmark)
+        ok = v & vq
+        if not ok.any():
+            return None
+        local = np.einsum("tji,tj->ti", self.world(e)[ok], p[ok] - pe[ok])
+        return self.rest[e] + np.median(local, axis=0)
+
+    def heading(self) -> np.ndarray | None:
+        """``(3, 3)`` the rest pose's torso frame (its shoulders' left, world up), None without both shoulders."""
+        ends = [self.joint(f"{s}_shoulder") for s in ("right", "left")]
+        if None in ends:
+            return None
+        R, ok = anatomy.frame_from_axes(self.rest[ends[1]] - self.rest[ends[0]], np.array([0.0, 0.0, 1.0]), "yz")
+        return R if ok else None
+
+
+def _in_torso(R: np.ndarray | None, v: np.ndarray) -> np.ndarray:
+    """Directions ``(T, 3)`` (world) in the capture's torso frame ``R`` ``(T, 3, 3)`` (world where None)."""
+    return v if R is None else np.einsum("tji,tj->ti", R, v)
+
+
+def _arm_channels(lm: LandmarkTable, side: str, shoulder_c: np.ndarray, bones: tuple[float, float, float] | None,
+                  frames: tuple[np.ndarray, np.ndarray, str] | None, joints: _Joints | None) -> ArmChannels:
+    """One arm's chained landmarks, swivel and hand orientation in the capture's torso frame (see the module)."""
+    t = lm.time
+    n = len(t)
+    R, v_R = (frames[0], frames[1]) if frames is not None else (None, np.ones(n, dtype=bool))
+    sh, v_sh = lm.path(f"{side}_shoulder")
+    el, v_el = lm.path(f"{side}_elbow")
+    wr, v_wr = lm.path(f"{side}_wrist")
+    hand = _path(lm, f"{side}_hand")
+    hd, v_hd = hand if hand is not None else (np.full((n, 3), np.nan), np.zeros(n, dtype=bool))
+    # The captured bones in the torso frame (NaN where a point is unseen).
+    d_ua = _in_torso(R, el - sh)
+    d_fa = _in_torso(R, wr - el)
+    d_hd = _in_torso(R, hd - wr)
+
+    # Chained: the capture's directions, the character's lengths, from the character's shoulder.
+    L = np.full((n, 4, 3), np.nan)
+    ok = np.zeros((n, 4), dtype=bool)
+    if bones is not None:
+        ok[:, 0] = v_sh & v_R
+        ok[:, 1] = ok[:, 0] & v_el
+        ok[:, 2] = ok[:, 1] & v_wr
+        ok[:, 3] = ok[:, 2] & v_hd
+        u_ua, g1 = anatomy.unit(np.nan_to_num(d_ua))
+        u_fa, g2 = anatomy.unit(np.nan_to_num(d_fa))
+        u_hd, g3 = anatomy.unit(np.nan_to_num(d_hd))
+        ok[:, 1] &= g1
+        ok[:, 2] &= g2 & ok[:, 1]
+        ok[:, 3] &= g3 & ok[:, 2]
+        L[:, 0] = shoulder_c
+        L[:, 1] = L[:, 0] + bones[0] * u_ua
+        L[:, 2] = L[:, 1] + bones[1] * u_fa
+        L[:, 3] = L[:, 2] + bones[2] * u_hd
+        L[~ok] = np.nan
+
+    # The swivel: scale-invariant, so from the captured points themselves (the chain has their directions).
+    zero = np.zeros((n, 3))
+    sw, v_sw = anatomy.swivel(zero, np.nan_to_num(d_ua), np.nan_to_num(d_ua + d_fa))
+    v_sw = v_sw & v_sh & v_el & v_wr & v_R
+    sw = np.where(v_sw, sw, np.nan)
+
+    H, v_H, cue, source = _hand_rotation(lm, side, joints)
+    if H is not None and R is not None:
+        H = np.einsum("tji,tjk->tik", R, H)
+    if H is None:
+        H, v_H = np.full((n, 3, 3), np.nan), np.zeros(n, dtype=bool)
+    else:
+        v_H = v_H & v_R
+        H = np.where(v_H[:, None, None], H, np.nan)
+    return ArmChannels(side, t.copy(), L, ok, sw, v_sw, H, v_H, cue, source)
+
+
+def _hand_rotation(lm: LandmarkTable, side: str, joints: _Joints | None
+                   ) -> tuple[np.ndarray | None, np.ndarray, str | None, str | None]:
+    """The hand frame in the world ``(T, 3, 3)``, its validity, its radial cue and its source.
+
+    A skeleton whose wrist is a joint: its rest pose's hand frame (wrist, hand and thumb rest positions;
+    forward where it has no thumb) carried by the wrist joint's world rotation. Otherwise the wrist and
+    hand points with the radial cue (radial minus ulnar point, else the thumb's base minus the wrist).
+    """
+    n = len(lm.time)
+    if joints is not None:
+        H = _hand_rotation_joints(joints, side)
+        if H is not None:
+            return H[0], np.ones(n, dtype=bool), H[1], "joints"
+    return _hand_rotation_points(lm, side)
+
+
+def _hand_rotation_points(lm: LandmarkTable, side: str) -> tuple[np.ndarray | None, np.ndarray, str | None, str | None]:
+    n = len(lm.time)
+    none = (None, np.zeros(n, dtype=bool), None, None)
+    hand = _path(lm, f"{side}_hand")
+    if hand is None:
+        return none
+    wr, v_wr = lm.path(f"{side}_wrist")
+    radial, ulnar, thumb = (_path(lm, f"{side}_{c}") for c in ("radial", "ulnar", "thumb"))
+    if radial is not None and ulnar is not None:
+        d, v_d, cue = radial[0] - ulnar[0], radial[1] & ulnar[1], "pair"
+    elif thumb is not None:
+        d, v_d, cue = thumb[0] - wr, thumb[1] & v_wr, "thumb"
+    else:
+        return none
+    H, ok = anatomy.hand_frame(np.nan_to_num(wr), np.nan_to_num(hand[0]), np.nan_to_num(d))
+    return H, ok & v_wr & hand[1] & v_d, cue, "points"
+
+
+_MIN_BONE_M = 1e-3
+"""A rest-pose bone shorter than this (a joint placed on its parent, as CMU's thumb and some finger bases
+are) gives no direction."""
+
+
+def _hand_rotation_joints(joints: _Joints, side: str) -> tuple[np.ndarray, str] | None:
+    j = joints.joint(f"{side}_wrist")
+    wrist = joints.rest_point(f"{side}_wrist")
+    if j is None or wrist is None:
+        return None
+    # Distal: the rest pose's wrist -> hand, or (a hand point on the wrist) its elbow -> wrist.
+    distal = None
+    for a, b in ((wrist, joints.rest_point(f"{side}_hand")), (joints.rest_point(f"{side}_elbow"), wrist)):
+        if a is not None and b is not None and np.linalg.norm(b - a) > _MIN_BONE_M:
+            distal = b - a
+            break
+    if distal is None:
+        return None
+    thumb = joints.rest_point(f"{side}_thumb")
+    if thumb is not None and np.linalg.norm(thumb - wrist) > _MIN_BONE_M:
+        radial, cue = thumb - wrist, "thumb"
+    else:
+        heading = joints.heading()
+        if heading is None:
+            return None
+        radial, cue = heading[:, 0], "rest"
+    A, ok = anatomy.hand_frame(np.zeros(3), distal, radial)
+    if not ok:
+        return None
+    return joints.world(j) @ A, cue
+
+
+def _body_channels(lm: LandmarkTable, frames: tuple[np.ndarray, np.ndarray, str] | None,
+                   joints: _Joints | None) -> BodyChannels | None:
+    """The torso relative to the pelvis and the head relative to the torso, from joints where the capture
+    is a skeleton with those joints, else from points; None where it has neither channel."""
+    n = len(lm.time)
+    torso = head = None
+    if joints is not None:
+        torso, head = _body_joints(joints)
+    if torso is None and frames is not None:
+        P = _pelvis_frame(lm)
+        if P is not None:
+            rel = np.einsum("tji,tjk->tik", P[0], frames[0])
+            torso = (rel, P[1] & frames[1], "points")
+    if head is None and frames is not None:
+        Hd = _head_frame(lm)
+        if Hd is not None:
+            rel = np.einsum("tji,tjk->tik", frames[0], Hd[0])
+            head = (rel, Hd[1] & frames[1], "points")
+    if torso is None and head is None:
+        return None
+
+    def part(x):
+        if x is None:
+            return np.full((n, 3, 3), np.nan), np.zeros(n, dtype=bool), None
+        R, v, src = x
+        return np.where(v[:, None, None], R, np.nan), np.asarray(v, bool), src
+
+    (tR, tv, ts), (hR, hv, hs) = part(torso), part(head)
+    return BodyChannels(lm.time.copy(), tR, tv, hR, hv, {"torso": ts, "head": hs})
+
+
+def _body_joints(joints: _Joints):
+    """From a skeleton: the torso joint (the shoulders' nearest common ancestor), the pelvis joint and the
+    head joint, each relative to the next, in the rest pose's anatomical axes (identity at rest)."""
+    A = joints.heading()
+    ends = [joints.joint(f"{s}_shoulder") for s in ("left", "right")]
+    if A is None or None in ends:
+        return None, None
+    left = joints.ancestors(ends[0])
+    right = set(joints.ancestors(ends[1]))
+    chest = next((j for j in left if j in right), None)
+    pelvis = joints.joint("pelvis")
+    if pelvis is None and chest is not None:
+        pelvis = joints.ancestors(chest)[-1]
+    head = joints.joint("head")
+    n = joints.skel.rotations.shape[0]
+    ones = np.ones(n, dtype=bool)
+
+    def rel(a: int, b: int) -> np.ndarray:
+        return A.T @ np.einsum("tji,tjk->tik", joints.world(a), joints.world(b)) @ A
+
+    torso = (rel(pelvis, chest), ones, "joints") if chest is not None and pelvis is not None and pelvis != chest \
+        and pelvis in joints.ancestors(chest) else None
+    hd = (rel(chest, head), ones, "joints") if chest is not None and head is not None \
+        and chest in joints.ancestors(head) and head != chest else None
+    return torso, hd
+
+
+def _pelvis_frame(lm: LandmarkTable) -> tuple[np.ndarray, np.ndarray] | None:
+    r, left, back = (_seen(lm, f"pelvis_{k}") for k in ("right", "left", "back"))
+    if r is None or left is None or back is None:
+        return None
+    front = 0.5 * (r[0] + left[0])
+    R, ok = anatomy.pelvis_frame(np.nan_to_num(r[0]), np.nan_to_num(left[0]), np.nan_to_num(back[0]),
+                                 np.nan_to_num(front))
+    return R, ok & r[1] & left[1] & back[1]
+
+
+def _head_frame(lm: LandmarkTable) -> tuple[np.ndarray, np.ndarray] | None:
+    """The head frame from its right and left points with a back and front (front: the right-left midpoint
+    where it has none), else with its top (``z`` towards it)."""
+    r, left = _seen(lm, "head_right"), _seen(lm, "head_left")
+    if r is None or left is None:
+        return None
+    back, front, top = (_seen(lm, f"head_{k}") for k in ("back", "front", "top"))
+    mid = 0.5 * (r[0] + left[0])
+    v = r[1] & left[1]
+    if back is not None:
+        f = front[0] if front is not None else mid
+        v = v & back[1] & (front[1] if front is not None else True)
+        R, ok = anatomy.head_frame(np.nan_to_num(r[0]), np.nan_to_num(left[0]), np.nan_to_num(back[0]), np.nan_to_num(f))
+    elif top is not None:
+        R, ok = anatomy.frame_from_axes(np.nan_to_num(left[0] - r[0]), np.nan_to_num(top[0] - mid), "yz")
+        v = v & top[1]
+    else:
+        return None
+    return R, ok & v
+
+
+def channels_found(arms: Mapping[str, ArmPath], channels: Mapping[str, ArmChannels], body: BodyChannels | None,
+                   warnings: list[str]) -> dict[str, Any]:
+    """``retarget.channels``: per side ``hand_path``, ``swivel``, ``hand_orientation`` and ``landmarks``, then
+    ``torso`` and ``head``, each ``{"found": bool, "source": "points" | "joints" | None, "valid_frac": ...}``
+    (the fraction of frames it is defined on); partial ones (seen on under 90% of frames) get a warning."""
+
+    def entry(kind: str, valid: np.ndarray | None, source: str | None, **extra: Any) -> dict[str, Any]:
+        frac = float(np.mean(valid)) if valid is not None and valid.size else 0.0
+        found = source is not None and frac > 0.0
+        if found and frac < _PARTIAL:
+            warnings.append(f"{kind}: seen on only {100.0 * frac:.0f}% of the frames")
+        return {"found": found, "source": source if found else None, "valid_frac": frac, **extra}
+
+    out: dict[str, Any] = {}
+    for side, ch in channels.items():
+        a = arms[side]
+        lm_found = [k for k, name in enumerate(ARM) if ch.landmarks_valid[:, k].any()]
+        out[side] = {
+            "hand_path": {"found": bool(a.segments), "source": "points", "method": a.stats.get("hand_path"),
+                          "end": a.end},
+            "swivel": entry(f"{side} arm's elbow swivel", ch.swivel_valid, "points"),
+            "hand_orientation": entry(f"{side} hand's orientation", ch.hand_rotation_valid, ch.hand_rotation_source,
+                                      radial_cue=ch.radial_cue),
+            "landmarks": entry(f"{side} arm's chained landmarks", ch.landmarks_valid[:, 2],
+                               "points" if lm_found else None, names=[ARM[k] for k in lm_found]),
+        }
+    for part in ("torso", "head"):
+        if body is None or body.sources.get(part) is None:
+            out[part] = {"found": False, "source": None, "valid_frac": 0.0}
+        else:
+            out[part] = entry(part, getattr(body, f"{part}_valid"), body.sources[part])
+    return out

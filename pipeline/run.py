@@ -26,7 +26,7 @@ import re
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,8 @@ import numpy as np
 
 from pipeline import landmarks, metrics, provenance
 from pipeline.canonical import (
+    ArmChannels,
+    BodyChannels,
     BodyTree,
     LandmarkTable,
     MethodTrack,
@@ -141,7 +143,13 @@ class _Stages:
 
 @dataclass
 class Prepared:
-    """A capture taken through ingest, retarget and subsample (everything before the simulation)."""
+    """A capture taken through ingest, retarget and subsample (everything before the simulation).
+
+    ``channels`` (side -> :class:`pipeline.canonical.ArmChannels`: the chained landmarks, swivel and hand
+    orientation on the capture's clock) and ``body`` (:class:`pipeline.canonical.BodyChannels` or None) are
+    the retargeted channels beyond the hand paths, for ``track(..., body=)`` and the metrics; the plans carry
+    their keyframes at the hand targets' times.
+    """
 
     capture: Any
     landmarks: LandmarkTable
@@ -151,12 +159,14 @@ class Prepared:
     subsample: dict[str, list[dict[str, Any]]]
     targets_json: dict[str, list[dict[str, list]]]
     timings: dict[str, float]
+    channels: dict[str, ArmChannels] = field(default_factory=dict)
+    body: BodyChannels | None = None
 
 
 def prepare(path: Path, cfg: Config, ch) -> Prepared:
     """Ingest, retarget onto ``ch`` and sub-sample one capture file."""
     from pipeline.retarget import retarget
-    from pipeline.subsample import subsample
+    from pipeline.subsample import sample_angle, sample_rotations, subsample
     from pipeline.track import Plan
 
     timings: dict[str, float] = {}
@@ -170,7 +180,9 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
     table = landmarks.table(capture, lm, cfg.landmarks)
     shoulders = {s: ch.shoulder_point(s) for s in ch.sides}
     lengths = {s: ch.arms[s].length for s in ch.sides}
-    rt = retarget(table, cfg.retarget, shoulders, lengths, where=capture.source.file)
+    bones = {s: ch.bone_lengths(s) for s in ch.sides}
+    rt = retarget(table, cfg.retarget, shoulders, lengths, bone_lengths=bones, skeleton=capture.skeleton,
+                  where=capture.source.file)
     timings["retarget_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -179,6 +191,8 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
     sub_stats: dict[str, list[dict[str, Any]]] = {}
     for side, arm_path in rt.arms.items():
         segs, caps, stats, tj = [], [], [], []
+        chan = rt.channels.get(side)
+        rots, swivel = [], []
         for seg in arm_path.segments:
             times, points = seg.times, seg.points
             if limit is not None:
@@ -191,15 +205,23 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
             caps.append((times, points))
             stats.append(tg.stats)
             tj.append({"times": tg.times.tolist(), "points": tg.points.tolist(), "stats": tg.stats})
+            if chan is not None:
+                # Keyframes of the orientation channels at the hand targets' times (NaN where not captured).
+                rots.append(sample_rotations(chan.time, chan.hand_rotation, chan.hand_rotation_valid, tg.times))
+                swivel.append(sample_angle(chan.time, chan.swivel, chan.swivel_valid, tg.times))
         if segs:
-            plans[side] = Plan(side, segs)
+            has_rot = any(np.isfinite(r).any() for r in rots)
+            has_sw = any(np.isfinite(a).any() for a in swivel)
+            plans[side] = Plan(side, segs, rotations=tuple(rots) if has_rot else (),
+                               swivel=tuple(swivel) if has_sw else ())
             captured[side] = caps
             sub_stats[side] = stats
             targets_json[side] = tj
     timings["subsample_s"] = time.perf_counter() - t
     if not plans:
         raise PipelineError(f"{capture.source.file}: nothing to track within run.max_duration_s = {limit}")
-    return Prepared(capture, table, rt, plans, captured, sub_stats, targets_json, timings)
+    return Prepared(capture, table, rt, plans, captured, sub_stats, targets_json, timings,
+                    channels=dict(rt.channels), body=rt.body)
 
 
 def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]:

@@ -453,3 +453,76 @@ def reconstruct(targets: Targets, times: np.ndarray) -> np.ndarray:
         raise ValueError("times must be finite")
     tt, pp = targets.times, targets.points
     return np.stack([np.interp(tq, tt, pp[:, k]) for k in range(3)], axis=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The channels beyond the hand path: keyframes at the hand targets' times
+# ---------------------------------------------------------------------------------------------
+
+
+def _brackets(time: np.ndarray, valid: np.ndarray, tq: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per query time the frames ``a, a + 1`` around it, the weight of ``a + 1`` and whether the frames it
+    needs are valid (one where it falls on a frame, both between two); outside ``time``'s span, invalid."""
+    t = np.asarray(time, dtype=np.float64)
+    tq = np.asarray(tq, dtype=np.float64)
+    n = t.shape[0]
+    if n < 2:
+        a = np.zeros(tq.shape, dtype=np.int64)
+        ok = (n == 1) & (np.abs(tq - (t[0] if n else 0.0)) <= TIME_SLACK_S) & bool(valid[0] if n else False)
+        return a, a, np.zeros(tq.shape), np.asarray(ok, bool)
+    a = np.clip(np.searchsorted(t, tq, side="right") - 1, 0, n - 2)
+    b = a + 1
+    w = np.clip((tq - t[a]) / (t[b] - t[a]), 0.0, 1.0)
+    on_a = np.abs(tq - t[a]) <= TIME_SLACK_S
+    on_b = np.abs(tq - t[b]) <= TIME_SLACK_S
+    inside = (tq >= t[0] - TIME_SLACK_S) & (tq <= t[-1] + TIME_SLACK_S)
+    ok = inside & np.where(on_a, valid[a], np.where(on_b, valid[b], valid[a] & valid[b]))
+    w = np.where(on_a, 0.0, np.where(on_b, 1.0, w))
+    return a, b, w, ok
+
+
+def sample_angle(time: np.ndarray, angle: np.ndarray, valid: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    """An angle channel at the query times: unwrapped over its valid frames, interpolated linearly.
+
+    Args:
+        time: ``(T,)`` s, increasing (the capture's clock); angle ``(T,)`` rad; valid ``(T,)`` bool.
+        tq: ``(K,)`` s, the times wanted (the hand targets').
+
+    Returns:
+        ``(K,)`` rad in (-pi, pi], NaN where a frame it needs is invalid (or outside the clock).
+    """
+    angle = np.asarray(angle, dtype=np.float64)
+    valid = np.asarray(valid, bool) & np.isfinite(angle)
+    u = np.where(valid, angle, 0.0)
+    if valid.any():
+        u[valid] = np.unwrap(angle[valid])
+    a, b, w, ok = _brackets(time, valid, tq)
+    x = u[a] + w * (u[b] - u[a]) if len(u) > 1 else u[a]
+    x = np.angle(np.exp(1j * x))
+    return np.where(ok, x, np.nan)
+
+
+def sample_rotations(time: np.ndarray, R: np.ndarray, valid: np.ndarray, tq: np.ndarray) -> np.ndarray:
+    """A rotation channel at the query times, by spherical linear interpolation (slerp) between frames.
+
+    Args:
+        time: ``(T,)`` s, increasing; R ``(T, 3, 3)`` rotations (any frame); valid ``(T,)`` bool.
+        tq: ``(K,)`` s.
+
+    Returns:
+        ``(K, 3, 3)``, NaN rows where a frame it needs is invalid (or outside the clock).
+    """
+    from scipy.spatial.transform import Rotation
+
+    R = np.asarray(R, dtype=np.float64)
+    valid = np.asarray(valid, bool) & np.isfinite(R).all(axis=(1, 2))
+    safe = np.where(valid[:, None, None], R, np.eye(3))
+    a, b, w, ok = _brackets(time, valid, tq)
+    out = np.full((len(np.atleast_1d(tq)), 3, 3), np.nan)
+    if not ok.any():
+        return out
+    ra = Rotation.from_matrix(safe[a[ok]])
+    rb = Rotation.from_matrix(safe[b[ok]])
+    step = (ra.inv() * rb).as_rotvec()
+    out[ok] = (ra * Rotation.from_rotvec(w[ok, None] * step)).as_matrix()
+    return out

@@ -125,7 +125,7 @@ def test_landmark_preset_checked_at_load():
     with pytest.raises(ConfigError, match="^--set landmarks.preset=nope: landmarks.preset: unknown preset"):
         resolve_config(None, ["landmarks.preset=nope"])
     with pytest.raises(ConfigError, match="unknown landmark"):
-        load_config(None, ["landmarks.mapping={right_thumb: X}"])
+        load_config(None, ["landmarks.mapping={right_pinky: X}"])  # right_thumb is a landmark now
 
 
 def test_digest_is_stable_and_sensitive():

@@ -35,6 +35,8 @@ class ArmChannels:
         hand_rotation: ``(T, 3, 3)`` the hand frame in the torso frame; hand_rotation_valid: ``(T,)`` bool.
         radial_cue: how the hand's radial direction was found (:data:`pipeline.anatomy.RADIAL_CUES`),
             None where the capture has no cue (no hand orientation then).
+        hand_rotation_source: what gave the hand orientation: ``"points"`` (hand and wrist markers) or
+            ``"joints"`` (a skeleton's wrist rotation), None where the capture lacks it.
     """
 
     side: str
@@ -46,6 +48,7 @@ class ArmChannels:
     hand_rotation: np.ndarray
     hand_rotation_valid: np.ndarray
     radial_cue: str | None = None
+    hand_rotation_source: str | None = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -482,6 +482,21 @@ class Character:
         self.arm(side)
         return self._joint_centre(self._first_joint[side])
 
+    def bone_lengths(self, side: str) -> tuple[float, float, float] | None:
+        """The arm's upper arm, forearm and hand lengths, m: its successive distinct joint centres (joints at
+        one centre count once: an elbow and a pronation joint) and its end point, where the chain has
+        exactly three such centres (shoulder, elbow, wrist); else None. Posture-independent."""
+        arm = self.arm(side)
+        pts = [self._joint_centre(self.skeleton.getJoint(n)) for n in arm.joint_names] + [self.end_point(side)]
+        centres = [pts[0]]
+        for p in pts[1:]:
+            if np.linalg.norm(p - centres[-1]) > 1e-6:
+                centres.append(p)
+        if len(centres) != 4:
+            return None
+        ua, fa, hd = (float(np.linalg.norm(b - a)) for a, b in zip(centres, centres[1:], strict=False))
+        return ua, fa, hd
+
     def jacobian(self, side: str) -> np.ndarray:
         """``(3, n_arm)`` d(end point)/d(arm coordinates), world frame, m/rad: the derivative of :meth:`fk`.
 
