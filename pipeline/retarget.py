@@ -148,7 +148,9 @@ def retarget(
     for side in sides:
         torso[side] = _torso_frames(lm, side) if cfg.torso_frame else None
         bones = (bone_lengths or {}).get(side)
-        channels[side] = _arm_channels(lm, side, np.asarray(shoulders[side], float), bones, torso[side], joints)
+        chained = cfg.hand_path == "chained" and bones is not None
+        channels[side] = _arm_channels(lm, side, np.asarray(shoulders[side], float), bones, torso[side], joints,
+                                       chained)
         arms[side] = _retarget_arm(lm, cfg, side, np.asarray(shoulders[side], float), float(arm_lengths[side]),
                                    warnings, where, torso[side], channels[side], bones)
         own = {n for lmk in ARM for n in lm.sources.get(f"{side}_{lmk}", ())}
@@ -442,8 +444,12 @@ def _in_torso(R: np.ndarray | None, v: np.ndarray) -> np.ndarray:
 
 
 def _arm_channels(lm: LandmarkTable, side: str, shoulder_c: np.ndarray, bones: tuple[float, float, float] | None,
-                  frames: tuple[np.ndarray, np.ndarray, str] | None, joints: _Joints | None) -> ArmChannels:
-    """One arm's chained landmarks, swivel and hand orientation in the capture's torso frame (see the module)."""
+                  frames: tuple[np.ndarray, np.ndarray, str] | None, joints: _Joints | None,
+                  chained: bool) -> ArmChannels:
+    """One arm's chained landmarks, swivel and hand orientation in the capture's torso frame (see the module).
+
+    The swivel is taken on the geometry the hand path follows: the chain's points (``chained``), else the
+    captured ones (the scaled path scales them uniformly, which keeps the angle)."""
     t = lm.time
     n = len(t)
     R, v_R = (frames[0], frames[1]) if frames is not None else (None, np.ones(n, dtype=bool))
@@ -477,10 +483,15 @@ def _arm_channels(lm: LandmarkTable, side: str, shoulder_c: np.ndarray, bones: t
         L[:, 3] = L[:, 2] + bones[2] * u_hd
         L[~ok] = np.nan
 
-    # The swivel: scale-invariant, so from the captured points themselves (the chain has their directions).
-    zero = np.zeros((n, 3))
-    sw, v_sw = anatomy.swivel(zero, np.nan_to_num(d_ua), np.nan_to_num(d_ua + d_fa))
-    v_sw = v_sw & v_sh & v_el & v_wr & v_R
+    # The swivel, on the hand path's geometry: the bones' ratio changes the shoulder -> wrist axis, so the
+    # chain's angle is not quite the capture's.
+    if chained:
+        sw, v_sw = anatomy.swivel(np.nan_to_num(L[:, 0]), np.nan_to_num(L[:, 1]), np.nan_to_num(L[:, 2]))
+        v_sw = v_sw & ok[:, 2]
+    else:
+        zero = np.zeros((n, 3))
+        sw, v_sw = anatomy.swivel(zero, np.nan_to_num(d_ua), np.nan_to_num(d_ua + d_fa))
+        v_sw = v_sw & v_sh & v_el & v_wr & v_R
     sw = np.where(v_sw, sw, np.nan)
 
     H, v_H, cue, source = _hand_rotation(lm, side, joints)

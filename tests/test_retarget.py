@@ -133,3 +133,197 @@ def test_no_common_arm_is_an_input_error():
     cap = read_capture(SAMPLES / "pyomeca_markers.trc", IngestConfig())
     with pytest.raises(InputError, match="no arm in common"):
         retarget(cap, resolve(cap), CFG, {"left": SHOULDERS["left"]}, {"left": 0.64})
+
+
+# ---------------------------------------------------------------------------------------------
+# The channels beyond the hand path
+# ---------------------------------------------------------------------------------------------
+
+BONES = {"left": (0.283, 0.270, 0.087), "right": (0.283, 0.270, 0.087)}
+
+
+def _channels(cap: Capture, cfg: RetargetConfig = CFG, lm=None) -> Retargeted:
+    return _retarget_table(table(cap, lm or resolve(cap), LandmarksConfig()), cfg, SHOULDERS, LENGTHS,
+                           bone_lengths=BONES, skeleton=cap.skeleton, where=cap.source.file)
+
+
+def _arm_capture(angle: np.ndarray) -> Capture:
+    """Both shoulders, a pelvis and a right arm (shoulder, elbow, wrist, hand, radial and ulnar wrist
+    markers) whose elbow and hand turn about the shoulder -> wrist axis by ``angle`` (rad, (n,))."""
+    n = len(angle)
+    names = ["LSHO", "RSHO", "RELB", "RWRA", "RWRB", "RFIN", "LELB", "LWRA", "LFIN", "SACR"]
+    sh = np.array([0.0, -0.2, 1.4])
+    wr = np.array([0.35, -0.25, 1.2])
+    axis = (wr - sh) / np.linalg.norm(wr - sh)
+    R = Rotation.from_rotvec(np.asarray(angle)[:, None] * axis).as_matrix()  # (n, 3, 3) about the axis
+    arm = {"RELB": [0.1, -0.2, 1.1], "RFIN": [0.43, -0.27, 1.15], "RWRA": [0.35, -0.23, 1.2], "RWRB": [0.35, -0.27, 1.2]}
+    pts = np.zeros((n, len(names), 3))
+    fixed = {"LSHO": [0.0, 0.2, 1.4], "RSHO": sh, "LELB": [0.0, 0.2, 1.1], "LWRA": [0.0, 0.2, 0.85],
+             "LFIN": [0.0, 0.2, 0.75], "SACR": [0.0, 0.0, 1.0]}
+    for k, nm in enumerate(names):
+        if nm in fixed:
+            pts[:, k] = fixed[nm]
+        else:
+            pts[:, k] = sh + np.einsum("tij,j->ti", R, np.asarray(arm[nm]) - sh)
+    t = np.arange(n) / 100.0
+    src = Source("trc", "arm.trc", "0" * 64, "m", 1.0, "z", n, "test")
+    return Capture("arm", tuple(names), pts, np.ones((n, len(names)), bool), t, 100.0, src)
+
+
+def test_swivel_follows_a_rotation_about_the_shoulder_wrist_axis():
+    angle = np.linspace(0.0, 1.5, 60)
+    rt = _channels(_arm_capture(angle))
+    ch = rt.channels["right"]
+    assert ch.swivel_valid.all()
+    np.testing.assert_allclose(np.unwrap(ch.swivel - ch.swivel[0]), angle, atol=1e-9)
+    # The hand turns with the arm: its frame turns by the same angle.
+    from pipeline.anatomy import geodesic_deg
+
+    assert ch.hand_rotation_valid.all() and ch.radial_cue == "pair" and ch.hand_rotation_source == "points"
+    np.testing.assert_allclose(geodesic_deg(ch.hand_rotation[0], ch.hand_rotation), np.degrees(angle), atol=1e-5)
+
+
+def test_chained_landmarks_have_the_characters_bone_lengths():
+    for name in ("cmu_13_26_direct_traffic_wave.bvh", "ktk_kinematics_tennis_serve.c3d", "pyomeca_markers.trc"):
+        cap = read_capture(SAMPLES / name, IngestConfig())
+        rt = _channels(cap)
+        for side, ch in rt.channels.items():
+            L, ok = ch.landmarks, ch.landmarks_valid
+            assert ok[:, 3].mean() > 0.9, (name, side)
+            np.testing.assert_allclose(L[ok[:, 0], 0], SHOULDERS[side][None].repeat(ok[:, 0].sum(), 0))
+            for k in range(3):
+                v = ok[:, k + 1]
+                np.testing.assert_allclose(np.linalg.norm(L[v, k + 1] - L[v, k], axis=1), BONES[side][k], rtol=1e-9)
+            assert np.isnan(L[~ok]).all()
+            # The scaled path's swivel is the capture's own (a uniform scale keeps the angle); the chained
+            # path's is the chain's (its bones' ratio moves the shoulder -> wrist axis): a few degrees apart.
+            from pipeline.anatomy import swivel, wrapped_deg
+
+            ch2 = _channels(cap, dataclasses.replace(CFG, hand_path="chained")).channels[side]
+            both = ok[:, 2] & ch2.swivel_valid
+            sw, _ = swivel(L[both, 0], L[both, 1], L[both, 2])
+            np.testing.assert_allclose(sw, ch2.swivel[both], atol=1e-9)
+            assert np.median(wrapped_deg(ch.swivel[both], ch2.swivel[both])) < 10.0, (name, side)
+
+
+def test_chained_hand_path_ends_at_the_chain_and_stays_close_to_scaled():
+    cap = read_capture(SAMPLES / "ktk_kinematics_tennis_serve.c3d", IngestConfig())
+    scaled = _channels(cap)
+    chained = _channels(cap, dataclasses.replace(CFG, hand_path="chained"))
+    for side in ("left", "right"):
+        a, b = scaled.arms[side], chained.arms[side]
+        assert a.stats["hand_path"] == "scaled" and b.stats["hand_path"] == "chained"
+        seg = b.segments[0]
+        L = chained.channels[side].landmarks[seg.frames, 3]
+        r = np.linalg.norm(L - SHOULDERS[side], axis=1)
+        inside = r <= CFG.reach_fraction * LENGTHS[side]
+        np.testing.assert_allclose(seg.points[inside & ~seg.interpolated], L[inside & ~seg.interpolated], atol=1e-12)
+        # Both are the same gesture on the same arm: a few centimetres apart at most, typically.
+        d = np.linalg.norm(a.segments[0].points[: len(seg.points)] - seg.points, axis=1)
+        assert np.median(d) < 0.1, (side, np.median(d))
+
+
+def test_point_hand_frame_from_plug_in_gait_markers():
+    cap = read_capture(SAMPLES / "ktk_kinematics_tennis_serve.c3d", IngestConfig())
+    rt = _channels(cap)
+    for side, ch in rt.channels.items():
+        assert ch.radial_cue == "pair" and ch.hand_rotation_source == "points"
+        H = ch.hand_rotation[ch.hand_rotation_valid]
+        assert len(H) > 0.9 * len(ch.time)
+        np.testing.assert_allclose(np.einsum("tji,tjk->tik", H, H), np.broadcast_to(np.eye(3), H.shape), atol=1e-9)
+        np.testing.assert_allclose(np.linalg.det(H), 1.0, atol=1e-9)
+        # x is distal: along the captured wrist -> hand direction in the torso frame, so along the chain.
+        L = ch.landmarks[ch.hand_rotation_valid]
+        d = (L[:, 3] - L[:, 2]) / BONES[side][2]
+        np.testing.assert_allclose(np.einsum("ti,ti->t", d, H[:, :, 0]), 1.0, atol=1e-9)
+        # y is radial: the thumb side, from WRB (ulnar) towards WRA (radial).
+        assert rt.found[side]["hand_orientation"] == {"found": True, "source": "points", "valid_frac": 1.0,
+                                                      "radial_cue": "pair"}
+    assert rt.body.sources == {"torso": "points", "head": "points"}
+
+
+def test_bvh_hand_frame_from_joint_rotations():
+    from pipeline.anatomy import geodesic_deg
+
+    cap = read_capture(SAMPLES / "cmu_13_26_direct_traffic_wave.bvh", IngestConfig())
+    rt = _channels(cap)
+    names = cap.point_names
+    for side, ch in rt.channels.items():
+        assert ch.hand_rotation_source == "joints" and ch.radial_cue == "thumb" and ch.hand_rotation_valid.all()
+        # The hand frame rides on the wrist joint (CMU's finger base and thumb joints sit on it, so no
+        # point shows its rotation): in the wrist joint's own frame, found here by composing the local
+        # rotations down the chain, the hand frame stays put.
+        sk = cap.skeleton
+        j = sk.joint_names.index(f"{side.capitalize()}Hand")
+        chain = [j]
+        while sk.parents[chain[-1]] >= 0:
+            chain.append(int(sk.parents[chain[-1]]))
+        W = Rotation.identity(cap.n_frames)
+        for k in reversed(chain):
+            W = W * Rotation.from_quat(sk.rotations[:, k])
+        world = np.einsum("tij,tjk->tik", rt_torso(cap, side), ch.hand_rotation)
+        local = np.einsum("tji,tjk->tik", W.as_matrix(), world)
+        assert np.abs(local - local[0]).max() < 1e-9
+        # Its x axis is distal: within the finger base's flexion of the wrist -> hand (index) direction.
+        wrist = cap.points[:, names.index(f"{side.capitalize()}Hand")]
+        hand = cap.points[:, names.index(f"{side.capitalize()}HandIndex1")]
+        u = (hand - wrist) / np.linalg.norm(hand - wrist, axis=1)[:, None]
+        assert np.median(np.degrees(np.arccos(np.clip(np.einsum("ti,ti->t", u, world[:, :, 0]), -1, 1)))) < 45.0
+        # Frames are rotations, and the hand turns during the capture.
+        assert geodesic_deg(ch.hand_rotation[0], ch.hand_rotation).max() > 20.0
+    assert rt.body.sources == {"torso": "joints", "head": "joints"}
+    assert rt.body.torso_valid.all() and rt.body.head_valid.all()
+
+
+def rt_torso(cap: Capture, side: str) -> np.ndarray:
+    from pipeline.retarget import _torso_frames
+
+    return _torso_frames(table(cap, resolve(cap), LandmarksConfig()), side)[0]
+
+
+def test_captures_lacking_a_channel_report_it_absent():
+    cap = read_capture(SAMPLES / "pyomeca_markers.trc", IngestConfig())
+    rt = _channels(cap)
+    assert set(rt.channels) == {"right"}
+    assert rt.found["head"] == {"found": False, "source": None, "valid_frac": 0.0}
+    assert rt.found["torso"]["found"] and rt.found["torso"]["source"] == "points"
+    assert rt.body.sources["head"] is None and not rt.body.head_valid.any() and np.isnan(rt.body.head).all()
+    # A capture with no radial cue (an elbow-and-wrist set): no hand orientation, NaN, never zeros.
+    names = ["LSHO", "RSHO", "LELB", "RELB", "LWRI", "RWRI", "LFIN", "RFIN"]
+    src = _arm_capture(np.zeros(30))
+    keep = {"LSHO": "LSHO", "RSHO": "RSHO", "LELB": "LELB", "RELB": "RELB", "LWRI": "LWRA", "RWRI": "RWRA",
+            "LFIN": "LFIN", "RFIN": "RFIN"}
+    pts = src.points[:, [src.point_names.index(keep[n]) for n in names]]
+    bare = Capture("bare", tuple(names), pts, np.ones(pts.shape[:2], bool), src.time, 100.0, src.source)
+    rt = _channels(bare)
+    for side in ("left", "right"):
+        ch = rt.channels[side]
+        assert ch.radial_cue is None and ch.hand_rotation_source is None
+        assert not ch.hand_rotation_valid.any() and np.isnan(ch.hand_rotation).all()
+        assert rt.found[side]["hand_orientation"]["found"] is False
+    assert rt.body is None
+    assert rt.found["torso"]["found"] is False and rt.found["head"]["found"] is False
+    assert rt.to_json()["channels"] == rt.found
+
+
+@pytest.mark.parametrize("rel", ["bvh/misc/bvhpython_test_freebvh.bvh", "bvh/misc/pybvh_bvh_test3.bvh"])
+def test_bvh_joint_and_point_hand_frames_agree(rel):
+    """Where a skeleton's thumb and hand points ride on its wrist joint (Mixamo-style ``HandThumb1`` and
+    ``HandMiddle1``), the frame from the joint rotation and the one from the points agree."""
+    from dsmc_testutil import shared_file
+
+    from pipeline.anatomy import geodesic_deg
+    from pipeline.retarget import _hand_rotation_points
+
+    cap = read_capture(shared_file(rel), IngestConfig())
+    lm = table(cap, resolve(cap), LandmarksConfig())
+    rt = _channels(cap)
+    for side, ch in rt.channels.items():
+        assert ch.hand_rotation_source == "joints"
+        H, v, cue, source = _hand_rotation_points(lm, side)
+        assert cue == "thumb" and source == "points" and v.all()
+        from pipeline.retarget import _torso_frames
+
+        R = _torso_frames(lm, side)[0]
+        H = np.einsum("tji,tjk->tik", R, H)
+        assert np.median(geodesic_deg(H, ch.hand_rotation)) < 6.0, side
