@@ -114,3 +114,50 @@ def test_topic_names_match_like_marker_names():
     cap = _synthetic(["/mocap/RSHO/pose", "/mocap/RELB/pose", "/mocap/RWRI/pose", "/mocap/C7/pose"])
     lm = landmarks.resolve(cap)
     assert lm.preset == "plug_in_gait" and lm.points["right_wrist"] == ("/mocap/RWRI/pose",)
+
+
+# The radial cues, head, pelvis and thorax points of the bundled samples (and their arms unchanged).
+SAMPLE_EXTRAS = {
+    "cmu_13_26_direct_traffic_wave.bvh": {
+        "right_hand": ("RightHandIndex1",), "right_wrist": ("RightHand",), "right_shoulder": ("RightArm",),
+        "left_thumb": ("LThumb_End",), "right_thumb": ("RThumb_End",), "head": ("Head",), "neck": ("Neck",),
+    },
+    "ktk_kinematics_tennis_serve.csv": {
+        "right_hand": ("RFIN",), "right_wrist": ("RWRA", "RWRB"), "right_shoulder": ("RSHO",),
+        "right_radial": ("RWRA",), "right_ulnar": ("RWRB",), "left_radial": ("LWRA",), "left_ulnar": ("LWRB",),
+        "head_right": ("RFHD", "RBHD"), "head_left": ("LFHD", "LBHD"), "head_front": ("LFHD", "RFHD"),
+        "head_back": ("LBHD", "RBHD"), "pelvis_right": ("RASI",), "pelvis_left": ("LASI",),
+        "pelvis_back": ("LPSI", "RPSI"), "clav": ("CLAV",), "strn": ("STRN",), "c7": ("C7",), "t10": ("T10",),
+    },
+    "pyomeca_markers.trc": {
+        "right_hand": ("INDEX",), "right_wrist": ("STYLr", "STYLu"), "right_shoulder": ("ACRO_tip",),
+        "right_radial": ("STYLr",), "right_ulnar": ("STYLu",), "pelvis_right": ("ASISr",), "pelvis_left": ("ASISl",),
+        "pelvis_back": ("PSISl", "PSISr"), "clav": ("STER",), "strn": ("XIPH",), "t10": ("T10",),
+    },
+}
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLE_EXTRAS))
+def test_samples_resolve_their_cues_head_and_pelvis(name):
+    cap = read_capture(SAMPLES / name, IngestConfig())
+    lm = landmarks.resolve(cap)
+    for key, points in SAMPLE_EXTRAS[name].items():
+        assert lm.points.get(key) == points, (name, key)
+    lt = landmarks.table(cap, lm, LandmarksConfig())
+    for key in SAMPLE_EXTRAS[name]:
+        assert lt.has(key) and lt.path(key)[1].mean() > 0.9, (name, key)
+    # Nothing else is claimed: no head for the one-arm set, no radial pair for the skeleton.
+    absent = {"cmu_13_26_direct_traffic_wave.bvh": ("right_radial", "head_left", "pelvis_back"),
+              "ktk_kinematics_tennis_serve.csv": ("right_thumb", "head", "head_top"),
+              "pyomeca_markers.trc": ("head_left", "right_thumb", "c7")}[name]
+    assert not any(lt.has(k) for k in absent)
+
+
+def test_extra_names_never_change_the_chosen_preset():
+    # The arm names of one preset with a second preset's head and radial names: the arm's preset wins,
+    # and the other's extras are not borrowed.
+    cap = _synthetic(["RSHO", "RELB", "RWRA", "RWRB", "pRightAuricularis", "pLeftAuricularis", "pBackOfHead",
+                      "pRightRadialStyloid", "pRightUlnarStyloid"])
+    lm = landmarks.resolve(cap)
+    assert lm.preset == "plug_in_gait" and lm.points["right_radial"] == ("RWRA",)
+    assert "head_left" not in lm.points

@@ -379,3 +379,45 @@ def test_dppla_and_lowpass_validate_too() -> None:
         lowpass(t, y, 8.0, 0)
     with pytest.raises(ValueError, match="finite"):
         lowpass(t, np.full((10, 3), np.inf), 8.0, 4)
+
+
+# ---------------------------------------------------------------------------------------------
+# The orientation channels, keyframed at the hand targets' times
+# ---------------------------------------------------------------------------------------------
+
+
+def test_sample_angle_unwraps_interpolates_and_marks_gaps() -> None:
+    from pipeline.subsample import sample_angle
+
+    t = np.arange(11) * 0.1
+    a = np.angle(np.exp(1j * np.linspace(2.5, 4.5, 11)))  # crosses +-pi
+    valid = np.ones(11, bool)
+    valid[6] = False
+    tq = np.array([0.0, 0.05, 0.25, 0.3, 0.55, 0.6, 0.65, 1.0, 1.2])
+    got = sample_angle(t, a, valid, tq)
+    want = np.angle(np.exp(1j * (2.5 + 2.0 * tq)))
+    ok = np.array([True, True, True, True, False, False, False, True, False])
+    assert_array_equal(np.isfinite(got), ok)
+    assert_allclose(got[ok], want[ok], atol=1e-12)
+
+
+def test_sample_rotations_slerps_and_marks_gaps() -> None:
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.anatomy import geodesic_deg
+    from pipeline.subsample import sample_rotations
+
+    t = np.arange(5) * 0.5
+    angles = np.radians([0.0, 40.0, 80.0, 120.0, 160.0])
+    axis = np.array([1.0, 2.0, 2.0]) / 3.0
+    R = Rotation.from_rotvec(angles[:, None] * axis).as_matrix()
+    valid = np.array([True, True, True, False, True])
+    R[3] = np.nan
+    tq = np.array([0.0, 0.25, 1.0, 1.25, 1.75, 2.0])
+    got = sample_rotations(t, R, valid, tq)
+    ok = np.array([True, True, True, False, False, True])
+    assert_array_equal(np.isfinite(got).all(axis=(1, 2)), ok)
+    assert np.isnan(got[~ok]).all()
+    want = Rotation.from_rotvec(np.radians(80.0 * tq)[:, None] * axis).as_matrix()
+    assert_allclose(got[ok], want[ok], atol=1e-12)
+    assert np.max(geodesic_deg(got[ok], want[ok])) < 1e-5  # arccos near 1: 1e-6 degree noise
