@@ -209,6 +209,10 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
                 # Keyframes of the orientation channels at the hand targets' times (NaN where not captured).
                 rots.append(sample_rotations(chan.time, chan.hand_rotation, chan.hand_rotation_valid, tg.times))
                 swivel.append(sample_angle(chan.time, chan.swivel, chan.swivel_valid, tg.times))
+                if chan.swivel_valid.any():
+                    tj[-1]["swivel_rad"] = swivel[-1].tolist()
+                if chan.hand_rotation_valid.any():
+                    tj[-1]["hand_rotation"] = rots[-1].tolist()
         if segs:
             has_rot = any(np.isfinite(r).any() for r in rots)
             has_sw = any(np.isfinite(a).any() for a in swivel)
