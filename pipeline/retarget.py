@@ -178,7 +178,7 @@ def _median_norm(d: np.ndarray, valid: np.ndarray) -> float:
 def _retarget_arm(
     lm: LandmarkTable, cfg: RetargetConfig, side: str, shoulder_c: np.ndarray, length_c: float,
     warnings: list[str], file: str, frames: tuple[np.ndarray, np.ndarray, str] | None,
-    chan: ArmChannels, bones: tuple[float, float, float] | None,
+    chan: ArmChannels, char_bones: tuple[float, float, float] | None,
 ) -> ArmPath:
     sh, v_sh = lm.path(f"{side}_shoulder")
     el, v_el = lm.path(f"{side}_elbow")
@@ -213,7 +213,7 @@ def _retarget_arm(
                 "turning is not removed (paths are taken relative to the shoulder in the capture's own axes)"
             )
     method = cfg.hand_path
-    if method == "chained" and bones is None:
+    if method == "chained" and char_bones is None:
         warnings.append(f"{side} arm: the character's bone lengths are unknown, so its hand path is scaled, not chained")
         method = "scaled"
     if method == "chained":
@@ -225,7 +225,7 @@ def _retarget_arm(
         valid = chan.landmarks_valid[:, k].copy()
         if not chain_hand:
             fore = chan.landmarks[:, 2] - chan.landmarks[:, 1]
-            local = local + bones[2] * fore / np.where(valid, np.linalg.norm(fore, axis=1), 1.0)[:, None]
+            local = local + char_bones[2] * fore / np.where(valid, np.linalg.norm(fore, axis=1), 1.0)[:, None]
     else:
         local = scale * rel
     local = np.array(local, dtype=np.float64)

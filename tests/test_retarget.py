@@ -327,3 +327,18 @@ def test_bvh_joint_and_point_hand_frames_agree(rel):
         R = _torso_frames(lm, side)[0]
         H = np.einsum("tji,tjk->tik", R, H)
         assert np.median(geodesic_deg(H, ch.hand_rotation)) < 6.0, side
+
+
+def test_chained_path_without_a_hand_carries_the_forearm_on():
+    src = _arm_capture(np.linspace(0.0, 1.0, 40))
+    names = [n for n in src.point_names if not n.endswith("FIN")]
+    pts = src.points[:, [src.point_names.index(n) for n in names]]
+    cap = Capture("nohand", tuple(names), pts, np.ones(pts.shape[:2], bool), src.time, 100.0, src.source)
+    rt = _channels(cap, dataclasses.replace(CFG, hand_path="chained"))
+    arm, ch = rt.arms["right"], rt.channels["right"]
+    assert arm.end == "wrist" and arm.stats["hand_path"] == "chained"
+    assert not ch.landmarks_valid[:, 3].any() and ch.landmarks_valid[:, 2].all()
+    L = ch.landmarks
+    fore = (L[:, 2] - L[:, 1]) / BONES["right"][1]
+    np.testing.assert_allclose(arm.segments[0].points, L[:, 2] + BONES["right"][2] * fore, atol=1e-12)
+    assert rt.found["right"]["hand_orientation"]["found"] is False  # no hand point: no hand frame
