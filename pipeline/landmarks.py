@@ -63,7 +63,8 @@ PRESETS: tuple[Preset, ...] = (
             # The thumb joint sits on the wrist (a zero offset): its End Site gives the direction.
             "thumb": ["{L}Thumb_End", "{L}Thumb"],
         },
-        torso={"spine": ["Spine1", "Spine"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"]},
+        torso={"spine": ["Spine1", "Spine"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"],
+               "pelvis_right": ["RightUpLeg"], "pelvis_left": ["LeftUpLeg"]},
         signature=("LowerBack", "LeftFingerBase"),
     ),
     Preset(
@@ -75,7 +76,8 @@ PRESETS: tuple[Preset, ...] = (
             "wrist": ["Hand{_L}"],
             "hand": ["Hand{_L}_End"],
         },
-        torso={"spine": ["Chest", "Spine"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"]},
+        torso={"spine": ["Chest", "Spine"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"],
+               "pelvis_right": ["UpperLeg_R"], "pelvis_left": ["UpperLeg_L"]},
     ),
     Preset(
         "bvh_standard",
@@ -88,7 +90,7 @@ PRESETS: tuple[Preset, ...] = (
             "thumb": ["{Left}HandThumb1", "{Left}Thumb1", "{L}Thumb"],
         },
         torso={"spine": ["Spine2", "Spine1", "Chest", "Spine"], "pelvis": ["Hips"], "head": ["Head"],
-               "neck": ["Neck"]},
+               "neck": ["Neck"], "pelvis_right": ["RightUpLeg"], "pelvis_left": ["LeftUpLeg"]},
     ),
     Preset(
         "bvh_collar",
@@ -99,7 +101,8 @@ PRESETS: tuple[Preset, ...] = (
             "wrist": ["{Left}Wrist"],
             "hand": ["{Left}Wrist_End"],
         },
-        torso={"spine": ["Chest2", "Chest"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"]},
+        torso={"spine": ["Chest2", "Chest"], "pelvis": ["Hips"], "head": ["Head"], "neck": ["Neck"],
+               "pelvis_right": ["RightHip"], "pelvis_left": ["LeftHip"]},
         signature=("LeftCollar",),
     ),
     Preset(

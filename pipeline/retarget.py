@@ -430,11 +430,22 @@ class _Joints:
         return self.rest[e] + np.median(local, axis=0)
 
     def heading(self) -> np.ndarray | None:
-        """``(3, 3)`` the rest pose's torso frame (its shoulders' left, world up), None without both shoulders."""
+        """``(3, 3)`` the rest pose's torso frame (its shoulders' left, world up), None without both shoulders
+        or where the rest pose does not stand upright (its spine more than 30 degrees from vertical or its
+        shoulder line from horizontal: Bandai's skeleton, whose bones all lie along X at rest), so that no
+        orientation is measured from a rest pose that is not a neutral posture."""
         ends = [self.joint(f"{s}_shoulder") for s in ("right", "left")]
         if None in ends:
             return None
-        R, ok = anatomy.frame_from_axes(self.rest[ends[1]] - self.rest[ends[0]], np.array([0.0, 0.0, 1.0]), "yz")
+        across = self.rest[ends[1]] - self.rest[ends[0]]
+        pelvis = self.joint("pelvis")
+        if pelvis is None:
+            return None
+        up, ok_up = anatomy.unit(0.5 * (self.rest[ends[0]] + self.rest[ends[1]]) - self.rest[pelvis])
+        side, ok_side = anatomy.unit(across)
+        if not (ok_up and ok_side) or up[2] < np.cos(np.radians(30.0)) or abs(side[2]) > np.sin(np.radians(30.0)):
+            return None
+        R, ok = anatomy.frame_from_axes(across, np.array([0.0, 0.0, 1.0]), "yz")
         return R if ok else None
 
 
@@ -630,13 +641,21 @@ def _body_joints(joints: _Joints):
 
 
 def _pelvis_frame(lm: LandmarkTable) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pelvis frame from its right, left and back points (front: the right-left midpoint); a skeleton's
+    hips have no back point, so there ``z`` is up from the hips' midpoint towards the spine point."""
     r, left, back = (_seen(lm, f"pelvis_{k}") for k in ("right", "left", "back"))
-    if r is None or left is None or back is None:
+    if r is None or left is None:
         return None
-    front = 0.5 * (r[0] + left[0])
-    R, ok = anatomy.pelvis_frame(np.nan_to_num(r[0]), np.nan_to_num(left[0]), np.nan_to_num(back[0]),
-                                 np.nan_to_num(front))
-    return R, ok & r[1] & left[1] & back[1]
+    mid = 0.5 * (r[0] + left[0])
+    if back is not None:
+        R, ok = anatomy.pelvis_frame(np.nan_to_num(r[0]), np.nan_to_num(left[0]), np.nan_to_num(back[0]),
+                                     np.nan_to_num(mid))
+        return R, ok & r[1] & left[1] & back[1]
+    spine = _seen(lm, "spine")
+    if spine is None:
+        return None
+    R, ok = anatomy.frame_from_axes(np.nan_to_num(left[0] - r[0]), np.nan_to_num(spine[0] - mid), "yz")
+    return R, ok & r[1] & left[1] & spine[1]
 
 
 def _head_frame(lm: LandmarkTable) -> tuple[np.ndarray, np.ndarray] | None:
