@@ -130,3 +130,31 @@ def test_report_and_compare_commands(batch):
     assert diffs["rmse_lag_m"]["diff"] == 0.0 and (out / "compare.html").is_file()
     proc = dsmc("report", str(out / "nowhere"), "--no-progress")
     assert proc.returncode == 2 and "nowhere" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("name", ["ktk_kinematics_tennis_serve.c3d", "cmu_12_01_walk.bvh", "pyomeca_markers.trc"])
+def test_prepare_keyframes_the_channels_at_the_hand_targets(name):
+    from pipeline.config import Config
+    from pipeline.run import prepare
+    from pipeline.sim.character import Character
+
+    cfg = Config()
+    ch = Character.load(cfg.character.name)
+    pr = prepare(SAMPLES / name, cfg, ch)
+    assert set(pr.channels) == set(pr.plans)
+    for side, plan in pr.plans.items():
+        chan = pr.channels[side]
+        assert len(plan.rotations) == len(plan.swivel) == len(plan.segments)
+        for (times, _), rot, sw, tj in zip(plan.segments, plan.rotations, plan.swivel, pr.targets_json[side],
+                                           strict=True):
+            assert rot.shape == (len(times), 3, 3) and sw.shape == (len(times),)
+            # The targets' times are capture frames: the keyframes are the channels at those frames.
+            idx = np.searchsorted(chan.time, times)
+            np.testing.assert_allclose(sw, chan.swivel[idx], atol=1e-12)
+            np.testing.assert_allclose(rot, chan.hand_rotation[idx], atol=1e-9)
+            assert len(tj["swivel_rad"]) == len(times) and len(tj["hand_rotation"]) == len(times)
+    assert pr.body is pr.retargeted.body and pr.body is not None
+    found = pr.retargeted.to_json()["channels"]
+    want_head = {"ktk_kinematics_tennis_serve.c3d": "points", "cmu_12_01_walk.bvh": "joints",
+                 "pyomeca_markers.trc": None}[name]
+    assert found["head"]["source"] == want_head and pr.body.sources["head"] == want_head
