@@ -513,7 +513,7 @@ def _arm_channels(lm: LandmarkTable, side: str, shoulder_c: np.ndarray, bones: t
     else:
         v_H = v_H & v_R
         H = np.where(v_H[:, None, None], H, np.nan)
-    return ArmChannels(side, t.copy(), L, ok, sw, v_sw, H, v_H, cue, source)
+    return ArmChannels(side, *_frozen(t.copy(), L, ok, sw, v_sw, H, v_H), cue, source)
 
 
 def _hand_rotation(lm: LandmarkTable, side: str, joints: _Joints | None
@@ -610,7 +610,17 @@ def _body_channels(lm: LandmarkTable, frames: tuple[np.ndarray, np.ndarray, str]
         return np.where(v[:, None, None], R, np.nan), np.asarray(v, bool), src
 
     (tR, tv, ts), (hR, hv, hs) = part(torso), part(head)
-    return BodyChannels(lm.time.copy(), tR, tv, hR, hv, {"torso": ts, "head": hs})
+    return BodyChannels(*_frozen(lm.time.copy(), tR, tv.copy(), hR, hv.copy()), {"torso": ts, "head": hs})
+
+
+def _frozen(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The channels' arrays, read-only (as every array handed on between stages)."""
+    out = []
+    for a in arrays:
+        a = np.array(a)  # owned, so that no caller's array is frozen
+        a.flags.writeable = False
+        out.append(a)
+    return tuple(out)
 
 
 def _body_joints(joints: _Joints):
