@@ -491,6 +491,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             line = f"{r['capture']:<{width}}  {'skipped' if r.get('skipped') else r['status']:<7}"
             for m, arms in r.get("results", {}).items():
                 for side, v in arms.items():
+                    if side == "body":  # the whole body's metrics beside the arms
+                        mpjpe = v.get("mpjpe_mm")
+                        line += f"  {m}/body: mpjpe {mpjpe:.1f} mm" if mpjpe is not None else ""
+                        continue
                     rel = v.get("rmse_lag_rel")
                     line += (
                         f"  {m}/{side}: rmse_lag {100 * rel:.1f}% L, {v['targets_reached']}/{v['targets']} targets"

@@ -1,18 +1,23 @@
-"""How closely a simulated end-point path follows the captured one (dsmc.md 6.2).
+"""How closely the simulated character follows the capture: its end-point paths (dsmc.md 6.2), and its
+whole upper body's posture (elbow swivel, hand orientation, landmarks, torso, head, self-penetration).
 
-Arrays: times ``(N,)`` s on the capture's clock; points ``(N, 3)`` m in the character's world frame.
-The captured path is compared at its own sample times, with the simulated path (recorded at a fixed
-rate) interpolated linearly there.
+Arrays: times ``(N,)`` s on the capture's clock; points ``(N, 3)`` m in the character's world frame
+(the torso-fixed frame for the posture). The captured path is compared at its own sample times, with
+the simulated path (recorded at a fixed rate) interpolated linearly there; the posture likewise at the
+capture's frames inside the simulated span (:func:`arm_posture_metrics`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
+from pipeline import anatomy
+from pipeline.canonical.channels import ARM_LANDMARKS, ArmChannels, BodyChannels
 from pipeline.signal_filters import zero_phase_lowpass
 
 DERIVATIVE_FILTER_ORDER = 4
@@ -366,3 +371,131 @@ def shape_metrics(
         "speed_corr": corr_num / corr_den if corr_den else math.nan,
         "peak_speed_ratio": float(np.median(peaks)) if peaks else math.nan,
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# The upper body's posture: swivel, hand orientation, landmarks, torso, head, penetration
+# ---------------------------------------------------------------------------------------------
+
+PENETRATION_LIMIT_M = 0.005
+"""A recorded frame counts as penetrating where two bodies overlap deeper than this, m."""
+
+BODY = "body"
+"""The key of the whole-body metrics beside the arms in ``results.<method>``."""
+
+
+def in_span(ch: ArmChannels | BodyChannels, t0: float, t1: float) -> ArmChannels | BodyChannels:
+    """The frames of ``ch`` whose capture time lies in ``[t0, t1]`` s (the simulated span)."""
+    keep = (ch.time >= t0) & (ch.time <= t1)
+    if isinstance(ch, ArmChannels):
+        return replace(ch, time=ch.time[keep], landmarks=ch.landmarks[keep], landmarks_valid=ch.landmarks_valid[keep],
+                       swivel=ch.swivel[keep], swivel_valid=ch.swivel_valid[keep],
+                       hand_rotation=ch.hand_rotation[keep], hand_rotation_valid=ch.hand_rotation_valid[keep])
+    return replace(ch, time=ch.time[keep], torso=ch.torso[keep], torso_valid=ch.torso_valid[keep],
+                   head=ch.head[keep], head_valid=ch.head_valid[keep])
+
+
+def _same_clock(cap: ArmChannels | BodyChannels, sim: ArmChannels | BodyChannels) -> None:
+    if cap.time.shape != sim.time.shape or not np.allclose(cap.time, sim.time, rtol=0.0, atol=1e-9):
+        raise ValueError(f"the simulated figure ({len(sim.time)} frames) is not on the capture's clock "
+                         f"({len(cap.time)} frames): take the capture's frames in the span first (in_span)")
+
+
+def _median(x: np.ndarray) -> float | None:
+    return float(np.median(x)) if len(x) else None
+
+
+def _rms(x: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(x * x))) if len(x) else None
+
+
+def arm_posture_metrics(cap: ArmChannels | None, sim: ArmChannels | None) -> dict[str, Any]:
+    """One arm's posture against the capture's channels, frame by frame on the capture's clock.
+
+    Args:
+        cap: the capture's retargeted channels (:class:`ArmChannels`, torso-fixed frame), only the frames
+            inside the simulated span (:func:`in_span`); None where the capture lacks the arm.
+        sim: the character's own, at the same times (:func:`pipeline.sim.figure.figure_at`).
+
+    Returns a JSON-ready dict: ``swivel_deg_median``, ``swivel_deg_rms`` (the elbow's swivel error,
+    wrapped to [0, 180] deg, over the frames where both swivels are defined); ``hand_orientation_deg_median``,
+    ``hand_orientation_deg_rms`` (the geodesic angle between the hand frames, deg, where both are valid);
+    ``landmark_error_mm``: per landmark (:data:`ARM_LANDMARKS`) the median distance, mm. The simulation
+    is compared synchronously (no time shift). A metric with no frame to compare (the capture lacks its
+    channel) is None, never 0.
+    """
+    out: dict[str, Any] = {"swivel_deg_median": None, "swivel_deg_rms": None, "hand_orientation_deg_median": None,
+                           "hand_orientation_deg_rms": None, "landmark_error_mm": {k: None for k in ARM_LANDMARKS}}
+    if cap is None or sim is None:
+        return out
+    _same_clock(cap, sim)
+    ok = cap.swivel_valid & sim.swivel_valid
+    sw = anatomy.wrapped_deg(sim.swivel[ok], cap.swivel[ok])
+    out["swivel_deg_median"], out["swivel_deg_rms"] = _median(sw), _rms(sw)
+    ok = cap.hand_rotation_valid & sim.hand_rotation_valid
+    ang = anatomy.geodesic_deg(sim.hand_rotation[ok], cap.hand_rotation[ok])
+    out["hand_orientation_deg_median"], out["hand_orientation_deg_rms"] = _median(ang), _rms(ang)
+    err = _landmark_errors(cap, sim)
+    for k, name in enumerate(ARM_LANDMARKS):
+        e = err[:, k]
+        med = _median(e[np.isfinite(e)])
+        out["landmark_error_mm"][name] = None if med is None else 1000.0 * med
+    return out
+
+
+def _landmark_errors(cap: ArmChannels, sim: ArmChannels) -> np.ndarray:
+    """``(T, 4)`` m, the distance of each landmark, NaN where either side lacks it."""
+    ok = cap.landmarks_valid & sim.landmarks_valid
+    d = np.linalg.norm(np.where(ok[..., None], sim.landmarks - cap.landmarks, np.nan), axis=-1)
+    return np.where(ok, d, np.nan)
+
+
+def body_metrics(
+    cap_arms: dict[str, ArmChannels], sim_arms: dict[str, ArmChannels],
+    cap_body: BodyChannels | None, sim_body: BodyChannels | None, penetration_m: np.ndarray | None,
+) -> dict[str, Any]:
+    """The whole upper body against the capture, on the capture's clock (the frames in the simulated span).
+
+    Args:
+        cap_arms, sim_arms: side -> :class:`ArmChannels`, as for :func:`arm_posture_metrics` (every arm
+            of the capture with landmarks counts, on the same clock).
+        cap_body, sim_body: the torso relative to the pelvis and the head relative to the torso
+            (:class:`BodyChannels`); None where the capture has neither.
+        penetration_m: ``(S,)`` m, per recorded simulation frame the deepest body-body penetration
+            (0 where none), or None where the simulation did not measure it.
+
+    Returns a JSON-ready dict: ``mpjpe_mm`` (per frame the mean distance over the arms' valid landmarks,
+    shoulder, elbow, wrist and hand, on the character's bone lengths in the torso-fixed frame; its mean
+    over the frames with any, mm); ``torso_deg_median`` and ``head_deg_median`` (geodesic angles, deg,
+    over the valid frames); ``penetration_frames_frac`` (the share of recorded frames penetrating deeper
+    than :data:`PENETRATION_LIMIT_M`) and ``penetration_max_mm``. What cannot be compared is None, never 0.
+    """
+    out: dict[str, Any] = {"mpjpe_mm": None, "torso_deg_median": None, "head_deg_median": None,
+                           "penetration_frames_frac": None, "penetration_max_mm": None}
+    errs = []
+    for side, cap in cap_arms.items():
+        if side in sim_arms:
+            _same_clock(cap, sim_arms[side])
+            errs.append(_landmark_errors(cap, sim_arms[side]))
+    if errs:
+        e = np.concatenate(errs, axis=1)
+        any_ = np.isfinite(e).any(axis=1)
+        if any_.any():
+            out["mpjpe_mm"] = 1000.0 * float(np.mean(np.nanmean(e[any_], axis=1)))
+    if cap_body is not None and sim_body is not None:
+        _same_clock(cap_body, sim_body)
+        for key in ("torso", "head"):
+            ok = getattr(cap_body, f"{key}_valid") & getattr(sim_body, f"{key}_valid")
+            out[f"{key}_deg_median"] = _median(anatomy.geodesic_deg(getattr(sim_body, key)[ok], getattr(cap_body, key)[ok]))
+    out.update(penetration_metrics(penetration_m))
+    return out
+
+
+def penetration_metrics(penetration_m: np.ndarray | None) -> dict[str, float | None]:
+    """``penetration_frames_frac`` and ``penetration_max_mm`` of ``(S,)`` per-frame penetration depths, m
+    (both None for None or no frame)."""
+    if penetration_m is None or len(penetration_m) == 0:
+        return {"penetration_frames_frac": None, "penetration_max_mm": None}
+    p = np.asarray(penetration_m, dtype=np.float64)
+    return {"penetration_frames_frac": float(np.mean(p > PENETRATION_LIMIT_M)),
+            "penetration_max_mm": 1000.0 * float(np.max(p))}

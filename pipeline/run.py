@@ -5,7 +5,9 @@ Per capture, in ``OUT/<capture>/``:
 
 * ``metrics.json``: ``capture``, ``file``, ``status`` (``ok`` | ``failed``), ``error``, ``frames``,
   ``duration_s``, and ``results.<method>.<arm>`` with the path and via-point metrics
-  (:func:`pipeline.metrics.arm_metrics`), plus what each stage reported;
+  (:func:`pipeline.metrics.arm_metrics`) and the arm's posture (:func:`pipeline.metrics.arm_posture_metrics`),
+  ``results.<method>.body`` with the whole body's (:func:`pipeline.metrics.body_metrics`), plus what
+  each stage reported;
 * ``track.mcap``: body transforms, captured and simulated end-point paths and targets (Foxglove);
 * ``track.npz``: the recorded arrays (schema ``dsmc.track``), from which the report is drawn;
 * ``targets.json``: the retargeted, sub-sampled targets per arm and segment.
@@ -26,7 +28,7 @@ import re
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +36,8 @@ import numpy as np
 
 from pipeline import landmarks, metrics, provenance
 from pipeline.canonical import (
+    ArmChannels,
+    BodyChannels,
     BodyTree,
     LandmarkTable,
     MethodTrack,
@@ -49,11 +53,17 @@ from pipeline.export.motion import export_capture
 from pipeline.ingest import expand_inputs, ingest_one
 from pipeline.provenance import readable_sha256, versions
 from pipeline.sim.bodies import body_tree, posed
+from pipeline.sim.figure import FigureSpec, figure_at, figure_spec
 
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
     "speed_corr", "peak_speed_ratio", "sim_sparc", "sim_power_law_beta", "torque_rms_nm",
 )
+"""``summary.csv``'s path metrics, per method and arm (``<method>_<arm>_<metric>``)."""
+SUMMARY_POSTURE = ("swivel_deg_median", "hand_orientation_deg_median")
+"""``summary.csv``'s posture metrics, per method and arm, after the path metrics."""
+SUMMARY_BODY = ("mpjpe_mm", "torso_deg_median", "head_deg_median", "penetration_max_mm")
+"""``summary.csv``'s whole-body metrics, per method (``<method>_body_<metric>``)."""
 
 
 # Names a capture folder must not take: the run's own files and folders in OUT.
@@ -115,7 +125,14 @@ class _Stages:
         self.character = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
         self._model = None
         self._tree = None
+        self._figure: FigureSpec | None = None
         self.learn_info: dict[str, Any] = {}
+
+    def figure_spec(self) -> FigureSpec:
+        """Where the character's anatomical points sit (:func:`pipeline.sim.figure.figure_spec`), made once."""
+        if self._figure is None:
+            self._figure = figure_spec(self.character)
+        return self._figure
 
     def body_tree(self) -> BodyTree:
         """The character's moving bodies (:func:`pipeline.sim.bodies.body_tree`), made once, for the exports."""
@@ -141,7 +158,12 @@ class _Stages:
 
 @dataclass
 class Prepared:
-    """A capture taken through ingest, retarget and subsample (everything before the simulation)."""
+    """A capture taken through ingest, retarget and subsample (everything before the simulation).
+
+    ``channels``: side -> the arm's retargeted channels beyond its hand path (an arm the capture lacks
+    is absent); ``body``: the torso's and head's (None where the capture has neither). Both on the
+    capture's clock, in the character's torso-fixed frame (:mod:`pipeline.canonical.channels`).
+    """
 
     capture: Any
     landmarks: LandmarkTable
@@ -151,6 +173,8 @@ class Prepared:
     subsample: dict[str, list[dict[str, Any]]]
     targets_json: dict[str, list[dict[str, list]]]
     timings: dict[str, float]
+    channels: dict[str, ArmChannels] = field(default_factory=dict)
+    body: BodyChannels | None = None
 
 
 def prepare(path: Path, cfg: Config, ch) -> Prepared:
@@ -242,6 +266,10 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
             )
             for side in plans
         }
+        posture, body = _posture_metrics(res, pr, ch, st.figure_spec())
+        for side in plans:
+            results[method][side].update(posture[side])
+        results[method][metrics.BODY] = body
         timings[f"metrics_{method}_s"] = time.perf_counter() - t
     # The capture's own movement, to compare with the simulated paths' (smoothness, the power law).
     capture_movement = {side: metrics.path_movement(captured[side]) for side in plans}
@@ -290,6 +318,26 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         "sha256": capture.source.sha256,
     }
     return out
+
+
+def _posture_metrics(res, pr: Prepared, ch, spec: FigureSpec) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """One method's posture metrics per arm of the plans, and the whole body's, at the capture's frames
+    inside the simulated span (the character's figure from its recorded joint path, no time shift)."""
+    clock = next((c.time for c in pr.channels.values()), pr.body.time if pr.body is not None else None)
+    cap_arms: dict[str, ArmChannels] = {}
+    sim_arms: dict[str, ArmChannels] = {}
+    cap_body = sim_body = None
+    if clock is not None and len(res.times) > 1:
+        t0, t1 = float(res.times[0]), float(res.times[-1])
+        t = clock[(clock >= t0) & (clock <= t1)]
+        cues = {s: c.radial_cue for s, c in pr.channels.items()}
+        sim_arms, sim_body = figure_at(ch, spec, res.times, res.q, t, cues)
+        cap_arms = {s: metrics.in_span(c, t0, t1) for s, c in pr.channels.items()}
+        cap_body = metrics.in_span(pr.body, t0, t1) if pr.body is not None else None
+    per_arm = {s: metrics.arm_posture_metrics(cap_arms.get(s), sim_arms.get(s)) for s in pr.plans}
+    # TrackResult.penetration_m comes with self-collision (the sim's work); until then: not measured.
+    body = metrics.body_metrics(cap_arms, sim_arms, cap_body, sim_body, getattr(res, "penetration_m", None))
+    return per_arm, body
 
 
 def _record(capture, table: LandmarkTable, tracks: dict, captured: dict, plans: dict, ch) -> TrackRecord:
@@ -384,12 +432,23 @@ def subsample_batch(
     return rows
 
 
+def _csv_value(v: Any) -> Any:
+    return "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else (
+        f"{v:.6g}" if isinstance(v, float) else v)
+
+
 def write_summary(out_dir: Path, rows: list[dict[str, Any]]) -> None:
+    """``summary.csv``: a row per input; per method and arm :data:`SUMMARY_METRICS`, then per method and
+    arm :data:`SUMMARY_POSTURE` and per method :data:`SUMMARY_BODY` (empty where null)."""
     cfg_methods = sorted({m for r in rows for m in r.get("results", {})}, key=lambda m: METHODS.index(m))
     fields = ["capture", "file", "status", "error", "frames", "duration_s"]
     for m in cfg_methods or list(METHODS):
         for s in ("left", "right"):
             fields += [f"{m}_{s}_{k}" for k in SUMMARY_METRICS]
+    for m in cfg_methods or list(METHODS):
+        for s in ("left", "right"):
+            fields += [f"{m}_{s}_{k}" for k in SUMMARY_POSTURE]
+        fields += [f"{m}_{metrics.BODY}_{k}" for k in SUMMARY_BODY]
     fields.append("seconds")
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n", extrasaction="ignore")
@@ -398,10 +457,9 @@ def write_summary(out_dir: Path, rows: list[dict[str, Any]]) -> None:
         row = {k: r.get(k, "") for k in ("capture", "file", "status", "error", "frames", "duration_s", "seconds")}
         for m, arms in r.get("results", {}).items():
             for s, vals in arms.items():
-                for k in SUMMARY_METRICS:
-                    v = vals.get(k)
-                    row[f"{m}_{s}_{k}"] = "" if v is None or (isinstance(v, float) and not math.isfinite(v)) else (
-                        f"{v:.6g}" if isinstance(v, float) else v)
+                keys = SUMMARY_BODY if s == metrics.BODY else SUMMARY_METRICS + SUMMARY_POSTURE
+                for k in keys:
+                    row[f"{m}_{s}_{k}"] = _csv_value(vals.get(k))
         for k in ("duration_s", "seconds"):
             if isinstance(row.get(k), float):
                 row[k] = f"{row[k]:.3f}"
