@@ -151,12 +151,12 @@ def test_posture_metrics_are_zero_against_the_characters_own_figure(walk_run):
     assert set(per_arm) == set(pr.plans) == {"left", "right"}
     for s, m in per_arm.items():
         for key in ("swivel_deg_median", "swivel_deg_rms", "hand_orientation_deg_median", "hand_orientation_deg_rms"):
-            assert m[key] == pytest.approx(0.0, abs=1e-6), (s, key)
+            assert m[key] == pytest.approx(0.0, abs=1e-5), (s, key)  # arccos resolves ~1e-6 deg near 0
         assert set(m["landmark_error_mm"]) == set(ARM_LANDMARKS)
         assert all(v == pytest.approx(0.0, abs=1e-6) for v in m["landmark_error_mm"].values())
     assert whole["mpjpe_mm"] == pytest.approx(0.0, abs=1e-6)
-    assert whole["torso_deg_median"] == pytest.approx(0.0, abs=1e-6)
-    assert whole["head_deg_median"] == pytest.approx(0.0, abs=1e-6)
+    assert whole["torso_deg_median"] == pytest.approx(0.0, abs=1e-5)
+    assert whole["head_deg_median"] == pytest.approx(0.0, abs=1e-5)
     assert whole["penetration_frames_frac"] is None and whole["penetration_max_mm"] is None  # not measured
 
     # a known error: every captured elbow 20 mm forward, the right hand turned 10 degrees about its own
@@ -173,7 +173,7 @@ def test_posture_metrics_are_zero_against_the_characters_own_figure(walk_run):
     assert per_arm["left"]["swivel_deg_median"] == pytest.approx(math.degrees(0.2), abs=1e-6)
     assert per_arm["right"]["hand_orientation_deg_median"] == pytest.approx(10.0, abs=1e-6)
     assert per_arm["right"]["hand_orientation_deg_rms"] == pytest.approx(10.0, abs=1e-6)
-    assert per_arm["left"]["hand_orientation_deg_median"] == pytest.approx(0.0, abs=1e-6)
+    assert per_arm["left"]["hand_orientation_deg_median"] == pytest.approx(0.0, abs=1e-5)
     assert whole["mpjpe_mm"] == pytest.approx(20.0 / 8, abs=1e-6)  # one of the two arms' eight landmarks
 
 

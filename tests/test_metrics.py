@@ -116,3 +116,131 @@ def test_arm_metrics_report_shape_smoothness_and_effort():
     assert m["speed_corr"] > 0.99 and m["peak_speed_ratio"] == pytest.approx(1.0, abs=0.02)
     assert m["torque_rms_nm"] == pytest.approx(math.sqrt((100 + 400) / 2))
     assert m["torque_saturation_frac"] == pytest.approx(0.5)
+
+
+# ------------------------------------------------------------------------------ the upper body's posture
+
+
+def _arm(T=5, seed=0, **over):
+    """Synthetic channels of one arm on a 100 Hz clock: points in a plausible layout, frames orthonormal."""
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.canonical import ArmChannels
+
+    rng = np.random.default_rng(seed)
+    lm = np.array([[0.0, -0.2, 1.4], [0.05, -0.25, 1.12], [0.25, -0.25, 1.0], [0.33, -0.25, 0.98]])
+    lm = lm + 0.01 * rng.normal(size=(T, 4, 3))
+    kw = dict(side="right", time=np.arange(T) / 100.0, landmarks=lm, landmarks_valid=np.ones((T, 4), bool),
+              swivel=rng.uniform(-3, 3, T), swivel_valid=np.ones(T, bool),
+              hand_rotation=Rotation.random(T, random_state=seed).as_matrix(), hand_rotation_valid=np.ones(T, bool),
+              radial_cue="pair")
+    kw.update(over)
+    return ArmChannels(**kw)
+
+
+def _body(T=5, seed=0, **over):
+    from scipy.spatial.transform import Rotation
+
+    from pipeline.canonical import BodyChannels
+
+    kw = dict(time=np.arange(T) / 100.0, torso=Rotation.random(T, random_state=seed).as_matrix(),
+              torso_valid=np.ones(T, bool), head=Rotation.random(T, random_state=seed + 1).as_matrix(),
+              head_valid=np.ones(T, bool), sources={"torso": "points", "head": "points"})
+    kw.update(over)
+    return BodyChannels(**kw)
+
+
+def test_posture_metrics_known_errors():
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    cap = _arm()
+    same = metrics.arm_posture_metrics(cap, cap)
+    # geodesic_deg's arccos of the trace resolves about 1e-6 degrees near 0
+    assert same == {"swivel_deg_median": 0.0, "swivel_deg_rms": 0.0,
+                    "hand_orientation_deg_median": pytest.approx(0.0, abs=1e-5),
+                    "hand_orientation_deg_rms": pytest.approx(0.0, abs=1e-5),
+                    "landmark_error_mm": {"shoulder": 0.0, "elbow": 0.0, "wrist": 0.0, "hand": 0.0}}
+    # swivel off by 2, 2, 2, 4, 4 degrees (wrapped across +-180 for one frame); the hand turned 3, 3, 3, 6, 6
+    off = np.radians([2.0, 2.0, 2.0, 4.0, 4.0])
+    sw = cap.swivel.copy()
+    sw[0] = np.pi - 0.01
+    cap = dataclasses.replace(cap, swivel=sw)
+    sim_sw = sw + off
+    sim_sw[0] = -np.pi + (off[0] - 0.01)  # the same angle, wrapped
+    turns = Rotation.from_rotvec(np.radians([3.0, 3.0, 3.0, 6.0, 6.0])[:, None] * np.array([0.6, 0.0, 0.8])).as_matrix()
+    lm = cap.landmarks.copy()
+    lm[:, 3] += np.array([0.0, 0.003, 0.004])  # the hand 5 mm off
+    lm[:, 1] += np.array([[0.01, 0, 0], [0.01, 0, 0], [0.03, 0, 0], [0.03, 0, 0], [0.03, 0, 0]])  # elbow 10/30 mm
+    sim = dataclasses.replace(cap, swivel=sim_sw, hand_rotation=cap.hand_rotation @ turns, landmarks=lm)
+    m = metrics.arm_posture_metrics(cap, sim)
+    assert m["swivel_deg_median"] == pytest.approx(2.0) and m["swivel_deg_rms"] == pytest.approx(math.sqrt(44 / 5))
+    assert m["hand_orientation_deg_median"] == pytest.approx(3.0)
+    assert m["hand_orientation_deg_rms"] == pytest.approx(math.sqrt((3 * 9 + 2 * 36) / 5))
+    assert m["landmark_error_mm"]["hand"] == pytest.approx(5.0)
+    assert m["landmark_error_mm"]["elbow"] == pytest.approx(30.0)
+    assert m["landmark_error_mm"]["shoulder"] == 0.0
+    body = metrics.body_metrics({"right": cap}, {"right": sim}, None, None, None)
+    per_frame = (np.array([10.0, 10.0, 30.0, 30.0, 30.0]) + 5.0) / 4
+    assert body["mpjpe_mm"] == pytest.approx(per_frame.mean())
+
+
+def test_posture_metrics_null_where_the_capture_lacks_a_channel():
+    import dataclasses
+
+    T = 5
+    cap = _arm(T)
+    none = metrics.arm_posture_metrics(None, cap)
+    assert none["swivel_deg_median"] is None and none["landmark_error_mm"]["elbow"] is None
+    blind = dataclasses.replace(cap, swivel_valid=np.zeros(T, bool), hand_rotation_valid=np.zeros(T, bool),
+                                radial_cue=None, landmarks_valid=np.zeros((T, 4), bool) | [True, False, False, False])
+    m = metrics.arm_posture_metrics(blind, cap)
+    assert m["swivel_deg_median"] is None and m["swivel_deg_rms"] is None
+    assert m["hand_orientation_deg_median"] is None and m["hand_orientation_deg_rms"] is None
+    assert m["landmark_error_mm"] == {"shoulder": 0.0, "elbow": None, "wrist": None, "hand": None}
+    # a frame where only some landmarks are valid counts its valid ones; one with none does not count
+    lm = cap.landmarks.copy()
+    lm[:, 0] += [0.004, 0.0, 0.0]
+    lm[:, 2] += [0.0, 0.0, 0.008]
+    valid = np.ones((T, 4), bool)
+    valid[0] = False
+    valid[1, 2] = False
+    part = dataclasses.replace(cap, landmarks_valid=valid)
+    body = metrics.body_metrics({"right": part}, {"right": dataclasses.replace(cap, landmarks=lm)}, None, None,
+                                np.zeros(0))
+    assert body["mpjpe_mm"] == pytest.approx((4.0 / 3 + 3 * 12.0 / 4) / 4)
+    assert body["torso_deg_median"] is None and body["head_deg_median"] is None
+    assert body["penetration_frames_frac"] is None and body["penetration_max_mm"] is None
+    assert metrics.body_metrics({}, {}, None, None, None)["mpjpe_mm"] is None
+
+
+def test_body_metrics_torso_head_and_penetration():
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    T = 5
+    cap = _body(T)
+    tilt = Rotation.from_rotvec([[0.0, math.radians(4.0), 0.0]] * T).as_matrix()
+    sim = dataclasses.replace(cap, torso=cap.torso @ tilt, head=np.einsum("ij,fjk->fik", tilt[0], cap.head))
+    head_valid = np.array([True, False, False, False, False])
+    cap = dataclasses.replace(cap, head_valid=head_valid)
+    m = metrics.body_metrics({}, {}, cap, sim, np.array([0.0, 0.001, 0.0051, 0.0049, 0.02, 0.0]))
+    assert m["torso_deg_median"] == pytest.approx(4.0) and m["head_deg_median"] == pytest.approx(4.0)
+    assert m["penetration_frames_frac"] == pytest.approx(2 / 6) and m["penetration_max_mm"] == pytest.approx(20.0)
+    none = dataclasses.replace(cap, torso_valid=np.zeros(T, bool), head_valid=np.zeros(T, bool))
+    m = metrics.body_metrics({}, {}, none, sim, np.zeros(3))
+    assert m["torso_deg_median"] is None and m["head_deg_median"] is None
+    assert m["penetration_frames_frac"] == 0.0 and m["penetration_max_mm"] == 0.0
+
+
+def test_posture_metrics_take_the_capture_frames_inside_the_simulated_span():
+    cap = _arm(10)
+    inside = metrics.in_span(cap, 0.025, 0.065)
+    assert np.allclose(inside.time, [0.03, 0.04, 0.05, 0.06]) and inside.landmarks.shape == (4, 4, 3)
+    np.testing.assert_array_equal(inside.hand_rotation, cap.hand_rotation[3:7])
+    body = metrics.in_span(_body(10), 0.025, 0.065)
+    assert body.torso.shape == (4, 3, 3) and body.sources == {"torso": "points", "head": "points"}
+    with pytest.raises(ValueError, match="capture's clock"):
+        metrics.arm_posture_metrics(cap, inside)
