@@ -472,16 +472,21 @@ def body_metrics(
     """
     out: dict[str, Any] = {"mpjpe_mm": None, "torso_deg_median": None, "head_deg_median": None,
                            "penetration_frames_frac": None, "penetration_max_mm": None}
-    errs = []
+    times, errs = [], []
     for side, cap in cap_arms.items():
         if side in sim_arms:
             _same_clock(cap, sim_arms[side])
-            errs.append(_landmark_errors(cap, sim_arms[side]))
+            times.append(np.repeat(cap.time, 4))
+            errs.append(_landmark_errors(cap, sim_arms[side]).ravel())
     if errs:
-        e = np.concatenate(errs, axis=1)
-        any_ = np.isfinite(e).any(axis=1)
-        if any_.any():
-            out["mpjpe_mm"] = 1000.0 * float(np.mean(np.nanmean(e[any_], axis=1)))
+        # Frames are matched by their time, so arms on clocks of their own still pool per frame.
+        t, e = np.concatenate(times), np.concatenate(errs)
+        ok = np.isfinite(e)
+        frames, inverse = np.unique(t[ok], return_inverse=True)
+        if len(frames):
+            total = np.bincount(inverse, weights=e[ok], minlength=len(frames))
+            count = np.bincount(inverse, minlength=len(frames))
+            out["mpjpe_mm"] = 1000.0 * float(np.mean(total / count))
     if cap_body is not None and sim_body is not None:
         _same_clock(cap_body, sim_body)
         for key in ("torso", "head"):

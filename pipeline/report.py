@@ -44,10 +44,22 @@ THUMBNAIL = "thumbnail.png"
 VIDEOS = (("video.webm", "video/webm"), ("video.mp4", "video/mp4"))
 # The metrics shown per method and arm in the index and in the terminal comparison.
 MAIN_METRICS = ("rmse_lag_rel", "rmse_lag_m", "lag_s", "targets_reached")
+# The index's further columns: per method and arm the posture, per method the whole body (label, unit).
+INDEX_POSTURE = (("swivel_deg_median", "swivel", "° median"), ("hand_orientation_deg_median", "hand orient.", "° median"))
+INDEX_BODY = (("mpjpe_mm", "MPJPE", "mm"), ("torso_deg_median", "torso", "° median"),
+              ("head_deg_median", "head", "° median"), ("penetration_max_mm", "penetration", "max mm"))
+BODY = "body"
+"""``results.<method>.body``: the whole body's metrics beside the arms (pipeline.metrics.BODY)."""
+# Shown on a capture's page even where null everywhere (the capture lacks the channel: "—").
+_POSTURE_KEYS = {"swivel_deg_median", "swivel_deg_rms", "hand_orientation_deg_median", "hand_orientation_deg_rms",
+                 "landmark_error_mm"}
 # Which way is better, for colouring differences: -1 lower is better, +1 higher is better.
 _BETTER = {"rmse_m": -1, "rmse_lag_m": -1, "rmse_lag_rel": -1, "max_error_m": -1, "via_error_mean_m": -1,
            "via_error_max_m": -1, "dtw_m": -1, "frechet_m": -1, "torque_saturation_frac": -1,
-           "targets_reached": 1, "targets_reached_frac": 1, "targets_within_1pct": 1, "speed_corr": 1}
+           "targets_reached": 1, "targets_reached_frac": 1, "targets_within_1pct": 1, "speed_corr": 1,
+           "swivel_deg_median": -1, "swivel_deg_rms": -1, "hand_orientation_deg_median": -1,
+           "hand_orientation_deg_rms": -1, "landmark_error_mm": -1, "mpjpe_mm": -1, "torso_deg_median": -1,
+           "head_deg_median": -1, "penetration_frames_frac": -1, "penetration_max_mm": -1}
 
 _env = None
 
@@ -197,18 +209,39 @@ def _load_run(run_dir: Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     return manifest, captures
 
 
+def _flat(vals: Mapping[str, Any]) -> dict[str, Any]:
+    """One group's metrics with a nested table of numbers (``landmark_error_mm``) as ``key.sub`` entries."""
+    out: dict[str, Any] = {}
+    for k, v in vals.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{sub}": x for sub, x in v.items() if _is_number(x) or x is None})
+        else:
+            out[k] = v
+    return out
+
+
 def _results(m: Mapping[str, Any]) -> dict[str, dict[str, dict[str, Any]]]:
-    """``results.<method>.<arm>`` as nested dicts, whatever was malformed dropped."""
+    """``results.<method>.<arm>`` as nested dicts (nested tables flattened, :func:`_flat`), whatever was
+    malformed dropped; the whole body's metrics (``results.<method>.body``) are :func:`_body_results`'."""
     out: dict[str, dict[str, dict[str, Any]]] = {}
     res = m.get("results")
     if not isinstance(res, dict):
         return out
     for method, arms in res.items():
         if isinstance(arms, dict):
-            good = {arm: vals for arm, vals in arms.items() if isinstance(vals, dict)}
+            good = {arm: _flat(vals) for arm, vals in arms.items() if isinstance(vals, dict) and arm != BODY}
             if good:
                 out[str(method)] = good
     return out
+
+
+def _body_results(m: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """``results.<method>.body`` per method, whatever was malformed dropped."""
+    res = m.get("results")
+    if not isinstance(res, dict):
+        return {}
+    return {str(method): dict(arms[BODY]) for method, arms in res.items()
+            if isinstance(arms, dict) and isinstance(arms.get(BODY), dict)}
 
 
 def _ordered(keys: Iterable[str], order: tuple[str, ...]) -> list[str]:
@@ -225,10 +258,13 @@ def _status(m: Mapping[str, Any]) -> str:
 
 
 def _unit(key: str) -> str:
+    key = key.split(".")[0]  # a nested table's entry (landmark_error_mm.elbow) has its table's unit
     if key.endswith("_rel") or key.endswith("_frac"):
         return "%"
-    if key.endswith("_m"):
+    if key.endswith("_m") or key.endswith("_mm"):
         return "mm"
+    if "_deg" in key:
+        return "°"
     if key.endswith("_s") or key == "seconds":
         return "s"
     if key.endswith("_hz"):
@@ -241,7 +277,8 @@ def _unit(key: str) -> str:
 
 
 def fmt_value(key: str, v: Any, *, signed: bool = False, unit: bool = True) -> str:
-    """A metric value for people: metres in mm, ``_rel``/``_frac`` in %, seconds to the ms; ``—`` for none."""
+    """A metric value for people: metres in mm (``_mm`` values as they are), ``_rel``/``_frac`` in %, degrees
+    and mm to 0.1, seconds to the ms; ``—`` for none."""
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "—"
     if isinstance(v, bool):
@@ -253,7 +290,9 @@ def fmt_value(key: str, v: Any, *, signed: bool = False, unit: bool = True) -> s
     if u == "%":
         text = f"{100 * v:{sign}.2f}"
     elif u == "mm":
-        text = f"{1000 * v:{sign}.1f}"
+        text = f"{(1 if key.split('.')[0].endswith('_mm') else 1000) * v:{sign}.1f}"
+    elif u == "°":
+        text = f"{v:{sign}.1f}"
     elif u == "s":
         text = f"{v:{sign}.3f}"
     elif isinstance(v, int):
@@ -263,7 +302,7 @@ def fmt_value(key: str, v: Any, *, signed: bool = False, unit: bool = True) -> s
     if signed and text.lstrip("+-").strip("0.") == "":  # +0.00 and -0.00 read as 0
         text = text.lstrip("+-")
     text = text.replace("-", "\u2212")
-    return f"{text} {u}" if unit and u else text
+    return (f"{text}{u}" if u == "°" else f"{text} {u}") if unit and u else text
 
 
 def _fact(key: str, v: Any) -> str:
@@ -281,6 +320,7 @@ def _fact(key: str, v: Any) -> str:
 
 def _tone(key: str, diff: Any) -> str:
     """``better`` / ``worse`` / ``""`` for a difference (DSMC − baseline, or B − A)."""
+    key = key.split(".")[0]
     if not _is_number(diff) or diff == 0 or key not in _BETTER:
         return ""
     return "better" if diff * _BETTER[key] > 0 else "worse"
@@ -347,23 +387,40 @@ def _methods_arms(captures: Iterable[Mapping[str, Any]]) -> tuple[list[str], lis
     return _ordered(methods, METHOD_ORDER), _ordered(arms, ARM_ORDER)
 
 
-def _index_row(run_dir: Path, m: Mapping[str, Any], methods: list[str], arms: list[str]) -> dict[str, Any]:
+_MAIN_LABELS = {"rmse_lag_rel": ("rmse lag", "% arm"), "rmse_lag_m": ("rmse lag", "mm"), "lag_s": ("lag", "s"),
+                "targets_reached": ("reached", "/ targets")}
+
+
+def _index_columns(methods: list[str], arms: list[str]) -> list[dict[str, Any]]:
+    """The index's metric columns in order: per method, per arm the path and posture metrics, then the
+    whole body's; each with its ``method``, ``group`` (an arm or ``body``), ``key``, ``label``, ``unit``
+    and ``first`` (the first of its group)."""
+    cols = []
+    for method in methods:
+        groups = [(arm, [(k, *_MAIN_LABELS[k]) for k in MAIN_METRICS] + list(INDEX_POSTURE)) for arm in arms]
+        for group, keys in groups + [(BODY, list(INDEX_BODY))]:
+            cols += [{"method": method, "group": group, "key": k, "label": label, "unit": unit, "first": i == 0}
+                     for i, (k, label, unit) in enumerate(keys)]
+    return cols
+
+
+def _index_row(run_dir: Path, m: Mapping[str, Any], columns: list[dict[str, Any]]) -> dict[str, Any]:
     name = m["capture"]
     res = _results(m)
+    body = _body_results(m)
     cells = []
-    for method in methods:
-        for arm in arms:
-            vals = res.get(method, {}).get(arm, {})
-            for key in MAIN_METRICS:
-                if key == "targets_reached":
-                    reached, total = vals.get("targets_reached"), vals.get("targets")
-                    frac = vals.get("targets_reached_frac")
-                    if not _is_number(frac) and _is_number(reached) and _is_number(total) and total > 0:
-                        frac = reached / total
-                    text = f"{reached}/{total}" if _is_number(reached) and _is_number(total) else "—"
-                    cells.append({"text": text, "sort": _sort_key(frac), "tone": ""})
-                else:
-                    cells.append(_cell(key, vals.get(key)))
+    for col in columns:
+        method, arm, key = col["method"], col["group"], col["key"]
+        vals = body.get(method, {}) if arm == BODY else res.get(method, {}).get(arm, {})
+        if key == "targets_reached":
+            reached, total = vals.get("targets_reached"), vals.get("targets")
+            frac = vals.get("targets_reached_frac")
+            if not _is_number(frac) and _is_number(reached) and _is_number(total) and total > 0:
+                frac = reached / total
+            text = f"{reached}/{total}" if _is_number(reached) and _is_number(total) else "—"
+            cells.append({"text": text, "sort": _sort_key(frac), "tone": "", "first": col["first"]})
+        else:
+            cells.append({**_cell(key, vals.get(key)), "first": col["first"]})
     thumb = run_dir / name / "plots" / THUMBNAIL
     status = _status(m)
     return {
@@ -409,8 +466,9 @@ def _metric_table(m: Mapping[str, Any]) -> dict[str, Any]:
         for vals in res[method].values():
             keys.extend(k for k, v in vals.items() if _is_number(v) or v is None)
     keys = list(dict.fromkeys(keys))
-    # a key that is null everywhere is not a numeric metric
-    keys = [k for k in keys if any(_is_number(res[me].get(a, {}).get(k)) for me in methods for a in arms)]
+    # a key that is null everywhere is not a numeric metric, unless it is a posture metric the capture lacks
+    keys = [k for k in keys if k.split(".")[0] in _POSTURE_KEYS
+            or any(_is_number(res[me].get(a, {}).get(k)) for me in methods for a in arms)]
     pair = ("dsmc", "jacobian") if "dsmc" in methods and "jacobian" in methods else None
     rows = []
     for key in keys:
@@ -425,6 +483,22 @@ def _metric_table(m: Mapping[str, Any]) -> dict[str, Any]:
         unit = _unit(key)
         rows.append({"key": key, "unit": unit, "cells": cells})
     return {"methods": methods, "arms": arms, "pair": pair, "rows": rows}
+
+
+def _body_table(m: Mapping[str, Any]) -> dict[str, Any]:
+    """The whole body's metrics: a row per metric (null shown as —), a column per method and the DSMC −
+    baseline difference."""
+    res = _body_results(m)
+    methods = _ordered(res, METHOD_ORDER)
+    keys = list(dict.fromkeys(k for me in methods for k, v in res[me].items() if _is_number(v) or v is None))
+    pair = ("dsmc", "jacobian") if "dsmc" in methods and "jacobian" in methods else None
+    rows = []
+    for key in keys:
+        cells = [_cell(key, res[me].get(key)) for me in methods]
+        if pair:
+            cells.append(_cell(key, _diff(res[pair[1]].get(key), res[pair[0]].get(key)), signed=True))
+        rows.append({"key": key, "unit": _unit(key), "cells": cells})
+    return {"methods": methods, "pair": pair, "rows": rows}
 
 
 def _subsample_summary(segments: Any) -> dict[str, Any]:
@@ -500,15 +574,18 @@ def build_report(run_dir: Path) -> Path:
             error=str(m.get("error") or ""), traceback=str(m.get("traceback") or ""),
             facts=_capture_facts(m), plots=_plots(folder), videos=_videos(folder),
             exports=_exports(folder),
-            table=_metric_table(m), groups=_fact_groups(m), warnings=[str(w) for w in warnings],
+            table=_metric_table(m), body=_body_table(m), groups=_fact_groups(m), warnings=[str(w) for w in warnings],
         )
-    rows = [_index_row(run_dir, m, methods, arms) for m in captures]
+    columns = _index_columns(methods, arms)
+    rows = [_index_row(run_dir, m, columns) for m in captures]
     n_ok = sum(r["status"] == "ok" for r in rows)
+    groups = [{"method": c["method"], "group": c["group"], "span": sum(
+        1 for d in columns if (d["method"], d["group"]) == (c["method"], c["group"]))} for c in columns if c["first"]]
     return _render(
         "index.html", run_dir / "report.html",
-        facts=_run_facts(manifest, run_dir), rows=rows, methods=methods, arms=arms,
-        metrics=[("rmse_lag_rel", "rmse lag", "% arm"), ("rmse_lag_m", "rmse lag", "mm"), ("lag_s", "lag", "s"),
-                 ("targets_reached", "reached", "/ targets")],
+        facts=_run_facts(manifest, run_dir), rows=rows, methods=methods,
+        method_spans=[(me, sum(1 for c in columns if c["method"] == me)) for me in methods],
+        groups=groups, columns=columns,
         any_thumbnail=any(r["thumbnail"] for r in rows), n_ok=n_ok, n_failed=len(rows) - n_ok,
     )
 
@@ -520,7 +597,8 @@ def compare_runs(dir_a: Path, dir_b: Path, out_html: Path | None = None) -> dict
     """The differences B − A of two runs, per capture (by name), method, arm and numeric metric.
 
     Returns ``{"a", "b", "captures": {name: {"status": [a, b], "error": [a, b], "results":
-    {method: {arm: {metric: {"a", "b", "diff"}}}}}}, "only_a", "only_b"}`` (JSON-ready: a value that is
+    {method: {arm: {metric: {"a", "b", "diff"}}}}, "body": {method: {metric: ...}}}}, "only_a", "only_b"}``
+    (nested tables as ``key.sub`` metrics; JSON-ready: a value that is
     missing or NaN in either run has ``diff`` None) and writes ``out_html`` (default ``dir_b/compare.html``).
     """
     dir_a, dir_b = Path(dir_a), Path(dir_b)
@@ -540,23 +618,37 @@ def compare_runs(dir_a: Path, dir_b: Path, out_html: Path | None = None) -> dict
         results: dict[str, Any] = {}
         for method in _ordered((k for k in ra if k in rb), METHOD_ORDER):
             for arm in _ordered((k for k in ra[method] if k in rb[method]), ARM_ORDER):
-                va, vb = ra[method][arm], rb[method][arm]
-                row = {}
-                for key in va:
-                    a, b = va[key], vb.get(key, "missing")
-                    if b == "missing" or not (_is_number(a) or a is None) or not (_is_number(b) or b is None):
-                        continue
-                    if a is None and b is None:
-                        continue
-                    row[key] = {"a": a, "b": b, "diff": _diff(a, b)}
+                row = _diff_row(ra[method][arm], rb[method][arm])
                 if row:
                     results.setdefault(method, {})[arm] = row
+        ba, bb = _body_results(ma), _body_results(mb)
+        body = {method: _diff_row(ba[method], bb[method]) for method in _ordered((k for k in ba if k in bb), METHOD_ORDER)}
         out["captures"][name] = {"status": [_status(ma), _status(mb)],
                                  "error": [str(ma.get("error") or ""), str(mb.get("error") or "")],
-                                 "results": results}
+                                 "results": results, "body": {k: v for k, v in body.items() if v}}
     out_html = Path(out_html) if out_html is not None else dir_b / "compare.html"
     _write_compare_html(out, dir_b, out_html)
     return out
+
+
+def _diff_row(va: Mapping[str, Any], vb: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per metric of one group in both runs (a number or null in each, not null in both): ``a``, ``b``, ``diff``."""
+    row = {}
+    for key in va:
+        a, b = va[key], vb.get(key, "missing")
+        if b == "missing" or not (_is_number(a) or a is None) or not (_is_number(b) or b is None):
+            continue
+        if a is None and b is None:
+            continue
+        row[key] = {"a": a, "b": b, "diff": _diff(a, b)}
+    return row
+
+
+def _detail(title: str, vals: Mapping[str, Any]) -> dict[str, Any]:
+    """One group's differences as the comparison page's detail table."""
+    return {"title": title,
+            "rows": [{"key": k, "unit": _unit(k), "a": fmt_value(k, v["a"], unit=False), "b": fmt_value(k, v["b"], unit=False),
+                      "diff": _cell(k, v["diff"], signed=True)} for k, v in vals.items()]}
 
 
 def _write_compare_html(cmp: Mapping[str, Any], dir_b: Path, out_html: Path) -> Path:
@@ -586,12 +678,9 @@ def _write_compare_html(cmp: Mapping[str, Any], dir_b: Path, out_html: Path) -> 
                     cells.append(_cell(key, v["diff"], signed=True))
                 rows.append({"name": name, "href": href, "status": status, "method": method, "arm": arm,
                              "cells": cells, "error": ""})
-                details.append({
-                    "title": f"{name} · {method} · {arm}",
-                    "rows": [{"key": k, "unit": _unit(k), "a": fmt_value(k, v["a"], unit=False),
-                              "b": fmt_value(k, v["b"], unit=False),
-                              "diff": _cell(k, v["diff"], signed=True)} for k, v in vals.items()],
-                })
+                details.append(_detail(f"{name} · {method} · {arm}", vals))
+        for method, vals in c.get("body", {}).items():
+            details.append(_detail(f"{name} · {method} · whole body", vals))
     return _render(
         "compare.html", out_html, a=cmp["a"], b=cmp["b"], rows=rows, details=details,
         metrics=[("rmse_lag_rel", "rmse lag", "% arm"), ("rmse_lag_m", "rmse lag", "mm"), ("lag_s", "lag", "s"),

@@ -323,17 +323,29 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
 def _posture_metrics(res, pr: Prepared, ch, spec: FigureSpec) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
     """One method's posture metrics per arm of the plans, and the whole body's, at the capture's frames
     inside the simulated span (the character's figure from its recorded joint path, no time shift)."""
-    clock = next((c.time for c in pr.channels.values()), pr.body.time if pr.body is not None else None)
     cap_arms: dict[str, ArmChannels] = {}
     sim_arms: dict[str, ArmChannels] = {}
     cap_body = sim_body = None
-    if clock is not None and len(res.times) > 1:
+    if len(res.times) > 1:
         t0, t1 = float(res.times[0]), float(res.times[-1])
-        t = clock[(clock >= t0) & (clock <= t1)]
         cues = {s: c.radial_cue for s, c in pr.channels.items()}
-        sim_arms, sim_body = figure_at(ch, spec, res.times, res.q, t, cues)
-        cap_arms = {s: metrics.in_span(c, t0, t1) for s, c in pr.channels.items()}
-        cap_body = metrics.in_span(pr.body, t0, t1) if pr.body is not None else None
+        made: list[tuple[np.ndarray, tuple]] = []  # the figure once per clock (the channels share the capture's)
+
+        def sim_at(clock: np.ndarray) -> tuple:
+            for c, fig in made:
+                if np.array_equal(c, clock):
+                    return fig
+            made.append((clock, figure_at(ch, spec, res.times, res.q, clock, cues)))
+            return made[-1][1]
+
+        for side, c in pr.channels.items():
+            cap_arms[side] = metrics.in_span(c, t0, t1)
+            sim = sim_at(cap_arms[side].time)[0]
+            if side in sim:  # else the character lacks that arm: its metrics are null
+                sim_arms[side] = sim[side]
+        if pr.body is not None:
+            cap_body = metrics.in_span(pr.body, t0, t1)
+            sim_body = sim_at(cap_body.time)[1]
     per_arm = {s: metrics.arm_posture_metrics(cap_arms.get(s), sim_arms.get(s)) for s in pr.plans}
     # TrackResult.penetration_m comes with self-collision (the sim's work); until then: not measured.
     body = metrics.body_metrics(cap_arms, sim_arms, cap_body, sim_body, getattr(res, "penetration_m", None))

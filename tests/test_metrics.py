@@ -213,6 +213,12 @@ def test_posture_metrics_null_where_the_capture_lacks_a_channel():
     assert body["torso_deg_median"] is None and body["head_deg_median"] is None
     assert body["penetration_frames_frac"] is None and body["penetration_max_mm"] is None
     assert metrics.body_metrics({}, {}, None, None, None)["mpjpe_mm"] is None
+    # two arms on clocks of their own pool per frame time: frames 0.02 to 0.04 hold both arms' landmarks
+    left = _arm(4, seed=1, side="left", time=np.arange(2, 6) / 100.0)
+    off = dataclasses.replace(left, landmarks=left.landmarks + [0.0, 0.006, 0.0])
+    exact = dataclasses.replace(cap, landmarks_valid=np.ones((T, 4), bool))
+    body = metrics.body_metrics({"right": exact, "left": left}, {"right": exact, "left": off}, None, None, None)
+    assert body["mpjpe_mm"] == pytest.approx(np.mean([0.0, 0.0, 3.0, 3.0, 3.0, 6.0]))
 
 
 def test_body_metrics_torso_head_and_penetration():

@@ -159,6 +159,10 @@ def test_report_index_lists_every_capture(run_dir):
         for arm in ("left", "right"):
             for key in ("rmse_lag_rel", "rmse_lag_m", "lag_s", "targets_reached"):
                 assert f"{method}.{arm}.{key}" in metrics
+            for key in ("swivel_deg_median", "hand_orientation_deg_median"):
+                assert f"{method}.{arm}.{key}" in metrics
+        for key in ("mpjpe_mm", "torso_deg_median", "head_deg_median", "penetration_max_mm"):
+            assert f"{method}.body.{key}" in metrics
     text = " ".join(page.text)
     run = json.loads((run_dir / "run.json").read_text())
     assert run["config_sha256"][:12] in text and run["code_version"] in text
@@ -189,8 +193,16 @@ def test_capture_pages(run_dir):
     assert [(a["src"], a["type"]) for t, a in walk.tags if t == "source"][0] == ("video.webm", "video/webm")
     rows = {a["data-metric"] for t, a in walk.tags if t == "tr" and "data-metric" in a}
     assert {"rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached"} <= rows
+    for key in ("swivel_deg_median", "hand_orientation_deg_median", "landmark_error_mm.elbow"):
+        assert key in rows  # shown, as "—" where the capture lacks the channel
+    body_rows = {a["data-body-metric"] for t, a in walk.tags if t == "tr" and "data-body-metric" in a}
+    assert {"mpjpe_mm", "torso_deg_median", "head_deg_median", "penetration_frames_frac",
+            "penetration_max_mm"} <= body_rows
     text = " ".join(walk.text)
     assert "dsmc − jacobian" in text and "retarget · left" in text and "simulation · dsmc" in text
+    m = json.loads((run_dir / "cmu_12_01_walk" / "metrics.json").read_text())
+    if m["results"]["dsmc"]["body"]["mpjpe_mm"] is None:
+        assert "—" in text
     assert "no video" in " ".join(_parse(run_dir / "pyomeca_markers" / "index.html").text)
     # The exported motion, linked (and every link resolves, above): a BVH, two tables and a sidecar per method.
     exported = {a["href"] for t, a in walk.tags if t == "a" and a.get("href", "").startswith("export/")}
@@ -225,6 +237,17 @@ def test_report_without_run_json(run_copy):
     for name in CAPTURES:
         assert (run_copy / name / "index.html").is_file()
     _assert_links_resolve(report)
+
+
+def test_metric_values_for_people():
+    from pipeline.report import fmt_value
+
+    assert fmt_value("mpjpe_mm", 12.34) == "12.3 mm"  # already mm: not scaled
+    assert fmt_value("rmse_m", 0.01234) == "12.3 mm"
+    assert fmt_value("landmark_error_mm.elbow", 20.0) == "20.0 mm"
+    assert fmt_value("swivel_deg_median", 3.21) == "3.2°" and fmt_value("head_deg_median", 3.21, unit=False) == "3.2"
+    assert fmt_value("penetration_frames_frac", 0.25) == "25.00 %"
+    assert fmt_value("torso_deg_median", None) == "—"
 
 
 def test_report_input_errors(tmp_path):
@@ -281,6 +304,9 @@ def test_compare_runs(run_dir, tmp_path):
     assert cmp["captures"]["pyomeca_markers"]["status"] == ["ok", "failed"]
     assert cmp["captures"]["broken"]["status"] == ["failed", "failed"]
     assert cmp["captures"]["broken"]["results"] == {}
+    assert cmp["captures"]["broken"]["body"] == {}
+    for method, vals in c["body"].items():  # the whole body's, where it has a number
+        assert all(v["diff"] == 0 for v in vals.values()), method
 
     html = b / "compare.html"
     assert html.is_file()

@@ -70,7 +70,36 @@ def test_metrics_json_has_every_method_and_arm(batch):
             # the planned path itself meets the walk's targets within a few mm
             assert 0 <= sim["plan_error_m"][side]["median"] <= sim["plan_error_m"][side]["max"] < 0.02
     one_arm = json.loads((out / "pyomeca_markers" / "metrics.json").read_text())
-    assert set(one_arm["results"]["dsmc"]) == {"right"}
+    assert set(one_arm["results"]["dsmc"]) == {"right", "body"}  # the arm it has, and the whole body
+
+
+def test_metrics_json_has_the_posture_metrics_null_where_the_capture_lacks_them(batch):
+    _, out = batch
+    m = json.loads((out / "cmu_12_01_walk" / "metrics.json").read_text())
+    channels = m.get("retarget", {}).get("channels")
+    for method in ("dsmc", "jacobian"):
+        for side in ("left", "right"):
+            r = m["results"][method][side]
+            for key in ("swivel_deg_median", "swivel_deg_rms", "hand_orientation_deg_median", "hand_orientation_deg_rms"):
+                assert key in r and (r[key] is None or r[key] >= 0), (method, side, key)
+            assert set(r["landmark_error_mm"]) == {"shoulder", "elbow", "wrist", "hand"}
+        body = m["results"][method]["body"]
+        assert set(body) == {"mpjpe_mm", "torso_deg_median", "head_deg_median", "penetration_frames_frac",
+                             "penetration_max_mm"}
+        if not channels:  # before the retarget's channels: every posture metric is null, never 0
+            assert all(v is None for k, v in body.items() if not k.startswith("penetration"))
+    rows = {r["capture"]: r for r in csv.DictReader((out / "summary.csv").open())}
+    head = next(csv.reader((out / "summary.csv").open()))
+    for method in ("dsmc", "jacobian"):
+        for key in ("mpjpe_mm", "torso_deg_median", "head_deg_median", "penetration_max_mm"):
+            assert f"{method}_body_{key}" in head
+        for side in ("left", "right"):
+            for key in ("swivel_deg_median", "hand_orientation_deg_median"):
+                assert f"{method}_{side}_{key}" in head
+    walk = m["results"]["dsmc"]
+    v = walk["body"]["mpjpe_mm"]
+    assert rows["cmu_12_01_walk"]["dsmc_body_mpjpe_mm"] == ("" if v is None else f"{v:.6g}")
+    assert rows["broken"]["dsmc_body_mpjpe_mm"] == ""
 
 
 def test_run_manifest_and_artefacts(batch):
