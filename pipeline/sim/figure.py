@@ -130,7 +130,7 @@ def figure_spec(character) -> FigureSpec:
         pelvis_name = "pelvis" if "pelvis" in names else torso_name
         head_name = "head" if "head" in names else None
         torso_T = skel.getBodyNode(torso_name).getWorldTransform().matrix().copy()
-        R_tf = _neutral_torso_frame(character, world, torso_name, torso_T)
+        R_tf = _neutral_torso_frame(character, world, torso_T)
         rest = np.empty((3, 3, 3))
         for k, body in enumerate((torso_name, pelvis_name, head_name)):
             if body is None:
@@ -172,7 +172,7 @@ def _radial_points(skel, side: str, hand_body: str, wrist: tuple[str, np.ndarray
     }
 
 
-def _neutral_torso_frame(character, world, torso: str, torso_T: np.ndarray) -> np.ndarray:
+def _neutral_torso_frame(character, world, torso_T: np.ndarray) -> np.ndarray:
     """The torso frame at the neutral posture: from both shoulders and the torso body's origin, or the
     world's axes where the character lacks an arm or the frame is degenerate."""
     if set(character.sides) >= {"left", "right"}:
