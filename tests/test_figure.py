@@ -115,6 +115,35 @@ def test_points_are_in_the_torso_fixed_frame_when_the_torso_moves(default):
     np.testing.assert_allclose(body_f.torso, np.broadcast_to(np.eye(3), body_f.torso.shape), atol=1e-9)
 
 
+_LINK = ('<link name="{0}"><inertial><origin xyz="0 0 -0.1"/><mass value="1.0"/>'
+         '<inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial></link>')
+_JOINT = ('<joint name="{0}" type="revolute"><parent link="{1}"/><child link="{2}"/><origin xyz="{3}"/>'
+          '<axis xyz="0 1 0"/><limit lower="-2" upper="2" effort="50" velocity="10"/></joint>')
+
+
+def test_a_model_files_arm(tmp_path):
+    """A one-armed URDF: the landmarks are still its joint centres and end point; no head, no radial cue but
+    the hand body's x axis, the torso frame the world's axes."""
+    links = "".join(_LINK.format(n) for n in ("base", "upper", "fore", "hand"))
+    joints = (_JOINT.format("shoulder", "base", "upper", "0 0 1.0") + _JOINT.format("elbow", "upper", "fore", "0 0 -0.3")
+              + _JOINT.format("wrist", "fore", "hand", "0 0 -0.25"))
+    (tmp_path / "arm.urdf").write_text(f'<?xml version="1.0"?><robot name="arm">{links}{joints}</robot>')
+    (tmp_path / "arm.yaml").write_text("model: arm.urdf\nroot: fixed\narms:\n  right:\n    shoulder: base\n"
+                                       "    joints: [shoulder, elbow, wrist]\n    end_effector: hand\n"
+                                       "    end_offset: [0, 0, -0.1]\n")
+    ch = Character.load(tmp_path / "arm.yaml")
+    spec = figure_spec(ch)
+    Q = _postures(ch, 3, seed=4)
+    t = np.arange(3) * 0.1
+    arms, body = figure_at(ch, spec, t, Q, t)
+    for f, q in enumerate(Q):
+        ch.set_positions(q)
+        want = [_joint_centre(ch, j) for j in ("shoulder", "elbow", "wrist")] + [ch.end_point("right")]
+        np.testing.assert_allclose(arms["right"].landmarks[f], want, atol=1e-9)
+    assert arms["right"].hand_rotation_valid.all() and not body.head_valid.any()
+    np.testing.assert_allclose(spec.torso_frame_neutral, np.eye(3))
+
+
 # ----------------------------------------------------------------------------- on a real simulated run
 
 
