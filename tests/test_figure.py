@@ -208,7 +208,8 @@ def test_posture_metrics_are_zero_against_the_characters_own_figure(walk_run):
 
 def test_what_the_capture_lacks_is_null(walk_run):
     ch, pr, res = walk_run
-    per_arm, whole = run._posture_metrics(res, pr, ch, figure_spec(ch))  # no channels at all
+    bare = dataclasses.replace(pr, channels={}, body=None)  # no channels at all
+    per_arm, whole = run._posture_metrics(res, bare, ch, figure_spec(ch))
     for m in per_arm.values():
         assert all(m[k] is None for k in ("swivel_deg_median", "swivel_deg_rms", "hand_orientation_deg_median",
                                           "hand_orientation_deg_rms"))

@@ -1,11 +1,13 @@
 """The character's moving bodies as a tree (:class:`pipeline.canonical.BodyTree`), and their world poses for
-a batch of postures (for the exporters).
+a batch of postures (for the exporters and the figure).
 
 Arrays: transforms ``(..., 4, 4)`` world frame (Z up, metres); postures ``(F, n_dofs)`` in DART's DoF
 order (rad; m for a free root's translation).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -70,17 +72,23 @@ def _rest_axes(joint, child_rest: np.ndarray) -> np.ndarray:
 
 def posed(character, tree: BodyTree, Q: np.ndarray) -> np.ndarray:
     """``(F, K, 4, 4)`` world transforms of the tree's bodies at each posture of ``Q`` ``(F, n_dofs)``
-    (the character's state is left as it was).
+    (the character's state is left as it was)."""
+    return world_transforms(character, tree.bodies, Q)
+
+
+def world_transforms(character, bodies: Sequence[int], Q: np.ndarray) -> np.ndarray:
+    """``(F, K, 4, 4)`` world transforms of the bodies of index ``bodies`` (DART's) at each posture of ``Q``
+    ``(F, n_dofs)`` (rad; m for a free root's translation); the character's state is left as it was.
 
     Batched in numpy (:class:`pipeline.sim.kinematics.BodyFK`); a skeleton with a joint that has no batched
     form is posed through DART, one posture at a time."""
     skel = character.skeleton
     Q = np.asarray(Q, dtype=np.float64)
-    fk = BodyFK(skel, [int(i) for i in tree.bodies])
+    fk = BodyFK(skel, [int(i) for i in bodies])
     if fk.supported:
         return fk(Q)
     saved = np.asarray(skel.getPositions()).copy()
-    nodes = [skel.getBodyNode(int(i)) for i in tree.bodies]
+    nodes = [skel.getBodyNode(int(i)) for i in bodies]
     out = np.empty((len(Q), len(nodes), 4, 4))
     try:
         for f, q in enumerate(Q):

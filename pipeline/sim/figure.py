@@ -37,6 +37,7 @@ from scipy.spatial.transform import Rotation
 from pipeline import anatomy
 from pipeline.canonical import readonly
 from pipeline.canonical.channels import ARM_LANDMARKS, ArmChannels, BodyChannels
+from pipeline.sim.bodies import world_transforms
 
 ELBOW_MIN_OFFSET_M = 0.01
 """A model file's elbow is its arm's first joint (after the shoulder's) whose centre lies this far from the
@@ -192,17 +193,8 @@ def _neutral_torso_frame(character, world, torso_T: np.ndarray) -> np.ndarray:
 def body_poses(character, spec: FigureSpec, Q: np.ndarray) -> np.ndarray:
     """``(N, K, 7)`` world poses of ``spec.bodies`` at each posture of ``Q`` ``(N, n_dofs)`` (rad; the
     character's state is left as it was)."""
-    skel = character.skeleton
-    saved = np.asarray(skel.getPositions()).copy()
-    nodes = [skel.getBodyNode(int(i)) for i in spec.body_index]
-    T = np.empty((len(Q), len(nodes), 4, 4))
-    try:
-        for f, q in enumerate(np.asarray(Q, dtype=np.float64)):
-            skel.setPositions(q)
-            for k, b in enumerate(nodes):
-                T[f, k] = b.getWorldTransform().matrix()
-    finally:
-        skel.setPositions(saved)
+    T = world_transforms(character, spec.body_index, Q)
+    nodes = spec.body_index
     out = np.empty((len(Q), len(nodes), 7))
     out[..., :3] = T[..., :3, 3]
     out[..., 3:] = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(len(Q), len(nodes), 4)
