@@ -13,9 +13,15 @@ and the body follows the joint path it makes by computed torque (pipeline/sim/pl
 target is scored the same: the end point's closest approach while the target is active (the via-point
 task, pipeline/sim/tasks.py: its schedule, switching rule and scoring).
 
+The trunk (a character with a waist and a neck) follows ``body``, the retargeted torso and head
+orientations: converted to the joints' coordinates, smoothed and followed by the same controller as
+the arms (pipeline/sim/trunk.py); the arms' targets and measurements are in the character's
+torso-fixed frame (:meth:`Character.torso_fixed`), so a turning torso carries the hands' paths with it.
+
 Arrays: times ``(N,)`` s on the capture's clock (the first target of the capture is simulated time
-0 plus its capture time); points ``(N, 3)`` m, world frame of the character (right-handed, Z up);
-joint arrays ``(S, n_dofs)`` rad, rad/s and N·m in DART's DoF order.
+0 plus its capture time); points ``(N, 3)`` m, the character's torso-fixed frame (right-handed, Z up;
+the world frame where the torso cannot move); joint arrays ``(S, n_dofs)`` rad, rad/s and N·m in
+DART's DoF order.
 """
 
 from __future__ import annotations
@@ -28,12 +34,14 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.canonical import BodyChannels
 from pipeline.config import Config
 from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Character
 from pipeline.sim.control import Controller, DirectionProvider
 from pipeline.sim.plan import JointPath, PathFollower, plan_arm
 from pipeline.sim.tasks import ViaPoints
+from pipeline.sim.trunk import body_targets
 
 
 @dataclass(frozen=True)
@@ -79,7 +87,7 @@ class TrackResult:
         status: ``ok`` or ``failed``; ``error`` says why (a diverging simulation).
         times: ``(S,)`` s, capture clock, at ``run.record_hz``.
         q, qd, tau: ``(S, n_dofs)`` joint positions (rad), velocities (rad/s), torques (N·m).
-        end_points: side -> ``(S, 3)`` m.
+        end_points: side -> ``(S, 3)`` m, torso-fixed frame (:meth:`Character.torso_fixed`).
         body_times: ``(F,)`` s at ``run.body_hz``; body_poses ``(F, B, 7)`` world [x, y, z, qx, qy, qz, qw].
         bodies: the B body names; dof_names: the n_dofs DoF names.
         arms: side -> :class:`ArmRecord`.
@@ -87,6 +95,11 @@ class TrackResult:
         loop: ``track.loop``, ``planned`` or ``sensory``.
         plan_seconds: wall time of the planning (0 for the sensory loop).
         plan_error_m: side -> ``(T,)`` m, the planned path's end point from the target path (planned loop).
+        penetration_m: ``(S,)`` m, at each recorded time the deepest penetration between two of the
+            character's bodies in DART's last collision check (its contacts' ``penetrationDepth``; 0
+            without contact; NaN throughout for a character without self-collision).
+        penetration_pair: ``S`` strings, the two bodies of that deepest contact, ``"a|b"`` in the
+            character's body order (``""`` without contact).
     """
 
     method: str
@@ -107,6 +120,8 @@ class TrackResult:
     loop: str = "sensory"
     plan_seconds: float = 0.0
     plan_error_m: dict[str, np.ndarray] = field(default_factory=dict)
+    penetration_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    penetration_pair: list[str] = field(default_factory=list)
 
 
 def track(
@@ -116,6 +131,7 @@ def track(
     cfg: Config,
     method: str,
     *,
+    body: BodyChannels | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> TrackResult:
     """Simulate ``character`` (a fresh clone is used) following ``plans`` with ``provider``.
@@ -126,6 +142,9 @@ def track(
         plans: side -> :class:`Plan`; an arm without a plan holds its neutral posture.
         cfg: the config (``track`` and ``run`` sections).
         method: the name recorded (``dsmc`` or ``jacobian``).
+        body: the torso's and head's target orientations (torso in pelvis, head in torso) on the
+            capture's clock; None or invalid rows: the waist and neck hold their neutral posture.
+            Smoothed at ``track.plan.cutoff_hz``. Ignored by a character without a waist or neck.
         progress: optional callback with the fraction simulated, in [0, 1].
     """
     tc, rc = cfg.track, cfg.run
@@ -142,10 +161,14 @@ def track(
     t0 = min(task.vias[0].time for task in tasks.values())
     t_end = max(task.vias[-1].time for task in tasks.values()) + tk.late_s + 0.2
     q = ch.positions().copy()
-    for side, task in tasks.items():
-        arm = ch.arms[side]
-        q[arm.dofs] = ch.ik(side, task.vias[0].point)
     n_steps = int(math.ceil((t_end - t0) / dt))
+    trunk = None
+    if ch.body_dofs.size:
+        # The trunk's targets at every step; it starts on the first, at rest, like the arms.
+        trunk = body_targets(ch.trunk, body, t0 + np.arange(n_steps + 1) * dt, tc.plan.cutoff_hz)
+        q[ch.body_dofs] = trunk[0][0]
+    for side, task in tasks.items():
+        q[ch.arms[side].dofs] = _start_posture(ch, q, side, task.vias[0].point)
     planned = tc.loop == "planned"
     paths: dict[str, JointPath] = {}
     wall = time.perf_counter()
@@ -160,10 +183,12 @@ def track(
         ch.set_velocities(np.zeros(ch.n_dofs))
         ctl: Controller | PathFollower = PathFollower(
             ch, paths, t0, n_steps, bandwidth_hz=tk.bandwidth_hz, kin_every=tc.kin_every,
-            max_joint_velocity=tc.max_joint_velocity)
+            max_joint_velocity=tc.max_joint_velocity, body=trunk)
     else:
         ctl = Controller(ch, provider, tk, tc.pid, kin_every=tc.kin_every, max_joint_velocity=tc.max_joint_velocity)
         ctl.reset(q)
+        if trunk is not None:
+            ctl.set_body_path(trunk[0])
     plan_seconds = time.perf_counter() - wall
 
     rec_every = max(1, int(round(1.0 / (rc.record_hz * dt))))
@@ -174,6 +199,9 @@ def track(
     times = np.empty(n_rec)
     Q, QD, TAU = np.empty((n_rec, n)), np.empty((n_rec, n)), np.empty((n_rec, n))
     ends = {s: np.empty((n_rec, 3)) for s in ch.sides}
+    collide = bool(ch.spec.self_collision)
+    pen = np.full(n_rec, np.nan if not collide else 0.0)
+    pen_pair = [""] * n_rec
     body_times = np.empty(n_body)
     poses = np.empty((n_body, len(ch.body_names), 7))
     arms = {s: ArmRecord(s, task.records) for s, task in tasks.items()}
@@ -198,6 +226,8 @@ def track(
                 TAU[i_rec] = ctl.tau
                 for s in ch.sides:
                     ends[s][i_rec] = fast.end_point(s)
+                if collide:
+                    pen[i_rec], pen_pair[i_rec] = ch.deepest_contact()
                 i_rec += 1
             if k % body_every == 0:
                 body_times[i_body] = t
@@ -223,7 +253,9 @@ def track(
         dof_names=list(ch.dof_names), arms=arms, seconds=time.perf_counter() - wall, steps=k,
         loop=tc.loop, plan_seconds=plan_seconds,
         plan_error_m={s: p.error_m for s, p in paths.items()},
+        penetration_m=pen[:i_rec], penetration_pair=pen_pair[:i_rec],
     )
+
 
 
 def _poses(T: np.ndarray) -> np.ndarray:
@@ -234,3 +266,49 @@ def _poses(T: np.ndarray) -> np.ndarray:
     out[:, :3] = T[:, :3, 3]
     out[:, 3:] = Rotation.from_matrix(T[:, :3, :3]).as_quat()
     return out
+
+
+START_TRIES = 8
+"""Inverse-kinematics starts tried for an arm's first posture where the first one puts it into the body."""
+START_CLEARANCE_M = 1e-3
+"""Deepest contact allowed in an arm's first posture (DART pushes a body out of another at only ~1 mm/s)."""
+
+
+def _start_posture(ch: Character, q: np.ndarray, side: str, target: np.ndarray) -> np.ndarray:
+    """An arm posture ``(n_arm,)`` rad at ``target`` (inverse kinematics) for the start, out of the body.
+
+    With self-collision, an inverse-kinematics solution that puts the arm into the body (the trunk or
+    the other arm, as already placed in ``q``) is replaced by one from another start (the middle of the
+    joint ranges, then seeded random postures): the one with the shallowest contact, among those that
+    reach the target as closely as the first.
+    """
+    arm = ch.arms[side]
+    q_arm = ch.ik(side, target)
+    if not ch.spec.self_collision:
+        return q_arm
+    saved = ch.positions()
+
+    def score(qa: np.ndarray) -> tuple[float, float]:
+        qq = q.copy()
+        qq[arm.dofs] = qa
+        ch.set_positions(qq)
+        depth = ch.deepest_contact(fresh=True)[0]
+        return depth, float(np.linalg.norm(ch.end_point(side) - target))
+
+    try:
+        depth, err = score(q_arm)
+        if depth <= START_CLEARANCE_M:
+            return q_arm
+        rng = np.random.default_rng(0)
+        starts = [0.5 * (arm.lower + arm.upper)] + [arm.lower + rng.random(arm.n) * (arm.upper - arm.lower) for _ in range(START_TRIES - 1)]
+        best = (depth, q_arm)
+        for q0 in starts:
+            cand = ch.ik(side, target, q0=q0)
+            d, e = score(cand)
+            if e <= max(err, 1e-3 * arm.length) + 1e-9 and d < best[0]:
+                best = (d, cand)
+                if d <= START_CLEARANCE_M:
+                    break
+        return best[1]
+    finally:
+        ch.set_positions(saved)

@@ -83,10 +83,15 @@ class MethodTrack:
         bodies: the ``B`` body names; dof_names: the ``n`` DoF names, in DART's order.
         times: ``(S,)`` s, capture clock, at ``run.record_hz``.
         q, qd, tau: ``(S, n)`` joint positions (rad), velocities (rad/s), generalized forces (N·m).
-        end_points: side -> ``(S, 3)`` m, the end point (world frame).
+        end_points: side -> ``(S, 3)`` m, the end point (the character's torso-fixed frame: its world frame with the torso at neutral).
         body_times: ``(F,)`` s at ``run.body_hz``; body_poses: ``(F, B, 7)`` world ``[x, y, z, qx, qy, qz, qw]``.
         targets: side -> per scored target: ``time``, ``point``, ``segment``, ``min_distance_m`` (null
             where never active), ``closest_time_s``, ``reached``.
+        penetration_m: ``(S,)`` m or None: at each recorded time the deepest penetration between two of
+            the character's bodies (DART's contacts' ``penetrationDepth``; 0 without contact, NaN where
+            the character has no self-collision); None in records written before it was recorded.
+        penetration_pair: ``S`` strings, that contact's two bodies ``"a|b"`` (``""`` without contact);
+            empty where ``penetration_m`` is None.
     """
 
     status: str
@@ -101,6 +106,8 @@ class MethodTrack:
     body_times: np.ndarray
     body_poses: np.ndarray
     targets: Mapping[str, list[dict[str, Any]]] = field(default_factory=dict)
+    penetration_m: np.ndarray | None = None
+    penetration_pair: tuple[str, ...] = ()
 
     @property
     def sides(self) -> list[str]:
@@ -222,6 +229,10 @@ class TrackRecord:
                     raise ValueError(f"{key}.end_points: no {s} arm")
             for s, e in r.end_points.items():
                 arr(e, f"{key}.end_points.{s}", (len(r.times), 3))
+            if r.penetration_m is not None:
+                arr(r.penetration_m, f"{key}.penetration_m", (len(r.times),), finite=False)
+                if len(r.penetration_pair) != len(r.times) or not all(isinstance(x, str) for x in r.penetration_pair):
+                    raise ValueError(f"{key}.penetration_pair: expected {len(r.times)} strings")
             if not isinstance(r.targets, Mapping) or not all(isinstance(v, list) for v in r.targets.values()):
                 raise TypeError(f"{key}.targets: expected side -> list of target records")
             for s in self.captured:
@@ -258,6 +269,13 @@ class TrackRecord:
                            f"{m}/body_times": r.body_times, f"{m}/body_poses": r.body_poses})
             for s, e in r.end_points.items():
                 arrays[f"{m}/end_{s}"] = e
+            if r.penetration_m is not None:
+                # The pairs as indices into a list of names in the header (-1: no contact).
+                pairs = sorted({x for x in r.penetration_pair if x})
+                index = {x: i for i, x in enumerate(pairs)}
+                arrays[f"{m}/penetration_m"] = r.penetration_m
+                arrays[f"{m}/penetration_pair"] = np.array([index.get(x, -1) for x in r.penetration_pair], dtype=np.int64)
+                meta["methods"][m]["penetration_pairs"] = pairs
         for kind, paths in (("captured", self.captured), ("targets", self.targets)):
             for s, segs in paths.items():
                 for j, (t, p) in enumerate(segs):
@@ -306,12 +324,23 @@ def _track_from(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Tr
             out[s] = [(num(f"{kind}/{s}/{j}/times"), num(f"{kind}/{s}/{j}/points")) for j in range(n)]
     if not isinstance(meta["methods"], dict):
         raise TypeError("methods is not a mapping")
+    def penetration(m: str, info: Mapping[str, Any]) -> dict[str, Any]:
+        # Optional (records before it have none): depths, and pair indices into the header's names.
+        if f"{m}/penetration_m" not in arrays:
+            return {}
+        names = [str(x) for x in info.get("penetration_pairs", [])]
+        idx = arrays[f"{m}/penetration_pair"]
+        if idx.dtype.kind not in "iu" or idx.size and not (-1 <= int(idx.min()) and int(idx.max()) < len(names)):
+            raise ValueError(f"{m}/penetration_pair: indices outside the {len(names)} pair names")
+        return {"penetration_m": num(f"{m}/penetration_m"), "penetration_pair": tuple(names[i] if i >= 0 else "" for i in idx.tolist())}
+
     methods = {
         m: MethodTrack(
             status=str(info.get("status", "ok")), error=str(info.get("error", "")), bodies=tuple(info["bodies"]),
             dof_names=tuple(info["dof_names"]), times=num(f"{m}/times"), q=num(f"{m}/q"), qd=num(f"{m}/qd"),
             tau=num(f"{m}/tau"), end_points={s: num(f"{m}/end_{s}") for s in info.get("sides", [])},
-            body_times=num(f"{m}/body_times"), body_poses=num(f"{m}/body_poses"), targets=info.get("targets", {}))
+            body_times=num(f"{m}/body_times"), body_poses=num(f"{m}/body_poses"), targets=info.get("targets", {}),
+            **penetration(m, info))
         for m, info in meta["methods"].items()
     }
     fig = meta.get("capture_figure", {})

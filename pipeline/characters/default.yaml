@@ -1,4 +1,5 @@
-# The built-in character: a torso fixed in the world, a head, two 7-DoF arms, two five-fingered hands.
+# The built-in character: a pelvis fixed in the world, a 3-DoF waist, a torso, a 3-DoF neck, a head,
+# two 7-DoF arms, two five-fingered hands.
 # Segment lengths, masses, centres of mass and inertias: de Leva (1996), scaled by height_m and mass_kg;
 # fingers: Buchholz et al. (1992) (pipeline/sim/anthropometry.py states both tables).
 # World frame: Z up, metres; the character faces +X, its left is +Y. Angles here in degrees.
@@ -7,10 +8,35 @@ description: two 7-DoF arms (shoulder 3, elbow 1, forearm pronation 1, wrist 2) 
 height_m: 1.75          # stature; every length scales with it (male table: shoulder joint centres at 0.810 x height)
 mass_kg: 73.0           # body mass; null: height at de Leva's reference BMI
 sex: male               # male | female: which de Leva table
-root: fixed             # fixed: torso welded to the world; free: FreeJoint held by stiff springs (root_hold)
+root: fixed             # fixed: the root (pelvis; torso without a waist) welded to the world; free: FreeJoint held by stiff springs (root_hold)
 dt: 0.001               # physics time step, s (Character.load(dt=...) overrides)
 enforce_limits: true    # DART enforces joint limits
-self_collision: false   # off: shapes are for drawing (nothing else in the world to hit)
+self_collision: arms    # arms: hands and forearms collide with the trunk, the head and the other arm (fingers
+                        # excluded); true: every non-adjacent pair; false: shapes are for drawing only
+
+trunk:
+  waist: true           # pelvis -> torso, 3 DoF at the navel (de Leva's OMPH); trunk split as de Leva's
+                        # lower trunk (pelvis) / middle + upper trunk (torso)
+  neck: true            # torso -> head, 3 DoF at CERV (the 7th cervical vertebra)
+  damping: 0.0          # viscous damping on each trunk DoF, N·m·s/rad
+  limits_deg:           # [lower, upper]; sources: AAOS (Greene & Heckman 1994) thoracolumbar and cervical
+                        # norms, Kapandji for cervical extension and rotation
+    waist_flexion: [-25, 80]          # + forward (extension 25, flexion 80)
+    waist_lateral_bending: [-35, 35]  # + to the left
+    waist_axial_rotation: [-45, 45]   # + to the left (counter-clockwise seen from above)
+    neck_flexion: [-60, 50]
+    neck_lateral_bending: [-45, 45]
+    neck_axial_rotation: [-80, 80]
+  neutral_deg:          # upright: the torso-fixed frame (the arms' frame) is the torso at this posture
+    waist_flexion: 0
+    waist_lateral_bending: 0
+    waist_axial_rotation: 0
+    neck_flexion: 0
+    neck_lateral_bending: 0
+    neck_axial_rotation: 0
+  torque_limits:        # N·m, each DoF of the joint
+    waist: 200
+    neck: 40
 
 arm:
   layout: 7dof          # 7dof | 6dof (shoulder 3, elbow 1, wrist 2: the paper's)

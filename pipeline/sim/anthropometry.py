@@ -38,6 +38,9 @@ class Segment:
 #   upper_arm SJC-EJC, forearm EJC-WJC, hand WJC-MET3 (3rd metacarpal head), CM from the first
 #   hand_length: WJC-DA3 (tip of the middle finger), used only to size the fingers
 #   trunk_cerv:  CERV-MIDH length, used only to place MIDH below CERV (the vertical layout)
+#   trunk split (a character with a waist): upper_trunk CERV-XYPH and mid_trunk XYPH-OMPH (CM from the
+#   first endpoint) make the torso; lower_trunk OMPH-MIDH (CM from OMPH) is the pelvis. Their lengths
+#   sum to trunk_cerv and their masses to the trunk's.
 DE_LEVA: dict[str, dict[str, Any]] = {
     "male": {
         "stature": 1.741,
@@ -49,6 +52,9 @@ DE_LEVA: dict[str, dict[str, Any]] = {
         "hand": Segment(0.0862, 0.0061, 0.7900, 0.628, 0.513, 0.401),
         "hand_length": 0.1879,
         "trunk_cerv": 0.6033,
+        "upper_trunk": Segment(0.2421, 0.1596, 0.5066, 0.505, 0.320, 0.465),
+        "mid_trunk": Segment(0.2155, 0.1633, 0.4502, 0.482, 0.383, 0.468),
+        "lower_trunk": Segment(0.1457, 0.1117, 0.6115, 0.615, 0.551, 0.587),
     },
     "female": {
         "stature": 1.735,
@@ -60,6 +66,9 @@ DE_LEVA: dict[str, dict[str, Any]] = {
         "hand": Segment(0.0780, 0.0056, 0.7474, 0.531, 0.454, 0.335),
         "hand_length": 0.1701,
         "trunk_cerv": 0.6148,
+        "upper_trunk": Segment(0.2280, 0.1545, 0.5050, 0.466, 0.314, 0.449),
+        "mid_trunk": Segment(0.2053, 0.1465, 0.4512, 0.433, 0.354, 0.415),
+        "lower_trunk": Segment(0.1815, 0.1247, 0.4920, 0.433, 0.402, 0.444),
     },
 }
 
@@ -163,3 +172,27 @@ FINGER_NEUTRAL_DEG: dict[str, float] = {
     "pip": 30.0,
     "dip": 15.0,
 }
+
+# The trunk's joints (a character with trunk.waist / trunk.neck): each an EulerJoint whose three DoFs
+# turn, in this order, about the body's medio-lateral axis (flexion, + forward), its antero-posterior
+# axis (lateral bending, + to the left) and its long axis (axial rotation, + to the left, i.e.
+# counter-clockwise seen from above), intrinsic: R = Ry(flexion) R(-x)(bending) Rz(rotation).
+TRUNK_JOINTS: dict[str, tuple[str, ...]] = {
+    "waist": ("waist_flexion", "waist_lateral_bending", "waist_axial_rotation"),
+    "neck": ("neck_flexion", "neck_lateral_bending", "neck_axial_rotation"),
+}
+# Human ranges of motion, degrees. Thoracolumbar spine (AAOS, Greene & Heckman 1994, The Clinical
+# Measurement of Joint Motion): flexion 80, extension 25, lateral bending 35, rotation 45. Cervical
+# spine (AAOS norms, with Kapandji's larger extension and rotation): flexion 50, extension 60, lateral
+# bending 45, rotation 80.
+TRUNK_LIMITS_DEG: dict[str, tuple[float, float]] = {
+    "waist_flexion": (-25.0, 80.0),
+    "waist_lateral_bending": (-35.0, 35.0),
+    "waist_axial_rotation": (-45.0, 45.0),
+    "neck_flexion": (-60.0, 50.0),
+    "neck_lateral_bending": (-45.0, 45.0),
+    "neck_axial_rotation": (-80.0, 80.0),
+}
+TRUNK_NEUTRAL_DEG: dict[str, float] = {k: 0.0 for k in TRUNK_LIMITS_DEG}
+TRUNK_TORQUE_LIMITS: dict[str, float] = {"waist": 200.0, "neck": 40.0}
+"""N·m per DoF: trunk extensors' isometric peak ~200-300 N·m, neck extensors' ~30-50 N·m (adult male)."""

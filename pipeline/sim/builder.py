@@ -32,6 +32,7 @@ from pipeline.sim.anthropometry import (
     SEGMENT_FACTOR,
     THUMB_SPREAD_DEG,
     TISSUE_DENSITY,
+    TRUNK_JOINTS,
     Segment,
 )
 from pipeline.sim.spec import CharacterSpec
@@ -109,21 +110,55 @@ class ArmDef:
 
 @dataclass
 class Built:
-    """A built or loaded skeleton (not yet in a world), its arms, finger DoF names and root joint name."""
+    """A built or loaded skeleton (not yet in a world), its arms, finger DoF names and root joint name.
+
+    ``trunk``: the built-in trunk's joints with DoFs (``waist``, ``neck``), each joint name -> its
+    ``(3, 3)`` joint-frame rotation ``Rj`` (the child's rotation in its parent is ``Rj R_xyz(q) Rj^T``)."""
 
     skeleton: Any
     arms: dict[str, ArmDef]
     finger_dofs: list[str]
     root_joint: str
+    trunk: dict[str, np.ndarray] | None = None
+
+
+TRUNK_AXES = np.column_stack([(0.0, 1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, 1.0)])
+"""The trunk joints' frame in their parent's (body frames parallel to the world at the zero posture):
+x along the body's +y (flexion, + forward), y along -x (lateral bending, + left), z up (axial rotation)."""
 
 
 _COLOURS = {
     "torso": (0.55, 0.6, 0.7, 1.0),
+    "pelvis": (0.5, 0.55, 0.65, 1.0),
     "head": (0.85, 0.75, 0.65, 1.0),
     "left": (0.35, 0.55, 0.85, 1.0),
     "right": (0.85, 0.45, 0.35, 1.0),
     "hand": (0.85, 0.75, 0.65, 1.0),
 }
+
+
+_ARM_COLLIDERS = ("upper_arm", "forearm", "hand")
+_TRUNK_COLLIDERS = ("pelvis", "torso", "head")
+
+
+def arm_collider(body: str) -> tuple[str, str] | None:
+    """``self_collision: arms``: ``(side, part)`` of a body that collides (``side`` ``""`` for the trunk and
+    head), None for one that does not (fingers, the elbow links)."""
+    if body in _TRUNK_COLLIDERS:
+        return "", body
+    side, _, part = body.partition("_")
+    return (side, part) if side in SIDES and part in _ARM_COLLIDERS else None
+
+
+def arm_collision_pair(a: str, b: str) -> bool:
+    """Whether two bodies collide under ``self_collision: arms``: a hand or forearm with the trunk, the head
+    or the other arm; the two upper arms with each other. Never two bodies of one arm."""
+    ca, cb = arm_collider(a), arm_collider(b)
+    if ca is None or cb is None or ca[0] == cb[0]:
+        return False
+    if "" in (ca[0], cb[0]):  # trunk/head with an arm: only its hand and forearm
+        return (ca if ca[0] else cb)[1] in ("forearm", "hand")
+    return True
 
 
 class Builder:
@@ -159,7 +194,7 @@ class Builder:
         node = bn.createShapeNode(shape)
         node.setRelativeTransform(iso(R, t))
         node.createVisualAspect().setRGBA(np.asarray(rgba, float))
-        if self.shapes_self_collide:
+        if self.shapes_self_collide is True or (self.shapes_self_collide == "arms" and arm_collider(bn.getName()) is not None):
             # Only worth its cost when something can collide: with self-collision off there is
             # nothing else in the world, and FCL would still run its broad phase every step.
             node.createCollisionAspect()
@@ -190,11 +225,16 @@ class Builder:
         z_midh = z_cerv - self.table["trunk_cerv"] * s
         self.half_width = 0.5 * spec.arm.shoulder_width * spec.height_m
 
+        waist, neck = spec.trunk.waist, spec.trunk.neck
+        # With a waist the pelvis (de Leva's lower trunk, OMPH-MIDH) is the root and the torso hangs from it
+        # at the navel (OMPH); the torso's frame stays at MIDH, so at the neutral posture every frame of the
+        # torso and what hangs from it is where it is without a waist.
+        l_lpt = self.seg("lower_trunk")[1] if waist else 0.0
         if spec.root == "free":
             props = dart.dynamics.FreeJointProperties()
             props.mName = "root"
             props.mT_ParentBodyToJoint = iso(t=(0.0, 0.0, z_midh))
-            root_j, torso = skel.createFreeJointAndBodyNodePair(None, props)
+            root_j, root_bn = skel.createFreeJointAndBodyNodePair(None, props)
             hold = spec.root_hold
             for i in range(6):
                 k, c = (hold.angular_stiffness, hold.angular_damping) if i < 3 else (hold.linear_stiffness, hold.linear_damping)
@@ -202,20 +242,40 @@ class Builder:
                 root_j.setRestPosition(i, 0.0)
                 root_j.setDampingCoefficient(i, c)
         else:
-            root_j, torso = skel.createWeldJointAndBodyNodePair()
+            root_j, root_bn = skel.createWeldJointAndBodyNodePair()
             root_j.setName("root")
             root_j.setTransformFromParentBodyNode(iso(t=(0.0, 0.0, z_midh)))
-        # Torso frame at MIDH; its CM is trunk.com of the way down from MIDS.
-        I_trunk = m_trunk * np.diag([(trunk.r_sag * l_trunk) ** 2, (trunk.r_trans * l_trunk) ** 2, (trunk.r_long * l_trunk) ** 2])
-        self.body(torso, "torso", m_trunk, (0.0, 0.0, l_trunk * (1.0 - trunk.com)), I_trunk)
         width = max(2 * self.half_width - 2.4 * self._limb_radius("upper_arm"), 0.1 * s)
-        self.shape(torso, dart.dynamics.BoxShape(np.array([0.65 * width, width, l_trunk])), np.eye(3), np.array([0.0, 0.0, l_trunk / 2]), _COLOURS["torso"])
+        trunk_joints: dict[str, np.ndarray] = {}
+        if waist:
+            pelvis = root_bn
+            lpt = self.table["lower_trunk"]
+            m_lpt = lpt.mass * self.mass
+            I_lpt = m_lpt * np.diag([(lpt.r_sag * l_lpt) ** 2, (lpt.r_trans * l_lpt) ** 2, (lpt.r_long * l_lpt) ** 2])
+            self.body(pelvis, "pelvis", m_lpt, (0.0, 0.0, l_lpt * (1.0 - lpt.com)), I_lpt)
+            self.shape(pelvis, dart.dynamics.BoxShape(np.array([0.65 * width, width, l_lpt])), np.eye(3), np.array([0.0, 0.0, l_lpt / 2]), _COLOURS["pelvis"])
+            torso = self.trunk_joint(pelvis, "waist", (0.0, 0.0, l_lpt), (0.0, 0.0, l_lpt))
+            trunk_joints["waist"] = TRUNK_AXES
+            m_torso, com, I_torso = self._upper_trunk_inertia(z_cerv - z_midh)
+        else:
+            torso = root_bn
+            # Torso frame at MIDH; its CM is trunk.com of the way down from MIDS.
+            m_torso = m_trunk
+            com = np.array([0.0, 0.0, l_trunk * (1.0 - trunk.com)])
+            I_torso = m_trunk * np.diag([(trunk.r_sag * l_trunk) ** 2, (trunk.r_trans * l_trunk) ** 2, (trunk.r_long * l_trunk) ** 2])
+        self.body(torso, "torso", m_torso, com, I_torso)
+        box = l_trunk - l_lpt
+        self.shape(torso, dart.dynamics.BoxShape(np.array([0.65 * width, width, box])), np.eye(3), np.array([0.0, 0.0, l_lpt + box / 2]), _COLOURS["torso"])
         self.capsule(torso, (0.0, -self.half_width, l_trunk), (0.0, self.half_width, l_trunk), 0.9 * self._limb_radius("upper_arm"), _COLOURS["torso"])
         self.capsule(torso, (0.0, 0.0, l_trunk), (0.0, 0.0, z_cerv - z_midh), 0.055 * s, _COLOURS["head"])
 
-        neck, head_bn = skel.createWeldJointAndBodyNodePair(torso)
-        neck.setName("neck")
-        neck.setTransformFromParentBodyNode(iso(t=(0.0, 0.0, z_cerv - z_midh)))
+        if neck:
+            head_bn = self.trunk_joint(torso, "neck", (0.0, 0.0, z_cerv - z_midh), (0.0, 0.0, 0.0))
+            trunk_joints["neck"] = TRUNK_AXES
+        else:
+            neck_j, head_bn = skel.createWeldJointAndBodyNodePair(torso)
+            neck_j.setName("neck")
+            neck_j.setTransformFromParentBodyNode(iso(t=(0.0, 0.0, z_cerv - z_midh)))
         I_head = m_head * np.diag([(head.r_sag * l_head) ** 2, (head.r_trans * l_head) ** 2, (head.r_long * l_head) ** 2])
         head_com = np.array([0.0, 0.0, l_head * (1.0 - head.com)])
         self.body(head_bn, "head", m_head, head_com, I_head)
@@ -226,7 +286,42 @@ class Builder:
         for side in SIDES:
             arms[side], f = self.arm(torso, side, l_trunk)
             fingers += f
-        return Built(skeleton=skel, arms=arms, finger_dofs=fingers, root_joint="root")
+        return Built(skeleton=skel, arms=arms, finger_dofs=fingers, root_joint="root", trunk=trunk_joints or None)
+
+    def trunk_joint(self, parent: Any, name: str, at_parent: Sequence[float], at_child: Sequence[float]) -> Any:
+        """A 3-DoF trunk joint (:data:`TRUNK_AXES`, the spec's limits, torque limits and damping) and its
+        child body; ``at_parent``/``at_child``: the joint centre in each body's frame, m."""
+        tr = self.spec.trunk
+        props = dart.dynamics.EulerJointProperties()
+        props.mName = name
+        props.mT_ParentBodyToJoint = iso(TRUNK_AXES, at_parent)
+        props.mT_ChildBodyToJoint = iso(TRUNK_AXES, at_child)
+        j, child = self.skel.createEulerJointAndBodyNodePair(parent, props)
+        dofs = TRUNK_JOINTS[name]
+        lim = [np.radians(tr.limits_deg[d]) for d in dofs]
+        self.set_dofs(j, list(dofs), [a[0] for a in lim], [a[1] for a in lim])
+        for i, d in enumerate(dofs):
+            j.setPosition(i, math.radians(tr.neutral_deg[d]))
+            j.setForceLowerLimit(i, -float(tr.torque_limits[name]))
+            j.setForceUpperLimit(i, float(tr.torque_limits[name]))
+            j.setDampingCoefficient(i, tr.damping)
+        return child
+
+    def _upper_trunk_inertia(self, z_cerv: float) -> tuple[float, np.ndarray, np.ndarray]:
+        """The torso above the waist (de Leva's upper + middle trunk, CERV-XYPH-OMPH): mass (kg), CM (m, in
+        the torso frame at MIDH, CERV at ``z_cerv``) and inertia about the CM (kg·m^2, segment axes)."""
+        parts = []
+        top = z_cerv
+        for key in ("upper_trunk", "mid_trunk"):
+            seg, length, mass = self.seg(key)
+            parts.append((mass, top - seg.com * length, mass * np.array([(seg.r_sag * length) ** 2, (seg.r_trans * length) ** 2, (seg.r_long * length) ** 2])))
+            top -= length
+        m = sum(p[0] for p in parts)
+        zc = sum(p[0] * p[1] for p in parts) / m
+        inertia = np.zeros(3)
+        for mass, z, diag in parts:
+            inertia += diag + mass * (z - zc) ** 2 * np.array([1.0, 1.0, 0.0])  # parallel axes, along z
+        return m, np.array([0.0, 0.0, zc]), np.diag(inertia)
 
     def _limb_radius(self, key: str) -> float:
         _, length, mass = self.seg(key)

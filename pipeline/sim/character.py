@@ -23,6 +23,8 @@ from pipeline.sim.builder import (
     ArmDef,
     Builder,
     Shape,
+    arm_collider,
+    arm_collision_pair,
     contact_pairs,
     iso,
     load_model,
@@ -30,6 +32,7 @@ from pipeline.sim.builder import (
 )
 from pipeline.sim.kinematics import Chain, right_jacobian
 from pipeline.sim.spec import CharacterSpec, ModelArmSpec, load_spec, resolve_character_path
+from pipeline.sim.trunk import TrunkJoint
 
 __all__ = ["GRAVITY", "Arm", "Character", "FastHandle", "Shape", "check_state"]
 
@@ -122,9 +125,10 @@ class FastHandle:
     """
 
     __slots__ = ("positions", "velocities", "set_forces", "step", "mass_matrix", "coriolis_gravity",
-                 "gravity_forces", "_set_positions", "_arm_dofs", "_end_frames")
+                 "gravity_forces", "_set_positions", "_arm_dofs", "_end_frames", "_torso", "_torso_R", "_torso_t")
 
-    def __init__(self, skeleton: Any, world: Any, arm_dofs: dict[str, list[int]], end_frames: dict[str, Any]):
+    def __init__(self, skeleton: Any, world: Any, arm_dofs: dict[str, list[int]], end_frames: dict[str, Any],
+                 torso: Any = None, torso_neutral: np.ndarray | None = None):
         self.positions = skeleton.getPositions
         self.velocities = skeleton.getVelocities
         self.set_forces = skeleton.setForces
@@ -135,14 +139,27 @@ class FastHandle:
         self._set_positions = skeleton.setPositions
         self._arm_dofs = arm_dofs
         self._end_frames = end_frames
+        # A torso that can move (a waist, a free root): end points are read in the torso-fixed frame, as
+        # the torso's neutral pose applied to the end point in the torso's frame (one DART call).
+        self._torso = torso
+        Tn = np.eye(4) if torso_neutral is None else np.asarray(torso_neutral, dtype=np.float64)
+        self._torso_R = None if np.array_equal(Tn[:3, :3], np.eye(3)) else Tn[:3, :3].copy()
+        self._torso_t = Tn[:3, 3].copy()
 
     def set_arm_positions(self, side: str, q_arm: np.ndarray) -> None:
         """Set one arm's ``(n_arm,)`` coordinates, rad, in the arm's DoF order; the other DoFs keep theirs."""
         self._set_positions(self._arm_dofs[side], q_arm)
 
     def end_point(self, side: str) -> np.ndarray:
-        """``(3,)`` world position of the arm's end point, m (DART keeps the frame's transform current)."""
-        return self._end_frames[side].getWorldTransform().translation()
+        """``(3,)`` position of the arm's end point in the torso-fixed frame, m (see :meth:`Character.torso_fixed`;
+        the world frame where the torso cannot move). DART keeps the frame's transform current."""
+        if self._torso is None:
+            return self._end_frames[side].getWorldTransform().translation()
+        p = self._end_frames[side].getTransform(self._torso).translation()
+        if self._torso_R is not None:
+            p = self._torso_R @ p
+        p += self._torso_t
+        return p
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,7 +206,7 @@ class Character:
         built = Builder(spec).build() if spec.model is None else load_model(spec)
         skel = built.skeleton
         self.skeleton = skel
-        skel.setSelfCollisionCheck(spec.self_collision)
+        skel.setSelfCollisionCheck(bool(spec.self_collision))
         skel.setAdjacentBodyCheck(False)
         world = dart.simulation.World()
         world.setGravity(GRAVITY)
@@ -241,12 +258,64 @@ class Character:
             neutral[arm.dofs] = arm.neutral
             self.arms[side] = arm
         self.sides = tuple(self.arms)
+        self.trunk: dict[str, TrunkJoint] = {}
+        for jn, axes in (built.trunk or {}).items():
+            j = skel.getJoint(jn)
+            d = np.array([j.getIndexInSkeleton(i) for i in range(3)])
+            self.trunk[jn] = TrunkJoint(
+                name=jn, dofs=d, dof_names=tuple(skel.getDof(int(i)).getName() for i in d),
+                lower=np.array([j.getPositionLowerLimit(i) for i in range(3)]),
+                upper=np.array([j.getPositionUpperLimit(i) for i in range(3)]),
+                neutral=neutral[d], torque_limits=np.array([j.getForceUpperLimit(i) for i in range(3)]), axes=axes)
+        self.body_dofs = readonly(np.concatenate([t.dofs for t in self.trunk.values()]) if self.trunk else [], np.int64)
         self.neutral = readonly(neutral, np.float64)
         self.shapes = tuple(read_shapes(self._bodies))
-        self.fast = FastHandle(skel, world, {s: a.dofs.tolist() for s, a in self.arms.items()}, self._end_frame)
         self.reset()
+        torso = skel.getBodyNode("torso")
+        if torso is None and self.arms:
+            torso = skel.getBodyNode(next(iter(self.arms.values())).shoulder_body)
+        self._torso = torso
+        self.torso_moves = torso is not None and self._moves(torso)
+        self.torso_neutral = readonly(np.eye(4) if torso is None else torso.getWorldTransform().matrix(), np.float64)
+        self.fast = FastHandle(skel, world, {s: a.dofs.tolist() for s, a in self.arms.items()}, self._end_frame,
+                               torso if self.torso_moves else None, np.array(self.torso_neutral))
+        if self.torso_moves:
+            for chain in self._chains.values():
+                chain.frame = self._fixed_from_world
         if spec.self_collision:
             self._filter_designed_contacts()
+
+    @staticmethod
+    def _moves(body: Any) -> bool:
+        while body is not None:
+            if body.getParentJoint().getNumDofs() > 0:
+                return True
+            body = body.getParentBodyNode()
+        return False
+
+    def _fixed_from_world(self) -> np.ndarray:
+        """``(4, 4)``: world -> torso-fixed frame at the current state (``T_torso_neutral inv(T_torso_now)``)."""
+        T = self._torso.getWorldTransform().matrix()
+        R = self.torso_neutral[:3, :3] @ T[:3, :3].T
+        M = np.eye(4)
+        M[:3, :3] = R
+        M[:3, 3] = self.torso_neutral[:3, 3] - R @ T[:3, 3]
+        return M
+
+    def torso_fixed(self, points: np.ndarray) -> np.ndarray:
+        """World points ``(..., 3)`` m -> the **torso-fixed frame** at the current state, ``(..., 3)`` m.
+
+        The torso-fixed frame is the world frame as it is with the torso at its neutral posture
+        (:attr:`torso_neutral`): ``T_torso_neutral inv(T_torso_now) p``. The arms' targets, the learned
+        map (learned with the torso at neutral) and every arm measurement of the loops live in it, so they
+        stay valid while the torso turns. Where the torso cannot move (welded to the world: the paper's
+        character) it is the world frame and the points are returned as they are.
+        """
+        p = np.asarray(points, dtype=np.float64)
+        if not self.torso_moves:
+            return p
+        M = self._fixed_from_world()
+        return p @ M[:3, :3].T + M[:3, 3]
 
     def _filter_designed_contacts(self) -> None:
         # Bodies two joints apart (across the massless elbow link, palm and middle phalanges) and
@@ -254,6 +323,13 @@ class Character:
         solver = self.world.getConstraintSolver()
         option = solver.getCollisionOption()
         filt = option.collisionFilter
+        if self.spec.self_collision == "arms":
+            # Only the pairs of arm_collision_pair: a hand or forearm with the trunk, the head or the other arm.
+            coll = [bn for bn in self._bodies if arm_collider(bn.getName()) is not None]
+            for i, a in enumerate(coll):
+                for b in coll[i + 1 :]:
+                    if not arm_collision_pair(a.getName(), b.getName()):
+                        filt.addBodyNodePairToBlackList(a, b)
         for bn in self._bodies:
             parent = bn.getParentBodyNode()
             grand = parent.getParentBodyNode() if parent is not None else None
@@ -470,20 +546,20 @@ class Character:
 
     # -- kinematics ---------------------------------------------------------------------------
     def end_point(self, side: str) -> np.ndarray:
-        """``(3,)`` world position of the arm's end point, m."""
+        """``(3,)`` position of the arm's end point in the torso-fixed frame (:meth:`torso_fixed`), m."""
         try:
-            return self._end_frame[side].getWorldTransform().translation()
+            return self.fast.end_point(side)
         except KeyError:
             self.arm(side)  # the error that names the sides
             raise
 
     def shoulder_point(self, side: str) -> np.ndarray:
-        """``(3,)`` world position of the shoulder joint centre (the first arm joint's), m."""
+        """``(3,)`` position of the shoulder joint centre (the first arm joint's), torso-fixed frame, m."""
         self.arm(side)
-        return self._joint_centre(self._first_joint[side])
+        return self.torso_fixed(self._joint_centre(self._first_joint[side]))
 
     def jacobian(self, side: str) -> np.ndarray:
-        """``(3, n_arm)`` d(end point)/d(arm coordinates), world frame, m/rad: the derivative of :meth:`fk`.
+        """``(3, n_arm)`` d(end point)/d(arm coordinates), torso-fixed frame, m/rad: the derivative of :meth:`fk`.
 
         DART's analytic BodyNode Jacobian has one column per *dependent* DoF of the end body (the
         DoFs on its path to the root, in DART's order); we pick and reorder the arm's. For a
@@ -494,6 +570,8 @@ class Character:
         arm = self.arm(side)
         J = np.asarray(self._end[side].getLinearJacobian(arm.end_offset, self._world_frame), dtype=np.float64)
         J = J[:, self._jac_cols[side]]
+        if self.torso_moves:
+            J = self._fixed_from_world()[:3, :3] @ J
         for k in range(0, arm.ball_dofs.size, 3):
             cols = arm.ball_dofs[k : k + 3]
             r = np.asarray(self.skeleton.getPositions(arm.dofs[cols].tolist()))
@@ -527,7 +605,7 @@ class Character:
             self.skeleton.setPositions(idx, saved)
 
     def fk(self, side: str, q_arm: np.ndarray) -> np.ndarray:
-        """``(3,)`` world end point for arm posture ``q_arm`` ``(n_arm,)`` rad; the state is restored."""
+        """``(3,)`` end point (torso-fixed frame) for arm posture ``q_arm`` ``(n_arm,)`` rad; the state is restored."""
         arm = self.arm(side)
         q_arm = self._vec(q_arm, arm.n, "q_arm")
         saved = np.asarray(self.skeleton.getPositions(arm.dofs.tolist()))
@@ -539,7 +617,7 @@ class Character:
             self.skeleton.setPositions(idx, saved)
 
     def fk_many(self, side: str, Q: np.ndarray, *, chunk: int = 20000) -> np.ndarray:
-        """``(N, 3)`` world end points for ``(N, n_arm)`` arm postures (rad), kinematics only.
+        """``(N, 3)`` end points (torso-fixed frame) for ``(N, n_arm)`` arm postures (rad), kinematics only.
 
         Batched numpy over the chain read from DART (joint frames and axes); other DoFs stay at
         their current values and the state is untouched. Joint types without a batched form fall
@@ -577,6 +655,31 @@ class Character:
         Checks ``tau``'s shape; the loops at the physics rate call ``fast.set_forces`` and ``fast.step``."""
         self.skeleton.setForces(self._vec(tau, self.n_dofs, "tau"))
         self.world.step()
+
+    def deepest_contact(self, *, fresh: bool = False) -> tuple[float, str]:
+        """The deepest contact between two of the character's bodies: depth (m, 0 without contact) and
+        ``"a|b"`` (the two bodies in :attr:`body_names` order; ``""`` without contact).
+
+        From the world's last step (DART's last collision check), or with ``fresh`` from a check of
+        the current posture. ``(nan, "")`` for a character without self-collision.
+        """
+        if not self.spec.self_collision:
+            return math.nan, ""
+        if fresh:
+            solver = self.world.getConstraintSolver()
+            result = dart.collision.CollisionResult()
+            solver.getCollisionGroup().collide(solver.getCollisionOption(), result)
+        else:
+            result = self.world.getLastCollisionResult()
+        best, pair = 0.0, ""
+        for i in range(result.getNumContacts()):
+            ct = result.getContact(i)
+            if ct.penetrationDepth > best:
+                best = float(ct.penetrationDepth)
+                a = ct.collisionObject1.getShapeFrame().getBodyNodePtr().getName()
+                b = ct.collisionObject2.getShapeFrame().getBodyNodePtr().getName()
+                pair = f"{a}|{b}" if self.body_names.index(a) <= self.body_names.index(b) else f"{b}|{a}"
+        return best, pair
 
     def body_transforms(self) -> np.ndarray:
         """``(B, 4, 4)`` float64 world poses of the bodies, in ``body_names`` order."""

@@ -316,7 +316,9 @@ reaching gain ``k_e``) or tracking's (``track.tracking``, whose targets are due 
 class Controller:
     """Both arms under one PID at the physics rate, each arm with its outer loop at the tick rate.
 
-    An arm with no target holds its reference (so the other arm's reach does not disturb it).
+    An arm with no target holds its reference (so the other arm's reach does not disturb it). The trunk's
+    joints (``character.body_dofs``: waist, neck) are servoed by the same PID and gain law: they hold
+    the posture of :meth:`reset`, or follow :meth:`set_body_path`'s, through the same prefilter.
 
     Args:
         character: the character it drives.
@@ -354,6 +356,8 @@ class Controller:
         self.kin_every = self._kin_every = int(kin_every)
         self._actuated = np.zeros(n)
         self._actuated[self.dofs] = 1.0
+        self._actuated[character.body_dofs] = 1.0
+        self._body_path: np.ndarray | None = None
         # Read-only zeros: an arm that does not move this tick has no reference velocity.
         self._zeros = {s: np.zeros(len(character.arms[s].dofs)) for s in self.sides}
         for z in self._zeros.values():
@@ -378,6 +382,9 @@ class Controller:
         tau_max = np.zeros(ch.n_dofs)
         for s in self.sides:
             tau_max[ch.arms[s].dofs] = ch.arms[s].torque_limits
+        for j in ch.trunk.values():
+            tau_max[j.dofs] = j.torque_limits
+        self._body_path = None
         gains = self._gains_here(tau_max)
         wrap = np.zeros(ch.n_dofs, dtype=bool)
         for s in self.sides:
@@ -440,6 +447,14 @@ class Controller:
         loop.distance = float("inf")
         if not keep_history:
             loop.s_last = loop.q_last = loop.s_prev = loop.q_prev_meas = None
+
+    def set_body_path(self, q_body: np.ndarray) -> None:
+        """The trunk joints' reference from now on: ``(S, len(body_dofs))`` rad, row ``k`` at controller
+        step ``k`` since :meth:`reset` (held at the last row after it); call after :meth:`reset`."""
+        q_body = np.asarray(q_body, dtype=np.float64)
+        if q_body.ndim != 2 or q_body.shape[1] != self.ch.body_dofs.size or len(q_body) == 0:
+            raise ValueError(f"q_body must be (S, {self.ch.body_dofs.size}), got {q_body.shape}")
+        self._body_path = q_body
 
     @property
     def time(self) -> float:
@@ -566,6 +581,10 @@ class Controller:
             d = loop.arm.dofs
             r0[d] = loop.q_prev
             r1[d] = loop.q_ref
+        if self._body_path is not None:
+            path, bd, last = self._body_path, self.ch.body_dofs, len(self._body_path) - 1
+            r0[bd] = path[min(self.k, last)]
+            r1[bd] = path[min(self.k + self._kin_every, last)]
         dt_k = self._kin_every * self.ch.dt
         phi, g1, g2, c = self._filter
         v = (r1 - r0) / dt_k

@@ -62,6 +62,8 @@ class Chain:
     def __init__(self, skel: Any, base: Any, path: list[Any], arm_dofs: list[int], end_offset: np.ndarray):
         self.skel, self.base = skel, base
         self.path, self.arm_dofs, self.end_offset = path, arm_dofs, end_offset
+        #: None, or ``() -> (4, 4)`` world -> the frame the end points are returned in (the torso-fixed frame)
+        self.frame: Any = None
         self.supported = all(j.getType() in _FAST_JOINTS or j.getNumDofs() == 0 or not self._is_arm(j) for j in path)
         self.refresh()
 
@@ -98,9 +100,11 @@ class Chain:
         self.tail = acc  # fixed transform from the last arm joint's child body to the end body
 
     def __call__(self, Q: np.ndarray) -> np.ndarray:
-        """End points ``(N, 3)`` (world, m) for arm postures ``Q`` ``(N, n_arm)`` (rad)."""
+        """End points ``(N, 3)`` (world, or :attr:`frame`'s, m) for arm postures ``Q`` ``(N, n_arm)`` (rad)."""
         n = Q.shape[0]
         Tb = self.base.getWorldTransform().matrix()
+        if self.frame is not None:
+            Tb = self.frame() @ Tb
         R = np.broadcast_to(Tb[:3, :3], (n, 3, 3))
         t = np.broadcast_to(Tb[:3, 3], (n, 3))
         for st in self.steps:

@@ -171,7 +171,10 @@ class PathFollower:
     """Both arms on their planned paths at the physics rate, by computed torque (see the module doc).
 
     The desired states are sampled once for every step of the simulation (``t0 + k dt``, k = 0..n_steps);
-    an arm without a path holds the posture it starts in.
+    an arm without a path holds the posture it starts in. The trunk's joints (``character.body_dofs``:
+    waist, neck) follow ``body``, their desired ``(q, qd, qdd)``, each ``(n_steps + 1, len(body_dofs))``
+    rad (rad/s, rad/s^2) on the same steps (:func:`pipeline.sim.trunk.body_targets`), by the same law in
+    the same block of the mass matrix; with ``body`` None they hold the posture they start in.
 
     Attributes:
         tau: ``(n_dofs,)`` N·m, the generalized forces of the last step (zero outside the arms).
@@ -181,6 +184,7 @@ class PathFollower:
     def __init__(
         self, character: Character, paths: Mapping[str, JointPath], t0: float, n_steps: int, *,
         bandwidth_hz: float, kin_every: int, max_joint_velocity: float,
+        body: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ):
         self.ch = character
         self._fast = character.fast
@@ -196,8 +200,17 @@ class PathFollower:
             else:
                 hold = np.broadcast_to(q_now[dofs], (len(t), len(dofs))).copy()
                 parts.append((hold, np.zeros_like(hold), np.zeros_like(hold)))
+        tau_max = [character.arms[s].torque_limits for s in character.sides]
+        if character.body_dofs.size:
+            bd = character.body_dofs
+            if body is None:
+                hold = np.broadcast_to(q_now[bd], (len(t), len(bd))).copy()
+                body = (hold, np.zeros_like(hold), np.zeros_like(hold))
+            parts.append(body)
+            self.dofs = np.concatenate([self.dofs, bd])
+            tau_max += [j.torque_limits for j in character.trunk.values()]
         self._q_d, self._qd_d, self._qdd_d = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
-        self._tau_max = np.concatenate([character.arms[s].torque_limits for s in character.sides])
+        self._tau_max = np.concatenate(tau_max)
         w = 2.0 * math.pi * bandwidth_hz
         self._kp, self._kd, self._ki = triple_pole_gains(1.0, bandwidth_hz)  # per unit inertia: M(q) scales them
         # Anti-windup: the integral may ask for at most this much acceleration (rad/s^2).

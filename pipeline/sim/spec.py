@@ -25,6 +25,10 @@ from pipeline.sim.anthropometry import (
     FINGER_LIMITS_DEG,
     FINGER_NEUTRAL_DEG,
     THUMB_DOFS,
+    TRUNK_JOINTS,
+    TRUNK_LIMITS_DEG,
+    TRUNK_NEUTRAL_DEG,
+    TRUNK_TORQUE_LIMITS,
 )
 
 BUILTIN_CHARACTERS = "characters"
@@ -65,6 +69,25 @@ class HandSpec:
     """Per finger DoF [lower, upper], degrees; thumb_* keys for the thumb, the others for all four fingers."""
     neutral_deg: Mapping[str, float] = field(default_factory=lambda: dict(FINGER_NEUTRAL_DEG))
     """Per finger DoF neutral angle (the springs' rest position), degrees."""
+
+
+@dataclass(frozen=True)
+class TrunkSpec:
+    """The built-in trunk: a 3-DoF waist (pelvis -> torso) and a 3-DoF neck (torso -> head), each optional."""
+
+    waist: bool = False
+    """A pelvis body (the root) and an EulerJoint ``waist`` to the torso at the navel (de Leva's OMPH);
+    False: the whole trunk is one torso body, the root (as in the paper)."""
+    neck: bool = False
+    """An EulerJoint ``neck`` between torso and head at CERV; False: the head is welded to the torso."""
+    damping: float = 0.0
+    """Viscous damping on every trunk DoF, N·m·s/rad."""
+    limits_deg: Mapping[str, tuple[float, ...]] = field(default_factory=lambda: dict(TRUNK_LIMITS_DEG))
+    """Per DoF [lower, upper], degrees (waist_* and neck_* flexion, lateral_bending, axial_rotation)."""
+    neutral_deg: Mapping[str, float] = field(default_factory=lambda: dict(TRUNK_NEUTRAL_DEG))
+    """Per DoF neutral (initial) angle, degrees: the torso-fixed frame is the torso at this posture."""
+    torque_limits: Mapping[str, float] = field(default_factory=lambda: dict(TRUNK_TORQUE_LIMITS))
+    """Per joint (waist, neck) torque limit of each of its DoFs, N·m."""
 
 
 @dataclass(frozen=True)
@@ -123,8 +146,11 @@ class CharacterSpec:
     """Physics time step, s (Character.load(dt=...) overrides it)."""
     enforce_limits: bool = True
     """DART enforces the joint limits (constraint solver); the controller should also clamp its targets."""
-    self_collision: bool = False
-    """Collide the character's own non-adjacent bodies (off: shapes are for drawing and cost nothing)."""
+    self_collision: bool | Literal["arms"] = False
+    """``arms``: the hands and forearms collide with the trunk (pelvis, torso), the head and the other arm,
+    and each upper arm with the other arm (DART's contacts on the capsules, Bullet; fingers excluded);
+    true: every pair of non-adjacent bodies (fingers included, slower); false: shapes are for drawing
+    and cost nothing."""
     base_position: tuple[float, ...] = (0.0, 0.0, 0.0)
     """Model files: world position of the model's root, m."""
     base_rpy_deg: tuple[float, ...] = (0.0, 0.0, 0.0)
@@ -133,14 +159,16 @@ class CharacterSpec:
     """Built-in: the arms."""
     hand: HandSpec = field(default_factory=HandSpec)
     """Built-in: the hands."""
+    trunk: TrunkSpec = field(default_factory=TrunkSpec)
+    """Built-in: the waist and neck."""
     root_hold: RootHoldSpec = field(default_factory=RootHoldSpec)
     """root: free: the springs that hold the root."""
     arms: Mapping[str, ModelArmSpec] = field(default_factory=dict)
     """Model files: per side (left, right), the arm's chain."""
 
 
-_NESTED = {"arm": ArmSpec, "hand": HandSpec, "root_hold": RootHoldSpec}
-_BUILTIN_ONLY = ("height_m", "mass_kg", "sex", "arm", "hand")
+_NESTED = {"arm": ArmSpec, "hand": HandSpec, "trunk": TrunkSpec, "root_hold": RootHoldSpec}
+_BUILTIN_ONLY = ("height_m", "mass_kg", "sex", "arm", "hand", "trunk")
 _MODEL_ONLY = ("skeleton", "base_position", "base_rpy_deg", "arms")
 
 
@@ -239,6 +267,9 @@ def _check_table_keys(where: str, sec: str, table: str, spec: Any, values: Mappi
         layout = ARM_LAYOUTS[spec.layout]
         valid = [j for j, _, _ in layout] if table == "torque_limits" else [d for _, _, ds in layout for d in ds]
         what = f"the {spec.layout} layout's {'joints' if table == 'torque_limits' else 'DoFs'}"
+    elif isinstance(spec, TrunkSpec):
+        valid = list(TRUNK_JOINTS) if table == "torque_limits" else [d for ds in TRUNK_JOINTS.values() for d in ds]
+        what = f"the trunk's {'joints' if table == 'torque_limits' else 'DoFs'}"
     else:
         valid = list(THUMB_DOFS + FINGER_DOFS)
         what = "the finger DoFs"
@@ -287,6 +318,17 @@ def _check_spec(spec: CharacterSpec, where: str) -> None:
     if hand.stiffness < 0 or hand.damping < 0:
         raise ConfigError(where, "hand.stiffness and hand.damping: must be >= 0")
     _check_table(where, "hand", hand.limits_deg, hand.neutral_deg, list(THUMB_DOFS + FINGER_DOFS))
+    trunk = spec.trunk
+    if trunk.damping < 0:
+        raise ConfigError(where, f"trunk.damping: must be >= 0, got {trunk.damping}")
+    _check_table(where, "trunk", trunk.limits_deg, trunk.neutral_deg, [d for ds in TRUNK_JOINTS.values() for d in ds])
+    for key in ("waist_lateral_bending", "neck_lateral_bending"):
+        lo, hi = trunk.limits_deg[key]
+        if lo <= -90.0 or hi >= 90.0:
+            raise ConfigError(where, f"trunk.limits_deg.{key}: must stay inside (-90, 90); the Euler sequence locks at +-90")
+    for key in TRUNK_JOINTS:
+        if not trunk.torque_limits[key] > 0:
+            raise ConfigError(where, f"trunk.torque_limits.{key}: must be > 0 N·m, got {trunk.torque_limits[key]}")
     hold = spec.root_hold
     if min(hold.linear_stiffness, hold.angular_stiffness) <= 0 or min(hold.linear_damping, hold.angular_damping) < 0:
         raise ConfigError(where, "root_hold: stiffnesses must be > 0 and dampings >= 0")
