@@ -96,8 +96,8 @@ class TrackResult:
         plan_seconds: wall time of the planning (0 for the sensory loop).
         plan_error_m: side -> ``(T,)`` m, the planned path's end point from the target path (planned loop).
         penetration_m: ``(S,)`` m, at each recorded time the deepest penetration between two of the
-            character's bodies in DART's last collision check (its contacts' ``penetrationDepth``; 0
-            without contact; NaN throughout for a character without self-collision).
+            character's bodies (:meth:`Character.deepest_contact`: DART's contacts' ``penetrationDepth``;
+            0 without contact; NaN throughout for a character without self-collision).
         penetration_pair: ``S`` strings, the two bodies of that deepest contact, ``"a|b"`` in the
             character's body order (``""`` without contact).
     """
@@ -292,7 +292,7 @@ def _start_posture(ch: Character, q: np.ndarray, side: str, target: np.ndarray) 
         qq = q.copy()
         qq[arm.dofs] = qa
         ch.set_positions(qq)
-        depth = ch.deepest_contact(fresh=True)[0]
+        depth = ch.deepest_contact()[0]
         return depth, float(np.linalg.norm(ch.end_point(side) - target))
 
     try:

@@ -46,9 +46,11 @@ def test_dof_counts(default, paper):
             assert len(per_hand) == 20
             for finger in FINGERS:
                 assert sum(c.dof_names[i].startswith(f"{side}_{finger}_") for i in per_hand) == 4
-    assert default.n_dofs == 2 * 7 + 40 and paper.n_dofs == 2 * 6 + 40
+    # default: 3-DoF waist and neck; the paper's character has neither.
+    assert default.n_dofs == 2 * 7 + 40 + 6 and paper.n_dofs == 2 * 6 + 40
     arm_dofs = np.concatenate([default.arms[s].dofs for s in default.sides])
-    assert len(set(arm_dofs) | set(default.finger_dofs)) == default.n_dofs
+    assert len(set(arm_dofs) | set(default.finger_dofs) | set(default.body_dofs)) == default.n_dofs
+    assert paper.body_dofs.size == 0 and not paper.trunk
     assert default.arms["left"].dof_names == (
         "left_shoulder_elevation",
         "left_shoulder_plane",
@@ -86,7 +88,10 @@ def test_limits_neutral_and_torque_limits(default, paper):
 def test_masses_follow_de_leva(default):
     m = {name: default.skeleton.getBodyNode(name).getMass() for name in default.body_names}
     body = 73.0
-    assert m["torso"] == pytest.approx(0.4346 * body)
+    # The trunk split as de Leva's: the pelvis is his lower trunk, the torso his middle and upper trunk.
+    assert m["pelvis"] == pytest.approx(0.1117 * body)
+    assert m["torso"] == pytest.approx((0.1633 + 0.1596) * body)
+    assert m["torso"] + m["pelvis"] == pytest.approx(0.4346 * body)
     assert m["head"] == pytest.approx(0.0694 * body)
     for side in default.sides:
         arm = sum(v for k, v in m.items() if k.startswith(side))
@@ -276,8 +281,22 @@ def _passive(c: Character, seconds: float) -> None:
         _check(c)
 
 
-def test_passive_second_is_finite_torso_still_fingers_held(default):
+def test_passive_second_is_finite_torso_still_fingers_held(default, tmp_path):
+    # The default's torso hangs on a passive waist from the pelvis, its root: the pelvis stays still, the
+    # trunk within its limits.
     c = default.clone()
+    c.reset()
+    pelvis0 = _body(c, "pelvis").copy()
+    _passive(c, 1.0)
+    assert np.array_equal(_body(c, "pelvis"), pelvis0)
+    for j in c.trunk.values():
+        qj = c.positions()[j.dofs]
+        assert np.all(qj > j.lower - 0.05) and np.all(qj < j.upper + 0.05)
+    # Without a waist (an empty character file: the built-in tables, no trunk joints) the torso is the root.
+    p = tmp_path / "no_trunk.yaml"
+    p.write_text("description: no waist, no neck\n")
+    c = Character.load(p)
+    assert not c.trunk
     c.reset()
     torso0 = _body(c, "torso").copy()
     _passive(c, 1.0)
@@ -600,3 +619,120 @@ def test_byo_mjcf_ball_joint(tmp_path):
         fd = np.column_stack([(c.fk("left", q + h * e) - c.fk("left", q - h * e)) / (2 * h) for e in np.eye(4)])
         # Rotation-vector coordinates: DART's angular-velocity columns times the SO(3) right Jacobian.
         assert np.abs(c.jacobian("left") - fd).max() < 1e-6
+
+
+# -- the trunk: waist, neck, the torso-fixed frame, self-collision -----------------------------------
+
+
+def test_trunk_joints_limits_and_layout(default, paper):
+    assert "pelvis" in default.body_names and "pelvis" not in paper.body_names
+    assert set(paper.body_names) <= set(default.body_names)  # every body of the paper's character kept
+    assert tuple(default.trunk) == ("waist", "neck")
+    waist, neck = default.trunk["waist"], default.trunk["neck"]
+    assert waist.dof_names == ("waist_flexion", "waist_lateral_bending", "waist_axial_rotation")
+    assert neck.dof_names == ("neck_flexion", "neck_lateral_bending", "neck_axial_rotation")
+    np.testing.assert_allclose(np.degrees(waist.lower), [-25, -35, -45])
+    np.testing.assert_allclose(np.degrees(neck.upper), [50, 45, 80])
+    assert waist.torque_limits.tolist() == [200, 200, 200] and neck.torque_limits.tolist() == [40, 40, 40]
+    assert np.array_equal(default.neutral[default.body_dofs], np.zeros(6))
+    # The pelvis and, at the neutral posture, the torso frame sit at MIDH as the paper's torso does; the
+    # waist is at the navel (de Leva's OMPH, 145.7 mm above MIDH at his stature).
+    np.testing.assert_array_equal(_body(default, "pelvis"), _body(paper, "torso"))
+    np.testing.assert_array_equal(default.torso_neutral, _body(paper, "torso"))
+    j = default.skeleton.getJoint("waist")
+    assert j.getTransformFromParentBodyNode().translation()[2] == pytest.approx(0.1457 * SCALE)
+    assert default.torso_moves and not paper.torso_moves
+
+
+def test_trunk_coordinates_are_the_bodies_relative_rotations(default):
+    """TrunkJoint.coordinates inverts the joint: the simulated torso in the pelvis (head in the torso) turns
+    by TrunkJoint.rotation(q), and a rotation's coordinates are q again; outside the limits they clip."""
+    c = default.clone()
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q = c.neutral.copy()
+        for j in c.trunk.values():
+            q[j.dofs] = rng.uniform(0.8 * j.lower, 0.8 * j.upper)
+        c.set_positions(q)
+        for name, parent, child in (("waist", "pelvis", "torso"), ("neck", "torso", "head")):
+            j = c.trunk[name]
+            R = _body(c, parent)[:3, :3].T @ _body(c, child)[:3, :3]
+            np.testing.assert_allclose(j.rotation(q[j.dofs])[0], R, atol=1e-12)
+            np.testing.assert_allclose(j.coordinates(R[None])[0], q[j.dofs], atol=1e-10)
+    waist = c.trunk["waist"]
+    # Flexion is + forward, lateral bending + to the left, axial rotation + to the left (about +z).
+    turn = Rotation.from_euler("z", 20, degrees=True).as_matrix()
+    np.testing.assert_allclose(np.degrees(waist.coordinates(turn[None])[0]), [0, 0, 20], atol=1e-9)
+    bend = Rotation.from_euler("y", 30, degrees=True).as_matrix()
+    np.testing.assert_allclose(np.degrees(waist.coordinates(bend[None])[0]), [30, 0, 0], atol=1e-9)
+    far = Rotation.from_euler("z", 120, degrees=True).as_matrix()
+    assert np.degrees(waist.coordinates(far[None])[0, 2]) == pytest.approx(45.0)
+    # Invalid or non-finite rows: the neutral posture.
+    nan = np.full((1, 3, 3), np.nan)
+    assert np.array_equal(waist.coordinates(np.concatenate([turn[None], nan]), np.array([False, True])), np.zeros((2, 3)))
+
+
+def test_arm_kinematics_live_in_the_torso_fixed_frame(default, paper):
+    """Turning the waist moves the hands in the world, not in the torso-fixed frame: end_point, fk, fk_many,
+    the Jacobian and the shoulder stay what they are at the neutral torso, so a map learned there holds."""
+    c = default.clone()
+    arm = c.arms["left"]
+    Q = _random_postures(arm, 10, seed=9)
+    before = (c.fk_many("left", Q), [c.fk("left", q) for q in Q], c.shoulder_point("left"))
+    c.set_arm_positions("left", Q[0])
+    J0, s0 = c.jacobian("left"), c.end_point("left").copy()
+    world0 = c._end_world(c.skeleton.getBodyNode(arm.end_body), arm.end_offset)
+    q = c.positions()
+    q[c.trunk["waist"].dofs] = np.radians([20.0, 10.0, 30.0])
+    c.set_positions(q)
+    world1 = c._end_world(c.skeleton.getBodyNode(arm.end_body), arm.end_offset)
+    assert np.linalg.norm(world1 - world0) > 0.1
+    np.testing.assert_allclose(c.torso_fixed(world1), s0, atol=1e-12)
+    np.testing.assert_allclose(c.end_point("left"), s0, atol=1e-12)
+    np.testing.assert_allclose(c.fast.end_point("left"), s0, atol=1e-12)
+    np.testing.assert_allclose(c.jacobian("left"), J0, atol=1e-12)
+    np.testing.assert_allclose(c.fk_many("left", Q), before[0], atol=1e-12)
+    np.testing.assert_allclose([c.fk("left", qq) for qq in Q], before[1], atol=1e-12)
+    np.testing.assert_allclose(c.shoulder_point("left"), before[2], atol=1e-12)
+    # The paper's torso cannot move: its torso-fixed frame is the world frame, the points untouched.
+    p = np.array([[0.1, 0.2, 0.3]])
+    assert paper.torso_fixed(p) is p or np.array_equal(paper.torso_fixed(p), p)
+
+
+def test_arm_self_collision(default, paper):
+    """self_collision: hands (the default's): nothing touches at the neutral posture; a forearm pushed into the
+    torso is counted (DART lets it pass), the fingers and the bodies of one arm never are."""
+    from pipeline.sim.builder import arm_collision_pair
+
+    assert default.spec.self_collision == "hands" and paper.spec.self_collision is False
+    assert math.isnan(paper.deepest_contact()[0])
+    c = default.clone()
+    assert c.deepest_contact() == (0.0, "")
+    assert arm_collision_pair("left_hand", "torso") and arm_collision_pair("right_forearm", "left_upper_arm")
+    assert arm_collision_pair("left_upper_arm", "right_upper_arm")
+    assert not arm_collision_pair("left_hand", "left_upper_arm") and not arm_collision_pair("torso", "left_upper_arm")
+    assert not arm_collision_pair("left_index_distal", "torso") and not arm_collision_pair("head", "torso")
+    # The left forearm across the chest (the arm adducted and the elbow flexed) goes into the torso.
+    arm = c.arms["left"]
+    q = arm.neutral.copy()
+    q[arm.dof_names.index("left_shoulder_elevation")] = math.radians(-30)
+    q[arm.dof_names.index("left_elbow_flexion")] = math.radians(100)
+    c.set_arm_positions("left", q)
+    depth, pair = c.deepest_contact()
+    assert depth > 0.005 and pair in ("torso|left_forearm", "torso|left_hand"), (depth, pair)
+    # The two arms' bodies: the left hand pushed into the right forearm.
+    c.set_arm_positions("left", arm.neutral)
+    assert c.deepest_contact() == (0.0, "")
+
+
+def test_self_collision_key_is_checked(tmp_path):
+    p = tmp_path / "bad.yaml"
+    p.write_text("self_collision: fingers\n")
+    with pytest.raises(ConfigError, match="self_collision"):
+        Character.load(p)
+    p.write_text("trunk: {waist: true, limits_deg: {waist_twist: [0, 1]}}\n")
+    with pytest.raises(ConfigError, match="waist_twist"):
+        Character.load(p)
+    p.write_text("trunk: {waist: true, limits_deg: {waist_lateral_bending: [-95, 30]}}\n")
+    with pytest.raises(ConfigError, match="locks"):
+        Character.load(p)

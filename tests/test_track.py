@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from pipeline import metrics
 from pipeline.config import Config
@@ -172,3 +173,85 @@ def test_the_dsmc_tracks_the_bundled_traffic_wave(tmp_path):
     m = metrics.arm_metrics(res.times, res.end_points["right"], prep.captured["right"], res.arms["right"].targets,
                             ch.arms["right"].length)
     assert m["rmse_lag_rel"] <= 0.02 and m["targets_reached"] >= 0.95 * m["targets"], m
+
+
+# -- the trunk and self-collision (the default character: a waist, a neck, arms colliding with the body) --
+
+
+def _body_channels(duration: float, torso_deg: float = 20.0, head_deg: float = 15.0):
+    """A synthetic capture's trunk: the torso turned ``torso_deg`` about z (to the left), the head pitched
+    ``head_deg`` (flexed forward), held for ``duration`` s at 100 Hz."""
+    from pipeline.canonical import BodyChannels
+
+    t = np.arange(int(duration * 100) + 1) / 100.0
+    n = len(t)
+    torso = np.broadcast_to(Rotation.from_euler("z", torso_deg, degrees=True).as_matrix(), (n, 3, 3)).copy()
+    head = np.broadcast_to(Rotation.from_euler("y", head_deg, degrees=True).as_matrix(), (n, 3, 3)).copy()
+    ones = np.ones(n, dtype=bool)
+    return BodyChannels(time=t, torso=torso, torso_valid=ones, head=head, head_valid=ones,
+                        sources={"torso": "joints", "head": "joints"}), torso[0], head[0]
+
+
+def _relative(res, f: int, parent: str, child: str) -> np.ndarray:
+    R = {b: Rotation.from_quat(res.body_poses[f, res.bodies.index(b), 3:]).as_matrix() for b in (parent, child)}
+    return R[parent].T @ R[child]
+
+
+@pytest.mark.parametrize("loop", ["planned", "sensory"])
+def test_torso_and_head_follow_their_targets_the_hands_theirs(default, loop):
+    """Torso turned 20 deg, head pitched 15 deg: the simulated torso (in the pelvis) and head (in the torso)
+    settle within 2 deg of them, while both hands track their circles in the torso-fixed frame."""
+    from pipeline.anatomy import geodesic_deg
+
+    cfg, provider = _jacobian_cfg()
+    cfg = dataclasses.replace(cfg, track=dataclasses.replace(cfg.track, loop=loop))
+    paths = {s: _circle(default, s) for s in ("left", "right")}
+    plans = {s: Plan(s, [(t[::5], p[::5])]) for s, (t, p) in paths.items()}
+    body, torso, head = _body_channels(2.5)
+    res = track(default, provider, plans, cfg, "jacobian", body=body)
+    assert res.status == "ok", res.error
+    settled = res.body_times >= 0.5
+    assert settled.sum() > 10
+    for f in np.flatnonzero(settled):
+        assert geodesic_deg(_relative(res, f, "pelvis", "torso"), torso) < 2.0
+        assert geodesic_deg(_relative(res, f, "torso", "head"), head) < 2.0
+    for s, (t, p) in paths.items():
+        m = metrics.arm_metrics(res.times, res.end_points[s], [(t, p)], res.arms[s].targets, default.arms[s].length)
+        assert m["rmse_lag_rel"] < 0.02 and m["targets_reached"] >= 0.95 * m["targets"], (loop, s, m)
+    # The hands' end points are recorded in the torso-fixed frame (the circles' frame), so the torso's turn
+    # is not in them; nothing went into the body.
+    assert res.penetration_m.shape == res.times.shape and len(res.penetration_pair) == len(res.times)
+    assert np.nanmax(res.penetration_m) < 0.005
+
+
+def test_without_body_channels_the_trunk_holds_neutral(default):
+    cfg, provider = _jacobian_cfg()
+    t, p = _circle(default, "right", duration=1.0)
+    res = track(default, provider, {"right": Plan("right", [(t[::5], p[::5])])}, cfg, "jacobian")
+    assert res.status == "ok"
+    assert np.degrees(np.abs(res.q[:, default.body_dofs]).max()) < 1.0
+
+
+def test_a_path_through_the_body_stops_at_its_surface(default):
+    """The right hand's path runs from in front of the chest straight back into it: the hand stops at the
+    torso's surface (DART's contact holds it; frictionless, it slides round to the torso's side), the
+    targets inside are not reached, and the contact is recorded with its pair."""
+    cfg, provider = _jacobian_cfg()
+    sh = default.shoulder_point("right")
+    t = np.arange(201) / 100.0
+    a = np.clip(t / 1.5, 0.0, 1.0)[:, None]
+    start, end = np.array([0.40, -0.05, sh[2] - 0.25]), np.array([0.0, -0.05, sh[2] - 0.25])
+    p = (1 - a) * start + a * end
+    res = track(default, provider, {"right": Plan("right", [(t[::5], p[::5])])}, cfg, "jacobian")
+    assert res.status == "ok", res.error
+    # The torso's collision shape: two upright capsules of radius r at y = +-off (builder.trunk_collider).
+    box = next(s for s in default.shapes if s.body == "torso" and s.kind == "box")
+    r = 0.5 * box.size[0]
+    off = 0.5 * box.size[1] - r
+    e = res.end_points["right"]
+    axis = np.stack([np.zeros(len(e)), np.clip(e[:, 1], -off, off)], axis=1)
+    assert np.linalg.norm(e[:, :2] - axis, axis=1).min() > r - 0.005
+    assert not res.arms["right"].targets[-1]["reached"]
+    touching = {x for x in res.penetration_pair if x}
+    assert "torso|right_hand" in touching, touching
+    assert np.nanmax(res.penetration_m) > 0.0

@@ -11,8 +11,9 @@ sex: male               # male | female: which de Leva table
 root: fixed             # fixed: the root (pelvis; torso without a waist) welded to the world; free: FreeJoint held by stiff springs (root_hold)
 dt: 0.001               # physics time step, s (Character.load(dt=...) overrides)
 enforce_limits: true    # DART enforces joint limits
-self_collision: arms    # arms: hands and forearms collide with the trunk, the head and the other arm (fingers
-                        # excluded); true: every non-adjacent pair; false: shapes are for drawing only
+self_collision: hands   # hands: a hand collides with the trunk, the head and the other arm, a forearm in them is
+                        # detected and counted (penetration), not stopped; arms: forearms collide too; true:
+                        # every non-adjacent pair; false: shapes are for drawing only. Fingers never collide.
 
 trunk:
   waist: true           # pelvis -> torso, 3 DoF at the navel (de Leva's OMPH); trunk split as de Leva's

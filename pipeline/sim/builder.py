@@ -190,15 +190,21 @@ class Builder:
         bn.setInertia(dart.dynamics.Inertia(float(mass), np.asarray(com, float), np.asarray(inertia, float)))
         return bn
 
-    def shape(self, bn: Any, shape: Any, R: np.ndarray, t: np.ndarray, rgba: tuple[float, ...]) -> None:
+    def shape(self, bn: Any, shape: Any, R: np.ndarray, t: np.ndarray, rgba: tuple[float, ...] | None,
+              collide: bool = True) -> None:
+        """A shape node: drawn (``rgba``; None: collision only) and, where self-collision asks, collidable."""
         node = bn.createShapeNode(shape)
         node.setRelativeTransform(iso(R, t))
-        node.createVisualAspect().setRGBA(np.asarray(rgba, float))
-        if self.shapes_self_collide is True or (self.shapes_self_collide == "arms" and arm_collider(bn.getName()) is not None):
+        if rgba is not None:
+            node.createVisualAspect().setRGBA(np.asarray(rgba, float))
+        mode = self.shapes_self_collide
+        if collide and (mode is True or (mode in ("arms", "hands") and arm_collider(bn.getName()) is not None)):
             # Only worth its cost when something can collide: with self-collision off there is
             # nothing else in the world, and FCL would still run its broad phase every step.
             node.createCollisionAspect()
-            node.createDynamicsAspect()
+            # Frictionless: a contact's force then passes through a capsule's axis and cannot spin a limb
+            # about it (the forearm's pronation has almost no inertia about that axis).
+            node.createDynamicsAspect().setFrictionCoeff(0.0)
 
     def capsule(self, bn: Any, start: np.ndarray, end: np.ndarray, r: float, rgba: tuple[float, ...]) -> None:
         d = np.asarray(end, float) - np.asarray(start, float)
@@ -253,7 +259,10 @@ class Builder:
             m_lpt = lpt.mass * self.mass
             I_lpt = m_lpt * np.diag([(lpt.r_sag * l_lpt) ** 2, (lpt.r_trans * l_lpt) ** 2, (lpt.r_long * l_lpt) ** 2])
             self.body(pelvis, "pelvis", m_lpt, (0.0, 0.0, l_lpt * (1.0 - lpt.com)), I_lpt)
-            self.shape(pelvis, dart.dynamics.BoxShape(np.array([0.65 * width, width, l_lpt])), np.eye(3), np.array([0.0, 0.0, l_lpt / 2]), _COLOURS["pelvis"])
+            self.shape(pelvis, dart.dynamics.BoxShape(np.array([0.65 * width, width, l_lpt])), np.eye(3), np.array([0.0, 0.0, l_lpt / 2]), _COLOURS["pelvis"],
+                       collide=spec.self_collision is True)
+            if spec.self_collision in ("arms", "hands"):
+                self.trunk_collider(pelvis, 0.65 * width, width, 0.0, l_lpt)
             torso = self.trunk_joint(pelvis, "waist", (0.0, 0.0, l_lpt), (0.0, 0.0, l_lpt))
             trunk_joints["waist"] = TRUNK_AXES
             m_torso, com, I_torso = self._upper_trunk_inertia(z_cerv - z_midh)
@@ -265,7 +274,10 @@ class Builder:
             I_torso = m_trunk * np.diag([(trunk.r_sag * l_trunk) ** 2, (trunk.r_trans * l_trunk) ** 2, (trunk.r_long * l_trunk) ** 2])
         self.body(torso, "torso", m_torso, com, I_torso)
         box = l_trunk - l_lpt
-        self.shape(torso, dart.dynamics.BoxShape(np.array([0.65 * width, width, box])), np.eye(3), np.array([0.0, 0.0, l_lpt + box / 2]), _COLOURS["torso"])
+        self.shape(torso, dart.dynamics.BoxShape(np.array([0.65 * width, width, box])), np.eye(3), np.array([0.0, 0.0, l_lpt + box / 2]), _COLOURS["torso"],
+                   collide=spec.self_collision is True)
+        if spec.self_collision in ("arms", "hands"):
+            self.trunk_collider(torso, 0.65 * width, width, l_lpt, l_trunk)
         self.capsule(torso, (0.0, -self.half_width, l_trunk), (0.0, self.half_width, l_trunk), 0.9 * self._limb_radius("upper_arm"), _COLOURS["torso"])
         self.capsule(torso, (0.0, 0.0, l_trunk), (0.0, 0.0, z_cerv - z_midh), 0.055 * s, _COLOURS["head"])
 
@@ -287,6 +299,16 @@ class Builder:
             arms[side], f = self.arm(torso, side, l_trunk)
             fingers += f
         return Built(skeleton=skel, arms=arms, finger_dofs=fingers, root_joint="root", trunk=trunk_joints or None)
+
+    def trunk_collider(self, bn: Any, depth: float, width: float, z0: float, z1: float) -> None:
+        """``self_collision: arms | hands``: the trunk's collision shape (not drawn) for a box ``depth`` x ``width``
+        from ``z0`` to ``z1`` (m, body frame): two upright capsules side by side, a rounded cross-section.
+        A box's vertical edges would catch a forearm passing in front of the hips or chest that clears a
+        real trunk (whose cross-section is rounded, and deeper than this box)."""
+        r = 0.5 * depth
+        off = max(0.5 * width - r, 0.0)
+        for y in (-off, off):
+            self.shape(bn, dart.dynamics.CapsuleShape(r, max(z1 - z0, 1e-3)), np.eye(3), np.array([0.0, y, 0.5 * (z0 + z1)]), None)
 
     def trunk_joint(self, parent: Any, name: str, at_parent: Sequence[float], at_child: Sequence[float]) -> Any:
         """A 3-DoF trunk joint (:data:`TRUNK_AXES`, the spec's limits, torque limits and damping) and its

@@ -323,12 +323,22 @@ class Character:
         solver = self.world.getConstraintSolver()
         option = solver.getCollisionOption()
         filt = option.collisionFilter
-        if self.spec.self_collision == "arms":
-            # Only the pairs of arm_collision_pair: a hand or forearm with the trunk, the head or the other arm.
+        self._count_option = option
+        mode = self.spec.self_collision
+        if mode in ("arms", "hands"):
+            # Contacts only between the pairs of arm_collision_pair (a hand or forearm with the trunk, the head
+            # or the other arm), with "hands" only those with a hand; every such pair is counted
+            # (deepest_contact), by its own filter on the same collision group.
+            count = dart.collision.BodyNodeCollisionFilter()
+            self._count_option = dart.collision.CollisionOption(True, 1000, count)
             coll = [bn for bn in self._bodies if arm_collider(bn.getName()) is not None]
             for i, a in enumerate(coll):
                 for b in coll[i + 1 :]:
-                    if not arm_collision_pair(a.getName(), b.getName()):
+                    na, nb = a.getName(), b.getName()
+                    pair = arm_collision_pair(na, nb)
+                    if not pair:
+                        count.addBodyNodePairToBlackList(a, b)
+                    if not pair or (mode == "hands" and not (na.endswith("_hand") or nb.endswith("_hand"))):
                         filt.addBodyNodePairToBlackList(a, b)
         for bn in self._bodies:
             parent = bn.getParentBodyNode()
@@ -656,21 +666,20 @@ class Character:
         self.skeleton.setForces(self._vec(tau, self.n_dofs, "tau"))
         self.world.step()
 
-    def deepest_contact(self, *, fresh: bool = False) -> tuple[float, str]:
-        """The deepest contact between two of the character's bodies: depth (m, 0 without contact) and
-        ``"a|b"`` (the two bodies in :attr:`body_names` order; ``""`` without contact).
+    def deepest_contact(self) -> tuple[float, str]:
+        """The deepest contact between two of the character's bodies at the current posture: depth (m, 0
+        without contact; DART's ``penetrationDepth``) and ``"a|b"`` (the two bodies in :attr:`body_names`
+        order; ``""`` without contact). ``(nan, "")`` for a character without self-collision.
 
-        From the world's last step (DART's last collision check), or with ``fresh`` from a check of
-        the current posture. ``(nan, "")`` for a character without self-collision.
+        ``self_collision: arms | hands`` counts every pair of :func:`~pipeline.sim.builder.arm_collision_pair`
+        (with ``hands``, also those that DART lets pass: a forearm in the trunk); ``true`` those DART
+        collides. One collision check (Bullet) of the current posture: the tracking loop calls it at the
+        recording rate.
         """
         if not self.spec.self_collision:
             return math.nan, ""
-        if fresh:
-            solver = self.world.getConstraintSolver()
-            result = dart.collision.CollisionResult()
-            solver.getCollisionGroup().collide(solver.getCollisionOption(), result)
-        else:
-            result = self.world.getLastCollisionResult()
+        result = dart.collision.CollisionResult()
+        self.world.getConstraintSolver().getCollisionGroup().collide(self._count_option, result)
         best, pair = 0.0, ""
         for i in range(result.getNumContacts()):
             ct = result.getContact(i)
