@@ -1,4 +1,4 @@
-"""The DART character: a torso fixed in the world, a head, two arms and two hands, built from YAML.
+"""The DART character: a trunk fixed in the world (a waist and a neck optional), a head, two arms and two hands, built from YAML.
 
 :class:`Character` is the facade over one DART world and skeleton: named arms, validated state access,
 kinematics and dynamics, and :class:`FastHandle` (``Character.fast``) for the loops at the physics rate.
@@ -171,8 +171,8 @@ class Character:
     """A DART world holding one character, with named accessors for its arms.
 
     Frames and units: world frame right-handed, Z up, metres, radians, seconds (pipeline/canonical/).
-    The built-in character faces +X with its left on +Y; its torso frame sits at the mid-hip joint
-    centres, and its shoulder joint centres are at ``0.810 x height`` (male table; 1.418 m for
+    The built-in character faces +X with its left on +Y; its torso frame (and pelvis frame) sits at the mid-hip joint
+    centres at the neutral posture, and its shoulder joint centres are at ``0.810 x height`` (male table; 1.418 m for
     1.75 m), ``shoulder_width x height`` apart. Each worker process builds its own Character:
     dartpy objects never cross processes (build one with ``Character.load`` or ``clone``).
 
@@ -190,6 +190,13 @@ class Character:
         finger_dofs: ``(k,)`` int64 indices of the finger DoFs (springs hold them at neutral).
         root_dofs: ``(6,)`` int64 indices of a free root's DoFs (rotation vector, then translation),
             empty for a fixed root.
+        trunk: ``waist`` and/or ``neck`` -> :class:`~pipeline.sim.trunk.TrunkJoint` (built-in characters
+            with ``trunk.waist`` / ``trunk.neck``; empty otherwise).
+        body_dofs: ``(k,)`` int64 indices of the trunk's DoFs (waist then neck), servoed beside the arms.
+        torso_neutral: ``(4, 4)`` the torso's world pose at the neutral posture: the torso-fixed frame
+            (:meth:`torso_fixed`) in the world.
+        torso_moves: whether any joint between the world and the torso has DoFs (a waist, a free root);
+            False: the torso-fixed frame is the world frame and nothing is transformed.
         n_dofs: number of generalized coordinates of the skeleton.
         neutral: ``(n_dofs,)`` float64 neutral posture, rad (the state after load).
         body_names, joint_names, dof_names: in DART's order (``body_transforms`` uses body_names).
@@ -578,10 +585,13 @@ class Character:
         so that every column is d fk / d q (identical for Euler and revolute DoFs).
         """
         arm = self.arm(side)
-        J = np.asarray(self._end[side].getLinearJacobian(arm.end_offset, self._world_frame), dtype=np.float64)
+        # In the torso's coordinates where the torso moves: the torso-fixed frame turned by the torso's neutral
+        # orientation (the identity for the built-in characters).
+        frame = self._torso if self.torso_moves else self._world_frame
+        J = np.asarray(self._end[side].getLinearJacobian(arm.end_offset, frame), dtype=np.float64)
         J = J[:, self._jac_cols[side]]
-        if self.torso_moves:
-            J = self._fixed_from_world()[:3, :3] @ J
+        if self.torso_moves and self.fast._torso_R is not None:
+            J = self.fast._torso_R @ J
         for k in range(0, arm.ball_dofs.size, 3):
             cols = arm.ball_dofs[k : k + 3]
             r = np.asarray(self.skeleton.getPositions(arm.dofs[cols].tolist()))

@@ -177,7 +177,7 @@ class PathFollower:
     the same block of the mass matrix; with ``body`` None they hold the posture they start in.
 
     Attributes:
-        tau: ``(n_dofs,)`` N·m, the generalized forces of the last step (zero outside the arms).
+        tau: ``(n_dofs,)`` N·m, the generalized forces of the last step (zero outside the arms and the trunk).
         k: steps taken.
     """
 
