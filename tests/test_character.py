@@ -712,6 +712,7 @@ def test_arm_self_collision(default, paper):
     assert arm_collision_pair("left_upper_arm", "right_upper_arm")
     assert not arm_collision_pair("left_hand", "left_upper_arm") and not arm_collision_pair("torso", "left_upper_arm")
     assert not arm_collision_pair("left_index_distal", "torso") and not arm_collision_pair("head", "torso")
+    assert not arm_collision_pair("left_hand", "pelvis")
     # The left forearm across the chest (the arm adducted and the elbow flexed) goes into the torso.
     arm = c.arms["left"]
     q = arm.neutral.copy()

@@ -255,3 +255,31 @@ def test_a_path_through_the_body_stops_at_its_surface(default):
     touching = {x for x in res.penetration_pair if x}
     assert "torso|right_hand" in touching, touching
     assert np.nanmax(res.penetration_m) > 0.0
+
+
+def test_track_npz_carries_the_penetration_and_reads_records_without_it(tmp_path):
+    """MethodTrack.penetration_m / penetration_pair go through track.npz; a record written without them (as
+    before they were recorded) still loads, with None and ()."""
+    import dataclasses as dc
+
+    from pipeline.canonical import CaptureFigure, MethodTrack, TrackRecord
+
+    S, sides = 6, ("left", "right")
+    t = np.arange(S) / 100.0
+    poses = np.tile(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), (S, 1, 1))
+    pen = np.array([0.0, 0.002, 0.011, 0.0, np.nan, 0.0])
+    pairs = ("", "torso|right_hand", "torso|right_forearm", "", "", "")
+    m = MethodTrack("ok", "", ("torso",), ("a",), t, np.zeros((S, 1)), np.zeros((S, 1)), np.zeros((S, 1)),
+                    {s: np.zeros((S, 3)) for s in sides}, t.copy(), poses, penetration_m=pen, penetration_pair=pairs)
+    segs = {s: [(t.copy(), np.zeros((S, 3)))] for s in sides}
+    fig = CaptureFigure(t[:1], np.zeros((1, 0, 3)), np.zeros((1, 0, 3)), (), (), (), 100.0)
+    rec = TrackRecord("c", "default", {"dsmc": m, "jacobian": dc.replace(m, penetration_m=None, penetration_pair=())},
+                      segs, segs, fig, {s: 0.6 for s in sides}, {s: [0.0, 0.0, 1.4] for s in sides},
+                      {s: [0] for s in sides}, {s: [10.0] for s in sides})
+    rec.save(tmp_path / "track.npz")
+    back = TrackRecord.load(tmp_path)
+    np.testing.assert_array_equal(back.methods["dsmc"].penetration_m, pen)
+    assert back.methods["dsmc"].penetration_pair == pairs
+    assert back.methods["jacobian"].penetration_m is None and back.methods["jacobian"].penetration_pair == ()
+    with pytest.raises(ValueError, match="penetration_pair"):
+        dc.replace(rec, methods={"dsmc": dc.replace(m, penetration_pair=pairs[:2])}).save(tmp_path / "bad.npz")

@@ -11,7 +11,7 @@ sex: male               # male | female: which de Leva table
 root: fixed             # fixed: the root (pelvis; torso without a waist) welded to the world; free: FreeJoint held by stiff springs (root_hold)
 dt: 0.001               # physics time step, s (Character.load(dt=...) overrides)
 enforce_limits: true    # DART enforces joint limits
-self_collision: hands   # hands: a hand collides with the trunk, the head and the other arm, a forearm in them is
+self_collision: hands   # hands: a hand collides with the torso, the head and the other arm, a forearm in them is
                         # detected and counted (penetration), not stopped; arms: forearms collide too; true:
                         # every non-adjacent pair; false: shapes are for drawing only. Fingers never collide.
 

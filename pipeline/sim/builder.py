@@ -138,11 +138,13 @@ _COLOURS = {
 
 
 _ARM_COLLIDERS = ("upper_arm", "forearm", "hand")
-_TRUNK_COLLIDERS = ("pelvis", "torso", "head")
+# Not the pelvis: a hand swinging past the hips (walking) would strike it at speed, where a real hand
+# passes beside the thigh; the character has no legs to collide with either.
+_TRUNK_COLLIDERS = ("torso", "head")
 
 
 def arm_collider(body: str) -> tuple[str, str] | None:
-    """``self_collision: arms``: ``(side, part)`` of a body that collides (``side`` ``""`` for the trunk and
+    """``self_collision: arms | hands``: ``(side, part)`` of a body that collides (``side`` ``""`` for the trunk and
     head), None for one that does not (fingers, the elbow links)."""
     if body in _TRUNK_COLLIDERS:
         return "", body
@@ -261,8 +263,6 @@ class Builder:
             self.body(pelvis, "pelvis", m_lpt, (0.0, 0.0, l_lpt * (1.0 - lpt.com)), I_lpt)
             self.shape(pelvis, dart.dynamics.BoxShape(np.array([0.65 * width, width, l_lpt])), np.eye(3), np.array([0.0, 0.0, l_lpt / 2]), _COLOURS["pelvis"],
                        collide=spec.self_collision is True)
-            if spec.self_collision in ("arms", "hands"):
-                self.trunk_collider(pelvis, 0.65 * width, width, 0.0, l_lpt)
             torso = self.trunk_joint(pelvis, "waist", (0.0, 0.0, l_lpt), (0.0, 0.0, l_lpt))
             trunk_joints["waist"] = TRUNK_AXES
             m_torso, com, I_torso = self._upper_trunk_inertia(z_cerv - z_midh)

@@ -147,10 +147,10 @@ class CharacterSpec:
     enforce_limits: bool = True
     """DART enforces the joint limits (constraint solver); the controller should also clamp its targets."""
     self_collision: bool | Literal["arms", "hands"] = False
-    """``arms``: the hands and forearms collide with the trunk (pelvis, torso), the head and the other arm,
+    """``arms``: the hands and forearms collide with the torso, the head and the other arm (not the pelvis),
     and each upper arm with the other arm (DART's contacts on the capsules and boxes, Bullet; fingers
     excluded); ``hands``: the same pairs are detected and counted, but only those with a hand collide
-    (a forearm passes through the trunk, counted); true: every pair of non-adjacent bodies (fingers
+    (a forearm passes through the torso, counted); true: every pair of non-adjacent bodies (fingers
     included, slower); false: shapes are for drawing and cost nothing."""
     base_position: tuple[float, ...] = (0.0, 0.0, 0.0)
     """Model files: world position of the model's root, m."""
