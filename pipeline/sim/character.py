@@ -1,4 +1,4 @@
-"""The DART character: a torso fixed in the world, a head, two arms and two hands, built from YAML.
+"""The DART character: a trunk fixed in the world (a waist and a neck optional), a head, two arms and two hands, built from YAML.
 
 :class:`Character` is the facade over one DART world and skeleton: named arms, validated state access,
 kinematics and dynamics, and :class:`FastHandle` (``Character.fast``) for the loops at the physics rate.
@@ -23,6 +23,8 @@ from pipeline.sim.builder import (
     ArmDef,
     Builder,
     Shape,
+    arm_collider,
+    arm_collision_pair,
     contact_pairs,
     iso,
     load_model,
@@ -30,6 +32,7 @@ from pipeline.sim.builder import (
 )
 from pipeline.sim.kinematics import Chain, right_jacobian
 from pipeline.sim.spec import CharacterSpec, ModelArmSpec, load_spec, resolve_character_path
+from pipeline.sim.trunk import TrunkJoint
 
 __all__ = ["GRAVITY", "Arm", "Character", "FastHandle", "Shape", "check_state"]
 
@@ -122,9 +125,10 @@ class FastHandle:
     """
 
     __slots__ = ("positions", "velocities", "set_forces", "step", "mass_matrix", "coriolis_gravity",
-                 "gravity_forces", "_set_positions", "_arm_dofs", "_end_frames")
+                 "gravity_forces", "_set_positions", "_arm_dofs", "_end_frames", "_torso", "_torso_R", "_torso_t")
 
-    def __init__(self, skeleton: Any, world: Any, arm_dofs: dict[str, list[int]], end_frames: dict[str, Any]):
+    def __init__(self, skeleton: Any, world: Any, arm_dofs: dict[str, list[int]], end_frames: dict[str, Any],
+                 torso: Any = None, torso_neutral: np.ndarray | None = None):
         self.positions = skeleton.getPositions
         self.velocities = skeleton.getVelocities
         self.set_forces = skeleton.setForces
@@ -135,14 +139,27 @@ class FastHandle:
         self._set_positions = skeleton.setPositions
         self._arm_dofs = arm_dofs
         self._end_frames = end_frames
+        # A torso that can move (a waist, a free root): end points are read in the torso-fixed frame, as
+        # the torso's neutral pose applied to the end point in the torso's frame (one DART call).
+        self._torso = torso
+        Tn = np.eye(4) if torso_neutral is None else np.asarray(torso_neutral, dtype=np.float64)
+        self._torso_R = None if np.array_equal(Tn[:3, :3], np.eye(3)) else Tn[:3, :3].copy()
+        self._torso_t = Tn[:3, 3].copy()
 
     def set_arm_positions(self, side: str, q_arm: np.ndarray) -> None:
         """Set one arm's ``(n_arm,)`` coordinates, rad, in the arm's DoF order; the other DoFs keep theirs."""
         self._set_positions(self._arm_dofs[side], q_arm)
 
     def end_point(self, side: str) -> np.ndarray:
-        """``(3,)`` world position of the arm's end point, m (DART keeps the frame's transform current)."""
-        return self._end_frames[side].getWorldTransform().translation()
+        """``(3,)`` position of the arm's end point in the torso-fixed frame, m (see :meth:`Character.torso_fixed`;
+        the world frame where the torso cannot move). DART keeps the frame's transform current."""
+        if self._torso is None:
+            return self._end_frames[side].getWorldTransform().translation()
+        p = self._end_frames[side].getTransform(self._torso).translation()
+        if self._torso_R is not None:
+            p = self._torso_R @ p
+        p += self._torso_t
+        return p
 
 
 # ---------------------------------------------------------------------------------------------
@@ -154,8 +171,8 @@ class Character:
     """A DART world holding one character, with named accessors for its arms.
 
     Frames and units: world frame right-handed, Z up, metres, radians, seconds (pipeline/canonical/).
-    The built-in character faces +X with its left on +Y; its torso frame sits at the mid-hip joint
-    centres, and its shoulder joint centres are at ``0.810 x height`` (male table; 1.418 m for
+    The built-in character faces +X with its left on +Y; its torso frame (and pelvis frame) sits at the mid-hip joint
+    centres at the neutral posture, and its shoulder joint centres are at ``0.810 x height`` (male table; 1.418 m for
     1.75 m), ``shoulder_width x height`` apart. Each worker process builds its own Character:
     dartpy objects never cross processes (build one with ``Character.load`` or ``clone``).
 
@@ -173,6 +190,13 @@ class Character:
         finger_dofs: ``(k,)`` int64 indices of the finger DoFs (springs hold them at neutral).
         root_dofs: ``(6,)`` int64 indices of a free root's DoFs (rotation vector, then translation),
             empty for a fixed root.
+        trunk: ``waist`` and/or ``neck`` -> :class:`~pipeline.sim.trunk.TrunkJoint` (built-in characters
+            with ``trunk.waist`` / ``trunk.neck``; empty otherwise).
+        body_dofs: ``(k,)`` int64 indices of the trunk's DoFs (waist then neck), servoed beside the arms.
+        torso_neutral: ``(4, 4)`` the torso's world pose at the neutral posture: the torso-fixed frame
+            (:meth:`torso_fixed`) in the world.
+        torso_moves: whether any joint between the world and the torso has DoFs (a waist, a free root);
+            False: the torso-fixed frame is the world frame and nothing is transformed.
         n_dofs: number of generalized coordinates of the skeleton.
         neutral: ``(n_dofs,)`` float64 neutral posture, rad (the state after load).
         body_names, joint_names, dof_names: in DART's order (``body_transforms`` uses body_names).
@@ -189,7 +213,7 @@ class Character:
         built = Builder(spec).build() if spec.model is None else load_model(spec)
         skel = built.skeleton
         self.skeleton = skel
-        skel.setSelfCollisionCheck(spec.self_collision)
+        skel.setSelfCollisionCheck(bool(spec.self_collision))
         skel.setAdjacentBodyCheck(False)
         world = dart.simulation.World()
         world.setGravity(GRAVITY)
@@ -241,12 +265,64 @@ class Character:
             neutral[arm.dofs] = arm.neutral
             self.arms[side] = arm
         self.sides = tuple(self.arms)
+        self.trunk: dict[str, TrunkJoint] = {}
+        for jn, axes in (built.trunk or {}).items():
+            j = skel.getJoint(jn)
+            d = np.array([j.getIndexInSkeleton(i) for i in range(3)])
+            self.trunk[jn] = TrunkJoint(
+                name=jn, dofs=d, dof_names=tuple(skel.getDof(int(i)).getName() for i in d),
+                lower=np.array([j.getPositionLowerLimit(i) for i in range(3)]),
+                upper=np.array([j.getPositionUpperLimit(i) for i in range(3)]),
+                neutral=neutral[d], torque_limits=np.array([j.getForceUpperLimit(i) for i in range(3)]), axes=axes)
+        self.body_dofs = readonly(np.concatenate([t.dofs for t in self.trunk.values()]) if self.trunk else [], np.int64)
         self.neutral = readonly(neutral, np.float64)
         self.shapes = tuple(read_shapes(self._bodies))
-        self.fast = FastHandle(skel, world, {s: a.dofs.tolist() for s, a in self.arms.items()}, self._end_frame)
         self.reset()
+        torso = skel.getBodyNode("torso")
+        if torso is None and self.arms:
+            torso = skel.getBodyNode(next(iter(self.arms.values())).shoulder_body)
+        self._torso = torso
+        self.torso_moves = torso is not None and self._moves(torso)
+        self.torso_neutral = readonly(np.eye(4) if torso is None else torso.getWorldTransform().matrix(), np.float64)
+        self.fast = FastHandle(skel, world, {s: a.dofs.tolist() for s, a in self.arms.items()}, self._end_frame,
+                               torso if self.torso_moves else None, np.array(self.torso_neutral))
+        if self.torso_moves:
+            for chain in self._chains.values():
+                chain.frame = self._fixed_from_world
         if spec.self_collision:
             self._filter_designed_contacts()
+
+    @staticmethod
+    def _moves(body: Any) -> bool:
+        while body is not None:
+            if body.getParentJoint().getNumDofs() > 0:
+                return True
+            body = body.getParentBodyNode()
+        return False
+
+    def _fixed_from_world(self) -> np.ndarray:
+        """``(4, 4)``: world -> torso-fixed frame at the current state (``T_torso_neutral inv(T_torso_now)``)."""
+        T = self._torso.getWorldTransform().matrix()
+        R = self.torso_neutral[:3, :3] @ T[:3, :3].T
+        M = np.eye(4)
+        M[:3, :3] = R
+        M[:3, 3] = self.torso_neutral[:3, 3] - R @ T[:3, 3]
+        return M
+
+    def torso_fixed(self, points: np.ndarray) -> np.ndarray:
+        """World points ``(..., 3)`` m -> the **torso-fixed frame** at the current state, ``(..., 3)`` m.
+
+        The torso-fixed frame is the world frame as it is with the torso at its neutral posture
+        (:attr:`torso_neutral`): ``T_torso_neutral inv(T_torso_now) p``. The arms' targets, the learned
+        map (learned with the torso at neutral) and every arm measurement of the loops live in it, so they
+        stay valid while the torso turns. Where the torso cannot move (welded to the world: the paper's
+        character) it is the world frame and the points are returned as they are.
+        """
+        p = np.asarray(points, dtype=np.float64)
+        if not self.torso_moves:
+            return p
+        M = self._fixed_from_world()
+        return p @ M[:3, :3].T + M[:3, 3]
 
     def _filter_designed_contacts(self) -> None:
         # Bodies two joints apart (across the massless elbow link, palm and middle phalanges) and
@@ -254,6 +330,23 @@ class Character:
         solver = self.world.getConstraintSolver()
         option = solver.getCollisionOption()
         filt = option.collisionFilter
+        self._count_option = option
+        mode = self.spec.self_collision
+        if mode in ("arms", "hands"):
+            # Contacts only between the pairs of arm_collision_pair (a hand or forearm with the trunk, the head
+            # or the other arm), with "hands" only those with a hand; every such pair is counted
+            # (deepest_contact), by its own filter on the same collision group.
+            count = dart.collision.BodyNodeCollisionFilter()
+            self._count_option = dart.collision.CollisionOption(True, 1000, count)
+            coll = [bn for bn in self._bodies if arm_collider(bn.getName()) is not None]
+            for i, a in enumerate(coll):
+                for b in coll[i + 1 :]:
+                    na, nb = a.getName(), b.getName()
+                    pair = arm_collision_pair(na, nb)
+                    if not pair:
+                        count.addBodyNodePairToBlackList(a, b)
+                    if not pair or (mode == "hands" and not (na.endswith("_hand") or nb.endswith("_hand"))):
+                        filt.addBodyNodePairToBlackList(a, b)
         for bn in self._bodies:
             parent = bn.getParentBodyNode()
             grand = parent.getParentBodyNode() if parent is not None else None
@@ -470,17 +563,17 @@ class Character:
 
     # -- kinematics ---------------------------------------------------------------------------
     def end_point(self, side: str) -> np.ndarray:
-        """``(3,)`` world position of the arm's end point, m."""
+        """``(3,)`` position of the arm's end point in the torso-fixed frame (:meth:`torso_fixed`), m."""
         try:
-            return self._end_frame[side].getWorldTransform().translation()
+            return self.fast.end_point(side)
         except KeyError:
             self.arm(side)  # the error that names the sides
             raise
 
     def shoulder_point(self, side: str) -> np.ndarray:
-        """``(3,)`` world position of the shoulder joint centre (the first arm joint's), m."""
+        """``(3,)`` position of the shoulder joint centre (the first arm joint's), torso-fixed frame, m."""
         self.arm(side)
-        return self._joint_centre(self._first_joint[side])
+        return self.torso_fixed(self._joint_centre(self._first_joint[side]))
 
     def bone_lengths(self, side: str) -> tuple[float, float, float] | None:
         """The arm's upper arm, forearm and hand lengths, m: its successive distinct joint centres (joints at
@@ -498,7 +591,7 @@ class Character:
         return ua, fa, hd
 
     def jacobian(self, side: str) -> np.ndarray:
-        """``(3, n_arm)`` d(end point)/d(arm coordinates), world frame, m/rad: the derivative of :meth:`fk`.
+        """``(3, n_arm)`` d(end point)/d(arm coordinates), torso-fixed frame, m/rad: the derivative of :meth:`fk`.
 
         DART's analytic BodyNode Jacobian has one column per *dependent* DoF of the end body (the
         DoFs on its path to the root, in DART's order); we pick and reorder the arm's. For a
@@ -507,8 +600,13 @@ class Character:
         so that every column is d fk / d q (identical for Euler and revolute DoFs).
         """
         arm = self.arm(side)
-        J = np.asarray(self._end[side].getLinearJacobian(arm.end_offset, self._world_frame), dtype=np.float64)
+        # In the torso's coordinates where the torso moves: the torso-fixed frame turned by the torso's neutral
+        # orientation (the identity for the built-in characters).
+        frame = self._torso if self.torso_moves else self._world_frame
+        J = np.asarray(self._end[side].getLinearJacobian(arm.end_offset, frame), dtype=np.float64)
         J = J[:, self._jac_cols[side]]
+        if self.torso_moves and self.fast._torso_R is not None:
+            J = self.fast._torso_R @ J
         for k in range(0, arm.ball_dofs.size, 3):
             cols = arm.ball_dofs[k : k + 3]
             r = np.asarray(self.skeleton.getPositions(arm.dofs[cols].tolist()))
@@ -542,7 +640,7 @@ class Character:
             self.skeleton.setPositions(idx, saved)
 
     def fk(self, side: str, q_arm: np.ndarray) -> np.ndarray:
-        """``(3,)`` world end point for arm posture ``q_arm`` ``(n_arm,)`` rad; the state is restored."""
+        """``(3,)`` end point (torso-fixed frame) for arm posture ``q_arm`` ``(n_arm,)`` rad; the state is restored."""
         arm = self.arm(side)
         q_arm = self._vec(q_arm, arm.n, "q_arm")
         saved = np.asarray(self.skeleton.getPositions(arm.dofs.tolist()))
@@ -554,7 +652,7 @@ class Character:
             self.skeleton.setPositions(idx, saved)
 
     def fk_many(self, side: str, Q: np.ndarray, *, chunk: int = 20000) -> np.ndarray:
-        """``(N, 3)`` world end points for ``(N, n_arm)`` arm postures (rad), kinematics only.
+        """``(N, 3)`` end points (torso-fixed frame) for ``(N, n_arm)`` arm postures (rad), kinematics only.
 
         Batched numpy over the chain read from DART (joint frames and axes); other DoFs stay at
         their current values and the state is untouched. Joint types without a batched form fall
@@ -592,6 +690,30 @@ class Character:
         Checks ``tau``'s shape; the loops at the physics rate call ``fast.set_forces`` and ``fast.step``."""
         self.skeleton.setForces(self._vec(tau, self.n_dofs, "tau"))
         self.world.step()
+
+    def deepest_contact(self) -> tuple[float, str]:
+        """The deepest contact between two of the character's bodies at the current posture: depth (m, 0
+        without contact; DART's ``penetrationDepth``) and ``"a|b"`` (the two bodies in :attr:`body_names`
+        order; ``""`` without contact). ``(nan, "")`` for a character without self-collision.
+
+        ``self_collision: arms | hands`` counts every pair of :func:`~pipeline.sim.builder.arm_collision_pair`
+        (with ``hands``, also those that DART lets pass: a forearm in the trunk); ``true`` those DART
+        collides. One collision check (Bullet) of the current posture: the tracking loop calls it at the
+        recording rate.
+        """
+        if not self.spec.self_collision:
+            return math.nan, ""
+        result = dart.collision.CollisionResult()
+        self.world.getConstraintSolver().getCollisionGroup().collide(self._count_option, result)
+        best, pair = 0.0, ""
+        for i in range(result.getNumContacts()):
+            ct = result.getContact(i)
+            if ct.penetrationDepth > best:
+                best = float(ct.penetrationDepth)
+                a = ct.collisionObject1.getShapeFrame().getBodyNodePtr().getName()
+                b = ct.collisionObject2.getShapeFrame().getBodyNodePtr().getName()
+                pair = f"{a}|{b}" if self.body_names.index(a) <= self.body_names.index(b) else f"{b}|{a}"
+        return best, pair
 
     def body_transforms(self) -> np.ndarray:
         """``(B, 4, 4)`` float64 world poses of the bodies, in ``body_names`` order."""
