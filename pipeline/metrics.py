@@ -498,9 +498,10 @@ def body_metrics(
 
 def penetration_metrics(penetration_m: np.ndarray | None) -> dict[str, float | None]:
     """``penetration_frames_frac`` and ``penetration_max_mm`` of ``(S,)`` per-frame penetration depths, m
-    (both None for None or no frame)."""
-    if penetration_m is None or len(penetration_m) == 0:
+    (NaN where self-collision is off: not measured); both None where no frame was measured."""
+    p = np.asarray([] if penetration_m is None else penetration_m, dtype=np.float64)
+    p = p[np.isfinite(p)]
+    if len(p) == 0:
         return {"penetration_frames_frac": None, "penetration_max_mm": None}
-    p = np.asarray(penetration_m, dtype=np.float64)
     return {"penetration_frames_frac": float(np.mean(p > PENETRATION_LIMIT_M)),
             "penetration_max_mm": 1000.0 * float(np.max(p))}

@@ -269,7 +269,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         if method == "dsmc":
             timings["learn_s"] = time.perf_counter() - t
             t = time.perf_counter()
-        res = track(ch, provider, plans, cfg, method)
+        res = track(ch, provider, plans, cfg, method, body=pr.body)
         timings[f"track_{method}_s"] = time.perf_counter() - t
         tracks[method] = res
         if res.status != "ok":
@@ -364,8 +364,7 @@ def _posture_metrics(res, pr: Prepared, ch, spec: FigureSpec) -> tuple[dict[str,
             cap_body = metrics.in_span(pr.body, t0, t1)
             sim_body = sim_at(cap_body.time)[1]
     per_arm = {s: metrics.arm_posture_metrics(cap_arms.get(s), sim_arms.get(s)) for s in pr.plans}
-    # TrackResult.penetration_m comes with self-collision (the sim's work); until then: not measured.
-    body = metrics.body_metrics(cap_arms, sim_arms, cap_body, sim_body, getattr(res, "penetration_m", None))
+    body = metrics.body_metrics(cap_arms, sim_arms, cap_body, sim_body, res.penetration_m)
     return per_arm, body
 
 

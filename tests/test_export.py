@@ -45,12 +45,14 @@ def _captures(run_dir: Path) -> list[Path]:
     return folders
 
 
-def _simulated(folder: Path, method: str, character: Character, times=None) -> np.ndarray:
+def _simulated(folder: Path, method: str, character: Character, times=None, *, centres: bool = False) -> np.ndarray:
     """``(F, K, 3)`` m: the world positions of the moving bodies at the export's frames (or ``times``),
-    posed on the character from the recorded joint positions."""
+    posed on the character from the recorded joint positions: their origins, or their joint centres."""
     record = TrackRecord.load(folder)
     t = frame_times(record, method, record.figure.rate_hz) if times is None else times
-    return posed(character, body_tree(character), postures(record, method, t))[..., :3, 3]
+    tree = body_tree(character)
+    T = posed(character, tree, postures(record, method, t))
+    return tree.joint_centres(T) if centres else T[..., :3, 3]
 
 
 def test_every_bvh_reads_back_to_the_simulated_bodies(run_dir, character):
@@ -61,7 +63,8 @@ def test_every_bvh_reads_back_to_the_simulated_bodies(run_dir, character):
             cap = bvh.read(folder / "export" / f"{m}.bvh", IngestConfig(units="cm", drop_tpose="never"))
             assert sorted(cap.skeleton.joint_names) == sorted(tree.names)
             assert round(cap.rate_hz, 6) == round(record.figure.rate_hz, 6)
-            want = _simulated(folder, m, character)
+            # A BVH joint sits where its body turns: the body's joint centre (the torso's is at the waist).
+            want = _simulated(folder, m, character, centres=True)
             got = cap.points[:, [cap.point_names.index(n) for n in tree.names]]
             assert got.shape == want.shape
             assert np.abs(got - want).max() < 1e-3, (folder.name, m)  # within 1 mm at every frame
@@ -152,7 +155,7 @@ def test_blender_imports_the_bvh(run_dir, character, tmp_path):
     frames = json.loads((folder / "export" / "dsmc.json").read_text())["frames"]
     assert len(got["bones"]) == len(tree.names) and set(got["bones"]) == set(tree.names)
     assert got["frame_range"] == [1, frames]
-    want = _simulated(folder, "dsmc", character)
+    want = _simulated(folder, "dsmc", character, centres=True)
     for f, pos in got["positions"].items():
         for b in wrists:
             # Blender's importer turns the file's Y up into its Z up, in the file's units (cm).

@@ -36,6 +36,9 @@ class BodyTree:
         axes: per body, ``(n, 3)`` the world direction at rest (all DoFs zero) of each rotation axis of
             a 1- or 2-DoF joint (Revolute, Universal) and of an Euler joint's three, else ``(0, 3)``.
         rest: ``(K, 4, 4)`` each body's world transform at rest.
+        centres: ``(K, 3)`` m, each body's joint centre (the origin of its joint to its parent) in the
+            body's own frame: zero where the body's frame sits on its joint, as on the built-in arms; not
+            zero for the torso above a waist, or a model file's body whose joint is offset.
     """
 
     dof_names: tuple[str, ...]
@@ -47,6 +50,11 @@ class BodyTree:
     dofs: tuple[tuple[int, ...], ...]
     axes: tuple[np.ndarray, ...]
     rest: np.ndarray
+    centres: np.ndarray
+
+    def joint_centres(self, transforms: np.ndarray) -> np.ndarray:
+        """``(..., K, 3)`` world joint centres from the bodies' world transforms ``(..., K, 4, 4)``."""
+        return np.einsum("...kij,kj->...ki", transforms[..., :3, :3], self.centres) + transforms[..., :3, 3]
 
     def translational(self) -> np.ndarray:
         """``(n_dofs,)`` bool: the DoFs that are lengths (a prismatic joint's, a free root's translation:

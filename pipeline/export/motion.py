@@ -5,8 +5,9 @@ export's frames (linear between the recorded samples), posed on the character's 
 gives every body's world transform exactly as the simulation had it. No simulation runs again.
 
 The BVH's hierarchy is the character's moving bodies (:class:`pipeline.canonical.BodyTree`), named after
-them; its rest pose is the character with every DoF at zero, so each OFFSET is a body's origin from its
-parent's there. Each joint's local rotation is its world rotation relative to that rest, relative to its
+them, each placed at its joint centre (where its joint to its parent turns, which need not be the body's
+own origin); its rest pose is the character with every DoF at zero, so each OFFSET is a joint centre
+from its parent's there. Each joint's local rotation is its world rotation relative to that rest, relative to its
 parent's; its three channels are that rotation as angles in the order of the joint's own axes where they
 lie along the file's axes (a hinge then has two channels at zero, and its DoF is the third, up to sign),
 ``Z X Y`` otherwise. The root has 6 channels: its position and rotation (the character's placement).
@@ -62,12 +63,13 @@ def skeleton(tree: BodyTree, shapes: Sequence[Mapping[str, Any]], cfg: ExportCon
     """The BVH skeleton of a character's body tree, with End Sites where each leaf body's shapes end."""
     A, scale = _TO_AXES[cfg.up_axis], UNIT_SCALE[cfg.units]
     rest = tree.rest
+    centre = tree.joint_centres(rest)
     joints: list[Joint] = []
     channel_of: dict[str, tuple[str, str, int]] = {}
     leaves = set(range(len(tree.names))) - set(int(p) for p in tree.parents if p >= 0)
     for k, name in enumerate(tree.names):
         p = int(tree.parents[k])
-        origin = rest[k][:3, 3] - (rest[p][:3, 3] if p >= 0 else 0.0)
+        origin = centre[k] - (centre[p] if p >= 0 else 0.0)
         axes = [_principal(A @ a) for a in tree.axes[k]]
         aligned = [a for a in axes if a is not None]
         # The joint's own axes give the channel order only where every one of them lies along a distinct
@@ -81,6 +83,8 @@ def skeleton(tree: BodyTree, shapes: Sequence[Mapping[str, Any]], cfg: ExportCon
         for d in tree.dofs[k]:
             channel_of[tree.dof_names[d]] = singles.get(d, (name, "mixed", 0))
         end = _end_site(name, rest[k], shapes) if k in leaves else None
+        if end is not None:
+            end = end - rest[k][:3, :3] @ tree.centres[k]
         joints.append(Joint(name, p, scale * (A @ origin), order, None if end is None else scale * (A @ end)))
     return Skeleton(tuple(joints), A, scale, channel_of)
 
@@ -122,9 +126,10 @@ def postures(record: TrackRecord, method: str, times: np.ndarray) -> np.ndarray:
     return np.stack([np.interp(times, m.times, m.q[:, j]) for j in range(m.q.shape[1])], axis=1)
 
 
-def bvh_motion(sk: Skeleton, posed: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def bvh_motion(sk: Skeleton, posed: np.ndarray, tree: BodyTree) -> tuple[np.ndarray, np.ndarray]:
     """The root's positions ``(F, 3)`` and every joint's channels ``(F, J, 3)`` degrees, from the bodies'
-    world transforms ``posed`` ``(F, J, 4, 4)`` and their rest transforms ``rest`` ``(J, 4, 4)``."""
+    world transforms ``posed`` ``(F, J, 4, 4)`` (the tree's bodies; its rest transforms, its joint centres)."""
+    rest = tree.rest
     A = sk.axes
     # Each body's rotation from its rest, in the file's axes: W = A R(t) R_rest^T A^T.
     W = A @ posed[..., :3, :3] @ np.swapaxes(rest[:, :3, :3], -1, -2) @ A.T
@@ -133,7 +138,7 @@ def bvh_motion(sk: Skeleton, posed: np.ndarray, rest: np.ndarray) -> tuple[np.nd
         if j.parent >= 0:
             local[:, k] = np.swapaxes(W[:, j.parent], -1, -2) @ W[:, k]
     channels = euler_channels(local, [j.order for j in sk.joints])
-    root = sk.scale * np.einsum("ij,fj->fi", A, posed[:, 0, :3, 3])
+    root = sk.scale * np.einsum("ij,fj->fi", A, tree.joint_centres(posed[:, :1])[:, 0])
     return root, channels
 
 
@@ -158,7 +163,7 @@ def export_method(folder: Path, record: TrackRecord, method: str, tree: BodyTree
     sk = skeleton(tree, record.shapes, cfg)
     rel_times = times - times[0]
     if "bvh" in cfg.formats:
-        root, channels = bvh_motion(sk, pose(Q), tree.rest)
+        root, channels = bvh_motion(sk, pose(Q), tree)
         write_bvh(folder / names["bvh"], sk.joints, root, channels, 1.0 / rate)
     degrees = np.where(angular, np.degrees(Q), Q)
     if "csv" in cfg.formats:

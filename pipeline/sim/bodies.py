@@ -50,6 +50,9 @@ def body_tree(character) -> BodyTree:
         dofs=tuple(tuple(int(j.getIndexInSkeleton(d)) for d in range(j.getNumDofs())) for j in joints),
         axes=tuple(axes),
         rest=rest,
+        # DART: child = parent * T_parent_to_joint * J(q) * inv(T_child_to_joint), so the joint's origin in the
+        # child's frame is T_child_to_joint's translation.
+        centres=np.array([np.asarray(j.getTransformFromChildBodyNode().translation()) for j in joints]).reshape(-1, 3),
     )
 
 
