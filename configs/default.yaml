@@ -60,6 +60,11 @@ track:  # Stage 5: the simulation and the control loops shared by the DSMC and t
     tol_rel: 0.001  # A sample is reached within this fraction of the arm length.
     posture_k: 0.1  # Pull towards the middle of the joint ranges before each sample, as a fraction of a radian (0 disables it).
     cutoff_hz: 12.0  # Zero-phase low-pass cutoff of the joint path, Hz (0 disables it).
+    orientation_gain: 1.0  # Hand orientation task (second priority, where the capture has it): the share of its error each step asks to correct (0 disables the task).
+    swivel_gain: 1.0  # Elbow swivel task (third priority, where the capture has it): the share of its error each step asks to correct (0 disables the task).
+    orientation_tol_deg: 2.0  # A sample's hand orientation is reached within this angle, degrees.
+    swivel_tol_deg: 2.0  # A sample's elbow swivel is reached within this angle, degrees.
+    secondary_lambda: 0.05  # Damping of the orientation and swivel tasks' pseudo-inverses, rad.
   jacobian:  # The analytic baseline's direction provider: damped least squares + null-space limit avoidance (dsmc.md 2.7).
     dls_lambda: 0.03  # Damping of the damped-least-squares Jacobian inverse, metres.
     nullspace_k: 0.5  # Weight of the null-space joint-limit avoidance term (0 disables it).

@@ -110,6 +110,34 @@ def swivel(shoulder: np.ndarray, elbow: np.ndarray, wrist: np.ndarray,
     return np.where(ok, angle, np.nan), ok
 
 
+def swivel_gradient(shoulder: np.ndarray, elbow: np.ndarray, wrist: np.ndarray,
+                    reference: np.ndarray = SWIVEL_REFERENCE) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The gradient of :func:`swivel` (rad/m) with respect to each of its three points ``(3,)``: ``(d/d
+    shoulder, d/d elbow, d/d wrist)``, each ``(3,)`` (NaN where the swivel is undefined).
+
+    With ``a = elbow - shoulder``, ``b = wrist - shoulder``, ``n = b / |b|``, ``e`` the part of ``a``
+    normal to ``n``, ``u`` that of the reference and ``c = n x unit(u)``: turning ``e`` about ``n`` gives
+    ``d/da = (n x e) / |e|^2``; tilting the axis turns both ``e`` and the reference's zero, which gives
+    ``d/db = ((ref . n) / |u| c - (a . n) (n x e) / |e|^2) / |b|``; a shift of all three points changes
+    nothing, so ``d/d shoulder = -(d/da + d/db)``.
+    """
+    _, ok = swivel(shoulder, elbow, wrist, reference)
+    if not ok:
+        nan = np.full(3, np.nan)
+        return nan, nan, nan
+    a, b = elbow - shoulder, wrist - shoulder
+    nb = float(np.linalg.norm(b))
+    n = b / nb
+    e = a - (a @ n) * n
+    u = reference - (reference @ n) * n
+    nu = float(np.linalg.norm(u))
+    c = np.cross(n, u / nu)
+    ne = np.cross(n, e) / (e @ e)
+    g_a = ne
+    g_b = ((reference @ n) / nu * c - (a @ n) * ne) / nb
+    return -(g_a + g_b), g_a, g_b
+
+
 def geodesic_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
     """The angle, degrees, of the rotation between two frames ``(..., 3, 3)`` (0 where they agree)."""
     cos = (np.einsum("...ij,...ij->...", Ra, Rb) - 1.0) / 2.0

@@ -285,6 +285,17 @@ class PlanConfig(Section):
                                 "radian (0 disables it).", between(0.0, 1.0, "rad"))
     cutoff_hz: float = key(12.0, "Zero-phase low-pass cutoff of the joint path, Hz (0 disables it).",
                            at_least(0.0, "Hz", " (0 disables it)"))
+    orientation_gain: float = key(1.0, "Hand orientation task (second priority, where the capture has it): the share "
+                                       "of its error each step asks to correct (0 disables the task).",
+                                  between(0.0, 1.0))
+    swivel_gain: float = key(1.0, "Elbow swivel task (third priority, where the capture has it): the share of its "
+                                  "error each step asks to correct (0 disables the task).", between(0.0, 1.0))
+    orientation_tol_deg: float = key(2.0, "A sample's hand orientation is reached within this angle, degrees.",
+                                     between(0.0, 180.0, "degrees", open_lo=True))
+    swivel_tol_deg: float = key(2.0, "A sample's elbow swivel is reached within this angle, degrees.",
+                                between(0.0, 180.0, "degrees", open_lo=True))
+    secondary_lambda: float = key(0.05, "Damping of the orientation and swivel tasks' pseudo-inverses, rad.",
+                                  at_least(0.0, "rad"))
 
 
 @dataclass(frozen=True)

@@ -155,7 +155,10 @@ def track(
         ch.set_positions(q)
         for side, task in tasks.items():
             q_start = q[ch.arms[side].dofs]
-            paths[side] = plan_arm(ch, provider, side, task.times(), task.points(), q_start, tc.plan, tk, tc.kin_every)
+            p = plans[side]
+            paths[side] = plan_arm(ch, provider, side, task.times(), task.points(), q_start, tc.plan, tk, tc.kin_every,
+                                   rotations=np.concatenate(p.rotations) if len(p.rotations) else None,
+                                   swivel=np.concatenate(p.swivel) if len(p.swivel) else None)
         ch.set_positions(q)
         ch.set_velocities(np.zeros(ch.n_dofs))
         ctl: Controller | PathFollower = PathFollower(

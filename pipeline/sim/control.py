@@ -26,6 +26,8 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
 from pipeline.sim.character import Arm, Character, check_state
+from pipeline.sim.kinematics import arm_sensors
+from pipeline.sim.priority import secondary_step
 
 
 def triple_pole_gains(inertia: np.ndarray | float, bandwidth_hz: float) -> tuple[np.ndarray | float, ...]:
@@ -240,6 +242,15 @@ class DirectionProvider(Protocol):
         of a unit joint step (m/rad) if the provider knows it, else None (the loop estimates it)."""
         ...
 
+    def secondary(
+        self, character: Character, arm: Arm, q_arm: np.ndarray, dq1: np.ndarray, w_rot: np.ndarray | None,
+        w_swivel: float | None, lam: float, max_step: float,
+    ) -> np.ndarray:
+        """The planner's lower-priority step ``(n_arm,)`` rad: the hand orientation (``w_rot`` ``(3,)`` rad,
+        world), then the elbow swivel (``w_swivel`` rad), in the null space of the hand position's step
+        ``dq1`` (:mod:`pipeline.sim.priority`); None: no such task this step."""
+        ...
+
 
 @dataclass
 class JacobianDirection:
@@ -284,6 +295,22 @@ class JacobianDirection:
         u = v / n
         ju = jac @ u
         return u, math.sqrt(ju @ ju)
+
+    def secondary(
+        self, character: Character, arm: Arm, q_arm: np.ndarray, dq1: np.ndarray, w_rot: np.ndarray | None,
+        w_swivel: float | None, lam: float, max_step: float,
+    ) -> np.ndarray:
+        """The hand orientation's and then the swivel's step ``(n_arm,)`` rad in the null space of the hand
+        position (:func:`pipeline.sim.priority.secondary_step`) on DART's analytic Jacobians at the current
+        state (the posture ``q_arm``): ``w_rot`` ``(3,)`` rad the rotation (world) and ``w_swivel`` rad the
+        swivel change asked for this step (None: no such task), ``dq1`` the primary's step."""
+        J1, Jw, Jsw = arm_sensors(character, arm.side).jacobians()
+        tasks = []
+        if w_rot is not None:
+            tasks.append((Jw, w_rot))
+        if w_swivel is not None and Jsw is not None:
+            tasks.append((Jsw, np.array([w_swivel])))
+        return secondary_step(J1, dq1, tasks, lam, max_step)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Batched forward kinematics in numpy (``Character.fk_many``) and the SO(3) right Jacobian (``Character.jacobian``).
+"""Batched forward kinematics in numpy (``Character.fk_many``), the SO(3) right Jacobian (``Character.jacobian``) and an arm's own senses (:class:`ArmSensors`: its points, hand frame and swivel).
 
 The chain of joints from an arm's shoulder body to its end point is read from DART once (joint frames
 and axes); postures are then evaluated in batches without touching the skeleton's state.
@@ -7,6 +7,8 @@ and axes); postures are then evaluated in batches without touching the skeleton'
 from __future__ import annotations
 
 import math
+import weakref
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -99,13 +101,21 @@ class Chain:
 
     def __call__(self, Q: np.ndarray) -> np.ndarray:
         """End points ``(N, 3)`` (world, m) for arm postures ``Q`` ``(N, n_arm)`` (rad)."""
+        return self.walk(Q)[0]
+
+    def walk(self, Q: np.ndarray, centres: Sequence[int] = ()) -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+        """For arm postures ``Q`` ``(N, n_arm)`` rad: the end points ``(N, 3)`` m and the end body's
+        rotations ``(N, 3, 3)`` (world), and the centres ``(N, 3)`` m of the arm joints numbered in
+        ``centres`` (chain order, shoulder 0), in that order."""
         n = Q.shape[0]
         Tb = self.base.getWorldTransform().matrix()
         R = np.broadcast_to(Tb[:3, :3], (n, 3, 3))
         t = np.broadcast_to(Tb[:3, 3], (n, 3))
-        for st in self.steps:
+        at: dict[int, np.ndarray] = {}
+        for k, st in enumerate(self.steps):
             t = t + R @ st.pre_t
             R = R @ st.pre_R
+            at[k] = t
             q = Q[:, st.cols]
             if st.kind == "revolute":
                 R = R @ _about(st.axes[0], q[:, 0])
@@ -124,7 +134,7 @@ class Chain:
             t = t + R @ st.post_t
             R = R @ st.post_R
         p = self.tail[:3, :3] @ self.end_offset + self.tail[:3, 3]
-        return t + R @ p
+        return t + R @ p, R @ self.tail[:3, :3], [at[k] for k in centres]
 
 
 _FAST_JOINTS = ("RevoluteJoint", "PrismaticJoint", "UniversalJoint", "EulerJoint", "BallJoint")
@@ -146,3 +156,241 @@ def euler_order(joint: Any) -> str | None:
 def _euler_order(joint: Any) -> str:
     order = euler_order(joint)
     return "unsupported" if order is None else f"euler_{order.lower()}"
+
+
+# ---------------------------------------------------------------------------------------------
+# What an arm senses of its posture: the points and frames of pipeline/anatomy.py on the character
+# ---------------------------------------------------------------------------------------------
+
+HAND_RADIAL_AXIS = np.array([1.0, 0.0, 0.0])
+"""The radial (thumb-side) direction in the frame of an arm's end body (the built-in palm's x, both
+sides): the character's hand frame is :func:`pipeline.anatomy.hand_frame` of its wrist joint centre,
+its end point and this direction, the recipe the capture's hand frame follows."""
+
+ELBOW_MIN_OFFSET_M = 0.01
+"""The elbow is the first arm joint after the shoulder whose centre lies this far from the shoulder's."""
+
+
+def _iso(t: np.ndarray) -> Any:
+    import dartpy as dart
+
+    T = dart.math.Isometry3()
+    T.set_identity()
+    T.set_translation(np.asarray(t, float))
+    return T
+
+
+def _unit3(v: list[float]) -> tuple[list[float], float]:
+    n = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return ([v[0] / n, v[1] / n, v[2] / n] if n > 1e-9 else [0.0, 0.0, 0.0]), n
+
+
+def _cross3(a: list[float], b: list[float]) -> list[float]:
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def _dot3(a: list[float], b: list[float]) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _hand_frame3(wrist: list[float], end: list[float], radial: list[float]) -> np.ndarray:
+    """:func:`pipeline.anatomy.hand_frame` of three ``(3,)`` lists, as a ``(3, 3)`` array (identity if invalid)."""
+    x, nx = _unit3([end[0] - wrist[0], end[1] - wrist[1], end[2] - wrist[2]])
+    d = _dot3(radial, x)
+    y, ny = _unit3([radial[0] - d * x[0], radial[1] - d * x[1], radial[2] - d * x[2]])
+    if nx <= 1e-9 or ny <= 1e-9:
+        return np.eye(3)
+    z = _cross3(x, y)
+    return np.array([[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]])
+
+
+def _swivel3(shoulder: list[float], elbow: list[float], wrist: list[float]) -> float:
+    """:func:`pipeline.anatomy.swivel` of three ``(3,)`` lists (NaN where undefined)."""
+    from pipeline.anatomy import SWIVEL_MIN_OFFSET_M, SWIVEL_REFERENCE
+
+    n, nn = _unit3([wrist[0] - shoulder[0], wrist[1] - shoulder[1], wrist[2] - shoulder[2]])
+    e = [elbow[0] - shoulder[0], elbow[1] - shoulder[1], elbow[2] - shoulder[2]]
+    d = _dot3(e, n)
+    e = [e[0] - d * n[0], e[1] - d * n[1], e[2] - d * n[2]]
+    ref = SWIVEL_REFERENCE.tolist()
+    d = _dot3(ref, n)
+    r, nr = _unit3([ref[0] - d * n[0], ref[1] - d * n[1], ref[2] - d * n[2]])
+    if nn <= 1e-9 or nr <= 1e-9 or math.sqrt(_dot3(e, e)) <= SWIVEL_MIN_OFFSET_M:
+        return math.nan
+    return math.atan2(_dot3(n, _cross3(r, e)), _dot3(r, e))
+
+
+def _swivel_gradient3(shoulder: list[float], wrist: list[float], elbow: list[float]) -> tuple[list[float], list[float]]:
+    """:func:`pipeline.anatomy.swivel_gradient`'s elbow and wrist parts (NaN where undefined)."""
+    from pipeline.anatomy import SWIVEL_REFERENCE
+
+    if math.isnan(_swivel3(shoulder, elbow, wrist)):
+        return [math.nan] * 3, [math.nan] * 3
+    a = [elbow[i] - shoulder[i] for i in range(3)]
+    n, nb = _unit3([wrist[i] - shoulder[i] for i in range(3)])
+    an = _dot3(a, n)
+    e = [a[i] - an * n[i] for i in range(3)]
+    ref = SWIVEL_REFERENCE.tolist()
+    rn = _dot3(ref, n)
+    r, nu = _unit3([ref[i] - rn * n[i] for i in range(3)])
+    c = _cross3(n, r)
+    ee = _dot3(e, e)
+    ne = [x / ee for x in _cross3(n, e)]
+    return ne, [(rn / nu * c[i] - an * ne[i]) / nb for i in range(3)]
+
+
+def _centre(joint: Any) -> tuple[Any, np.ndarray]:
+    """A joint's centre as a point fixed on its parent body: ``(parent body, offset (3,) m in its frame)``."""
+    return joint.getParentBodyNode(), np.asarray(joint.getTransformFromParentBodyNode().translation(), float)
+
+
+class ArmSensors:
+    """One arm's own sensing of its posture (the character's side of pipeline/anatomy.py), from DART.
+
+    The points: the shoulder joint centre (the first arm joint's), the elbow (the first later joint
+    centred :data:`ELBOW_MIN_OFFSET_M` away from it), the wrist (the last arm joint's centre) and the end
+    point; the hand frame :func:`pipeline.anatomy.hand_frame` (wrist, end point, :data:`HAND_RADIAL_AXIS`
+    of the end body); the swivel :func:`pipeline.anatomy.swivel` (shoulder, elbow, wrist). All in the
+    world frame, which is the torso-fixed frame while the torso is at its neutral posture (the planner's).
+
+    :meth:`sense` reads DART's current state (the planner's 1 kHz-cheap path); :meth:`sense_many` is
+    the batched numpy version for the explorer; :meth:`jacobians` gives their analytic Jacobians, which
+    only the baseline may use.
+    """
+
+    def __init__(self, skeleton: Any, arm: Any, end_body: Any, world_frame: Any, chain: Chain | None = None):
+        self.arm = arm
+        joints = [skeleton.getJoint(n) for n in arm.joint_names]
+        self._end = end_body
+        self._world = world_frame
+        self._offset = np.asarray(arm.end_offset, float)
+        self._shoulder = _centre(joints[0])
+        self._wrist = _centre(joints[-1])
+        s = self._point(self._shoulder)
+        self._elbow = None
+        self._elbow_index = -1
+        for k, j in enumerate(joints[1:-1], start=1):
+            c = _centre(j)
+            if np.linalg.norm(self._point(c) - s) > ELBOW_MIN_OFFSET_M:
+                self._elbow, self._elbow_index = c, k
+                break
+        dofs = [int(d) for d in arm.dofs]
+        self._cols = {}
+        for body in {id(b): b for b in (end_body, self._wrist[0], *(() if self._elbow is None else (self._elbow[0],)))}.values():
+            dep = [body.getDependentGenCoordIndex(i) for i in range(body.getNumDependentGenCoords())]
+            self._cols[id(body)] = (np.array([dep.index(d) for d in dofs if d in dep], dtype=np.int64),
+                                    np.array([k for k, d in enumerate(dofs) if d in dep], dtype=np.int64))
+        self._skeleton = skeleton
+        self._chain = chain
+        import dartpy as dart
+
+        # Frames at the shoulder, wrist (and elbow) centres: DART keeps their world transforms current.
+        self._frames = [dart.dynamics.SimpleFrame(c[0], f"{arm.side}_{name}_centre", _iso(c[1]))
+                        for name, c in (("shoulder", self._shoulder), ("wrist", self._wrist), ("elbow", self._elbow))
+                        if c is not None]
+        self._end_frame = dart.dynamics.SimpleFrame(end_body, f"{arm.side}_sensed_end_point", _iso(self._offset))
+        # The chain's steps are the arm's joints in order: sense_many's shoulder, wrist and elbow centres.
+        self._steps = [0, len(joints) - 1] + ([] if self._elbow is None else [self._elbow_index])
+
+    @property
+    def has_elbow(self) -> bool:
+        """Whether the arm has an elbow point (and so a swivel)."""
+        return self._elbow is not None
+
+    @staticmethod
+    def _point(c: tuple[Any, np.ndarray]) -> np.ndarray:
+        T = c[0].getWorldTransform().matrix()
+        return T[:3, :3] @ c[1] + T[:3, 3]
+
+    def points(self) -> dict[str, np.ndarray]:
+        """``shoulder``, ``elbow`` (absent without one), ``wrist``, ``hand`` (the end point): ``(3,)`` m, world."""
+        T = self._end.getWorldTransform().matrix()
+        out = {"shoulder": self._point(self._shoulder), "wrist": self._point(self._wrist),
+               "hand": T[:3, :3] @ self._offset + T[:3, 3]}
+        if self._elbow is not None:
+            out["elbow"] = self._point(self._elbow)
+        return out
+
+    def sense(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The current ``(end point (3,) m, hand frame (3, 3), swivel rad or NaN)`` in the world frame.
+
+        :func:`pipeline.anatomy.hand_frame` and :func:`pipeline.anatomy.swivel` in scalar arithmetic (their
+        general array code costs about 100 us a call on three points; the planner senses at every step).
+        """
+        T = self._end_frame.getWorldTransform()
+        end = T.translation()
+        R_end = T.rotation()
+        wrist = self._frames[1].getWorldTransform().translation()
+        R = _hand_frame3(wrist.tolist(), end.tolist(), (R_end @ HAND_RADIAL_AXIS).tolist())
+        sw = math.nan
+        if self._elbow is not None:
+            sw = _swivel3(self._frames[0].getWorldTransform().translation().tolist(),
+                          self._frames[2].getWorldTransform().translation().tolist(), wrist.tolist())
+        return end, R, sw
+
+    def sense_many(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batched :meth:`sense` for postures ``Q`` ``(N, n_arm)`` rad (the state is untouched): end points
+        ``(N, 3)`` m, hand frames ``(N, 3, 3)``, swivels ``(N,)`` rad (NaN where undefined)."""
+        from pipeline.anatomy import hand_frame, swivel
+
+        if self._chain is None or not self._chain.supported:
+            raise RuntimeError("no batched kinematics for this arm's joints")
+        self._chain.refresh()
+        end, R_end, centres = self._chain.walk(Q, self._steps)
+        R, _ = hand_frame(centres[1], end, R_end @ HAND_RADIAL_AXIS)
+        sw = swivel(centres[0], centres[2], centres[1])[0] if self._elbow is not None else np.full(len(Q), np.nan)
+        return end, R, sw
+
+    def _linear(self, body: Any, offset: np.ndarray) -> np.ndarray:
+        J = np.zeros((3, self.arm.n))
+        src, dst = self._cols[id(body)]
+        J[:, dst] = np.asarray(body.getLinearJacobian(offset, self._world), float)[:, src]
+        return self._ball(J)
+
+    def _ball(self, J: np.ndarray) -> np.ndarray:
+        # DART's BallJoint columns are w.r.t. the child's angular velocity, not the rotation vector's rate.
+        arm = self.arm
+        for k in range(0, arm.ball_dofs.size, 3):
+            cols = arm.ball_dofs[k : k + 3]
+            r = np.asarray(self._skeleton.getPositions(arm.dofs[cols].tolist()))
+            J[:, cols] = J[:, cols] @ right_jacobian(r)
+        return J
+
+    def jacobians(self) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """Analytic Jacobians at the current state, per arm coordinate (the baseline's, never the DSMC's):
+        the end point's ``(3, n)`` m/rad, the hand frame's angular ``(3, n)`` rad/rad (world angular
+        velocity: ``dR = [J dq]x R``) and the swivel's ``(1, n)`` rad/rad (None without an elbow), the
+        last by the chain rule through :func:`pipeline.anatomy.swivel_gradient`."""
+        J_end = self._linear(self._end, self._offset)
+        Jw = np.zeros((3, self.arm.n))
+        src, dst = self._cols[id(self._end)]
+        Jw[:, dst] = np.asarray(self._end.getAngularJacobian(self._world), float)[:, src]
+        Jw = self._ball(Jw)
+        if self._elbow is None:
+            return J_end, Jw, None
+        g_e, g_w = _swivel_gradient3(*(f.getWorldTransform().translation().tolist() for f in self._frames))
+        J_sw = np.asarray(g_e) @ self._linear(*self._elbow) + np.asarray(g_w) @ self._linear(*self._wrist)
+        return J_end, Jw, J_sw[None, :]
+
+
+_SENSORS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def arm_sensors(character: Any, side: str) -> ArmSensors:
+    """The :class:`ArmSensors` of ``character``'s ``side`` arm, made once per character object."""
+    per = _SENSORS.setdefault(character, {})
+    if side not in per:
+        import dartpy as dart
+
+        skel = character.skeleton
+        arm = character.arm(side)
+        end = skel.getBodyNode(arm.end_body)
+        path, bn = [], end
+        while bn is not None and bn.getName() != arm.shoulder_body:
+            path.append(bn.getParentJoint())
+            bn = bn.getParentBodyNode()
+        path.reverse()
+        base = skel.getBodyNode(arm.shoulder_body)
+        chain = Chain(skel, base, path, [int(d) for d in arm.dofs], np.asarray(arm.end_offset, float))
+        per[side] = ArmSensors(skel, arm, end, dart.dynamics.Frame.World(), chain)
+    return per[side]

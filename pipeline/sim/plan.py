@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -41,6 +41,8 @@ from pipeline.config import PlanConfig, TrackingConfig
 from pipeline.signal_filters import zero_phase_lowpass
 from pipeline.sim.character import Character, check_state
 from pipeline.sim.control import triple_pole_gains
+from pipeline.sim.kinematics import arm_sensors
+from pipeline.sim.priority import rotation_error, wrap
 
 PATH_FILTER_ORDER = 2
 """Butterworth order of the planned joint path's zero-phase low-pass (``track.plan.cutoff_hz``)."""
@@ -57,6 +59,10 @@ class JointPath:
         q: ``(T, n_arm)`` rad, the smoothed path (inside the joint limits).
         error_m: ``(T,)`` m, distance of the path's end point (forward kinematics) from the target path.
         iterations: provider steps taken while planning.
+        orientation_error_deg: ``(T,)`` degrees, the path's hand frame from its target (geodesic angle), NaN
+            where there is none; empty without a hand orientation target.
+        swivel_error_deg: ``(T,)`` degrees, the path's elbow swivel from its target, NaN where there is none
+            (or where the arm is straight); empty without a swivel target.
     """
 
     side: str
@@ -64,6 +70,8 @@ class JointPath:
     q: np.ndarray
     error_m: np.ndarray
     iterations: int
+    orientation_error_deg: np.ndarray = field(default_factory=lambda: np.empty(0))
+    swivel_error_deg: np.ndarray = field(default_factory=lambda: np.empty(0))
 
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position, velocity and acceleration, each ``(len(t), n_arm)``, at times ``t`` ``(S,)`` s.
@@ -93,8 +101,17 @@ def plan_arm(
     plan: PlanConfig,
     loop: TrackingConfig,
     kin_every: int,
+    *,
+    rotations: np.ndarray | None = None,
+    swivel: np.ndarray | None = None,
 ) -> JointPath:
     """Run the outer loop on ``character``'s kinematics along one arm's targets.
+
+    Where a sample has a hand orientation or swivel target, the steps follow, by priority, the hand
+    position (the provider's direction, as without them), then the orientation, then the swivel, each in
+    the null space of those above (the provider's ``secondary``, :mod:`pipeline.sim.priority`); the
+    sample is done when all three are within their tolerances (``track.plan``), or when the position is
+    and the others stop improving (a target out of the arm's reach or limits).
 
     Args:
         character: a character whose arm posture this may change (pass a clone); its other DoFs are the
@@ -107,6 +124,9 @@ def plan_arm(
         plan: the planned loop's settings (``track.plan``).
         loop: the tracking loop's step law: ``eta_max`` the largest step, ``gain_floor`` its floor.
         kin_every: the path is sampled every ``kin_every`` physics steps (the kinematic rate).
+        rotations: ``(K, 3, 3)`` the hand frame's targets at ``times`` (world; NaN rows: none), or None;
+            between two the target turns at a constant rate (slerp).
+        swivel: ``(K,)`` rad, the swivel's targets at ``times`` (NaN: none), or None; linear in between.
     """
     arm = character.arms[side]
     fast = character.fast
@@ -132,6 +152,9 @@ def plan_arm(
         fast.set_arm_positions(side, q)
         return fast.end_point(side)
 
+    rot_ref = _rotation_targets(grid, times, rotations) if rotations is not None and plan.orientation_gain > 0 else None
+    sw_ref = _swivel_targets(grid, times, swivel) if swivel is not None and plan.swivel_gain > 0 else None
+    sensors = arm_sensors(character, side) if rot_ref is not None or sw_ref is not None else None
     q = np.clip(np.asarray(q_start, dtype=np.float64), arm.lower, arm.upper)
     gain = 0.5 * L
     Q = np.empty((n, arm.n))
@@ -141,6 +164,14 @@ def plan_arm(
             grad = -2.0 * (q - mid) * inv_half2
             q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), arm.lower, arm.upper)
         s = end_point(q)
+        R_t = None if rot_ref is None or np.isnan(rot_ref[i, 0, 0]) else rot_ref[i]
+        sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
+        if R_t is not None or sw_t is not None:
+            q, gain, k = _prioritised(character, provider, sensors, q, s, ref[i], R_t, sw_t, gain, tol, g_floor,
+                                      plan, loop, end_point)
+            steps += k
+            Q[i] = q
+            continue
         for _ in range(plan.iters):
             e = ref[i] - s
             r = math.sqrt(e @ e)
@@ -164,7 +195,98 @@ def plan_arm(
     if smoothed:
         Q = np.clip(Q, arm.lower, arm.upper)
     err = np.array([math.sqrt(float(((end_point(qq) - p) ** 2).sum())) for qq, p in zip(Q, ref, strict=True)])
-    return JointPath(side, grid, Q, err, steps)
+    if sensors is None:
+        return JointPath(side, grid, Q, err, steps)
+    rot_err, sw_err = np.full(n, np.nan), np.full(n, np.nan)
+    for i, qq in enumerate(Q):
+        fast.set_arm_positions(side, qq)
+        _, R, sw = sensors.sense()
+        if rot_ref is not None and not np.isnan(rot_ref[i, 0, 0]):
+            rot_err[i] = math.degrees(float(np.linalg.norm(rotation_error(rot_ref[i], R))))
+        if sw_ref is not None:
+            sw_err[i] = abs(math.degrees(wrap(sw_ref[i] - sw)))
+    return JointPath(side, grid, Q, err, steps, rot_err if rot_ref is not None else np.empty(0),
+                     sw_err if sw_ref is not None else np.empty(0))
+
+
+def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, end_point):
+    """One sample of :func:`plan_arm` with a hand orientation target ``R_t`` ``(3, 3)`` and/or a swivel
+    target ``sw_t`` rad (None: none): ``(q, gain, provider steps)``."""
+    arm = character.arms[sensors.arm.side]
+    rot_tol, sw_tol = math.radians(plan.orientation_tol_deg), math.radians(plan.swivel_tol_deg)
+    zero = np.zeros(arm.n)
+    steps = 0
+    best = math.inf
+    for _ in range(plan.iters):
+        e = target - s
+        r = math.sqrt(e @ e)
+        _, R, sw = sensors.sense()
+        w_rot = w_sw = None
+        left = 0.0  # the secondary errors, in tolerances
+        if R_t is not None:
+            er = rotation_error(R_t, R)
+            a = math.sqrt(float(er @ er))
+            if a > rot_tol:
+                w_rot, left = plan.orientation_gain * er, a / rot_tol
+        if sw_t is not None and not math.isnan(sw):
+            d = wrap(sw_t - sw)
+            if abs(d) > sw_tol:
+                w_sw, left = plan.swivel_gain * d, max(left, abs(d) / sw_tol)
+        if r <= tol and (left == 0.0 or left > 0.95 * best):
+            break  # all within tolerance, or the lower tasks stopped improving (out of reach or at limits)
+        best = min(best, left) if r <= tol else best
+        dq1, g = zero, None
+        if r > tol:
+            u, g = provider.direction(character, arm, q, e / r)
+            steps += 1
+            nu = math.sqrt(u @ u)
+            if nu >= 1e-12:
+                dq1 = (min(loop.eta_max, r / max(g if g is not None else gain, g_floor)) / nu) * u
+        dq = dq1
+        if w_rot is not None or w_sw is not None:
+            dq = dq1 + provider.secondary(character, arm, q, dq1, w_rot, w_sw, plan.secondary_lambda, loop.eta_max)
+        q_new = np.clip(q + dq, arm.lower, arm.upper)
+        s_new = end_point(q_new)
+        n1 = math.sqrt(float(dq1 @ dq1))
+        if g is None and n1 > 1e-9:
+            # The online gain from the primary's share of the step: the lower tasks' moves lie in its null space.
+            gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / n1
+        q, s = q_new, s_new
+    return q, gain, steps
+
+
+def _rotation_targets(grid: np.ndarray, times: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """``(T, 3, 3)`` hand frame targets at ``grid`` ``(T,)`` s from ``rotations`` ``(K, 3, 3)`` at ``times``
+    ``(K,)``: slerp between the two around each time, NaN where either is NaN."""
+    from scipy.spatial.transform import Rotation
+
+    rot = np.asarray(rotations, dtype=np.float64)
+    out = np.full((len(grid), 3, 3), np.nan)
+    valid = np.isfinite(rot.reshape(len(rot), -1)).all(axis=1)
+    if len(rot) == 1:
+        if valid[0]:
+            out[:] = rot[0]
+        return out
+    k = np.clip(np.searchsorted(times, grid, side="right") - 1, 0, len(times) - 2)
+    frac = np.clip((grid - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)
+    ok = valid[k] & valid[k + 1]
+    if ok.any():
+        safe = np.where(valid[:, None, None], rot, np.eye(3))
+        a, b = Rotation.from_matrix(safe[k[ok]]), Rotation.from_matrix(safe[k[ok] + 1])
+        out[ok] = (a * Rotation.from_rotvec((a.inv() * b).as_rotvec() * frac[ok, None])).as_matrix()
+    return out
+
+
+def _swivel_targets(grid: np.ndarray, times: np.ndarray, swivel: np.ndarray) -> np.ndarray:
+    """``(T,)`` rad swivel targets at ``grid`` from ``swivel`` ``(K,)`` at ``times``: the short way round
+    between the two around each time, NaN where either is NaN."""
+    sw = np.asarray(swivel, dtype=np.float64)
+    if len(sw) == 1:
+        return np.full(len(grid), sw[0])
+    k = np.clip(np.searchsorted(times, grid, side="right") - 1, 0, len(times) - 2)
+    frac = np.clip((grid - times[k]) / (times[k + 1] - times[k]), 0.0, 1.0)
+    d = np.angle(np.exp(1j * (sw[k + 1] - sw[k])))
+    return np.angle(np.exp(1j * (sw[k] + frac * d)))
 
 
 class PathFollower:
