@@ -315,6 +315,9 @@ class DSMCConfig(Section):
     search_eps: float = key(
         0.5, "Map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; "
              "0.5 halves a controller's query and leaves its pointing as exact, ``dsmc bench map``).", at_least(0.0))
+    local_neighbors: int = key(60, "Hand orientation and swivel tasks: the explored postures nearest the current one "
+                                   "whose sensed hand frame and swivel are regressed into a local Jacobian "
+                                   "(pipeline/sim/body_schema.py).", Rule(lambda v: 10 <= v <= 10_000, "must be in [10, 10000]"))
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,8 @@ from pipeline.errors import SchemaError
 from pipeline.neighbours import IncrementalKNN, Rows
 
 GRNN_SCHEMA = "dsmc.grnn"
-GRNN_SCHEMA_VERSION = 1
+GRNN_SCHEMA_VERSION = 2
+"""2: a learner's per-sample arrays (``extra_``) travel with the samples."""
 
 SENSORY_DIM = 3
 """The sensory part of an input is the unit 3-D direction towards the target (the last 3 columns)."""
@@ -149,6 +150,7 @@ class GRNNRegressor:
         scale_: ``(n_features,)`` float64, the coordinate scaling a (W = diag(a^2)) the index was built with.
         tree_: the :class:`IncrementalKNN` over ``X_ * scale_``.
         meta_: the caller metadata saved with the model (``{}`` unless loaded).
+        extra_: a learner's per-sample arrays (``name -> (N, ...)``), saved and loaded with the samples.
 
     Indices returned by :meth:`kneighbors` and :meth:`insert` are insertion order and stay valid as the
     model grows, so a learner can keep extra per-sample data (raw Δs, δy ...) in arrays of its own.
@@ -233,13 +235,7 @@ class GRNNRegressor:
         return f"{type(self).__name__}({', '.join(changed)})"
 
     # -- learning ----------------------------------------------------------------------------
-    def fit(
-        self,
-        X: Any,
-        Y: Any,
-        G: Any = None,
-        sample_weight: Any = None,
-    ) -> GRNNRegressor:
+    def fit(self, X: Any, Y: Any, G: Any = None, sample_weight: Any = None) -> GRNNRegressor:
         """Replace the memory with these samples; the index is one kd-tree afterwards.
 
         Args:
@@ -563,7 +559,8 @@ class GRNNRegressor:
     # -- persistence -------------------------------------------------------------------------
     def save(self, path: str | Path, meta: Mapping[str, Any] | None = None) -> Path:
         """Write ``path`` (``.npz``, no pickle) atomically, with a JSON header holding the schema, the
-        hyperparameters and the caller's ``meta`` (JSON-serialisable, e.g. ``{"character": <hash>}``)."""
+        hyperparameters and the caller's ``meta`` (JSON-serialisable, e.g. ``{"character": <hash>}``), and
+        the learner's per-sample arrays ``extra_`` (``name -> (N, ...)`` float64, NaN allowed)."""
         self._check_fitted()
         caller = dict(meta or {})
         header = {
@@ -589,6 +586,7 @@ class GRNNRegressor:
         }
         if self.G_ is not None:
             arrays["G"] = self.G_
+        arrays.update({f"extra_{k}": np.asarray(v, dtype=np.float64) for k, v in self.extra_.items()})
         return save_npz_atomic(path, arrays)
 
     @classmethod
@@ -629,10 +627,13 @@ class GRNNRegressor:
                 raise ValueError(f"array sizes {sizes} do not match the header")
             if X.shape[0] == 0:
                 raise ValueError("the model holds no samples")
+            extra = {k[6:]: np.asarray(v, dtype=np.float64) for k, v in arrays.items() if k.startswith("extra_")}
+            if any(v.ndim < 1 or v.shape[0] != X.shape[0] for v in extra.values()):
+                raise ValueError("a per-sample array does not have a row per sample")
         except (KeyError, TypeError, ValueError) as exc:
             raise SchemaError(path, f"not a valid GRNN model ({exc})") from None
         est._init_storage(X, Y, G, w, raw, r, compact=True)
-        est.meta_ = caller
+        est.meta_, est.extra_ = caller, extra
         return est
 
     # -- internals ---------------------------------------------------------------------------
@@ -741,6 +742,7 @@ class GRNNRegressor:
         self.scale_ = r.scale.copy()
         self.scale_.flags.writeable = False
         self.meta_: dict[str, Any] = {}
+        self.extra_: dict[str, np.ndarray] = {}
         self._rcache = (raw, r)
         self._append(X, Y, G, w, r)
         if compact:

@@ -20,8 +20,10 @@ from pipeline.config import LearnConfig
 from pipeline.errors import ConfigError, InputError, SchemaError
 from pipeline.grnn import GRNNRegressor, unit_rows
 from pipeline.provenance import code_version
+from pipeline.sim.body_schema import SENSE_WIDTH, sensed_rows
 from pipeline.sim.character import Character
 from pipeline.sim.dsmc import mirror_direction
+from pipeline.sim.kinematics import arm_sensors
 
 MAP_SOURCES = ("learn.py", "grnn.py", "neighbours.py", "canonical", "sim", "characters")
 """The package files that shape a learned map (the learners, the map, its file format, the character and its
@@ -147,7 +149,9 @@ def learn_map(
       eps_sensory_deg and shrinks by 0.85 (not below 2 deg) whenever fewer than min_acceptance of a
       window of 1000 candidates were stored, so that large maps stay affordable.
 
-    A stored sample is input [y (rad), ds (unit)], output unit(dy) and gain |Δs|/|dy| (m/rad).
+    A stored sample is input [y (rad), ds (unit)], output unit(dy) and gain |Δs|/|dy| (m/rad), and what
+    the arm sensed at y (end point, hand frame, swivel: ``model.extra_["senses"]``, its body schema for the
+    hand orientation and swivel tasks, pipeline/sim/body_schema.py).
 
     The result is exactly that of testing the candidates one by one against the map as it grows
     (``chunk_max=1``). For speed, a chunk of candidates is answered in one batched search with the map as it
@@ -279,6 +283,10 @@ def learn_map(
     if n == 0:
         raise InputError(character.name, f"learning stored no sample in {candidates} candidates")
     model.compact()
+    # What the arm sensed at each stored posture (its body schema, pipeline/sim/body_schema.py): the same
+    # forward kinematics that gave the sample its hand direction, kept for the orientation and swivel tasks.
+    P, R, SW = arm_sensors(body, cfg.side).sense_many(np.asarray(model.X_[:, : arm.n]))
+    model.extra_["senses"] = sensed_rows(P, R, SW)
     t1 = time.perf_counter()
     quality = map_quality(model, body, cfg.side)
     quality_seconds = time.perf_counter() - t1
@@ -520,7 +528,8 @@ def load_cached_map(path: Path, character: Character, cfg: LearnConfig, key: str
     Beyond :meth:`GRNNRegressor.load` (zip CRCs, no pickle, schema and version, array shapes and
     finiteness against the header), the caller metadata must carry this cache key and character name,
     the learned side and its DoF names, and stats with a number of seconds; the map's joint-state width
-    must be the arm's DoF count.
+    must be the arm's DoF count, and it must carry the body schema (``extra_["senses"]``, one row of
+    :data:`pipeline.sim.body_schema.SENSE_WIDTH` per sample, finite but for the swivel).
     """
     key = key if key is not None else model_key(character, cfg)
     if path.is_dir() or not path.exists():
@@ -534,6 +543,9 @@ def load_cached_map(path: Path, character: Character, cfg: LearnConfig, key: str
     if meta.get("dof_names") != list(arm.dof_names) or model.n_state_ != arm.n:
         raise SchemaError(path, f"made for another arm (DoFs {meta.get('dof_names')!r}, {model.n_state_} joint angles; "
                                 f"this {cfg.side} arm has {list(arm.dof_names)})")
+    senses = model.extra_.get("senses")
+    if senses is None or senses.shape != (model.n_samples_, SENSE_WIDTH) or not np.isfinite(senses[:, :12]).all():
+        raise SchemaError(path, "the map carries no valid body schema (what the arm sensed at each sample)")
     return model
 
 

@@ -585,7 +585,7 @@ def test_save_load_round_trip_is_exact(tmp_path):
     with np.load(path, allow_pickle=False) as npz:  # no member needs pickle
         assert all(npz[k].dtype != object for k in npz.files)
         header = json.loads(bytes(npz["meta"]).decode("utf-8"))
-    assert header["schema"] == "dsmc.grnn" and header["schema_version"] == 1
+    assert header["schema"] == "dsmc.grnn" and header["schema_version"] == 2
     assert header["params"]["n_neighbors"] == 30 and header["caller"] == meta
     # Without gains, and still learning after a load.
     X, Y, _ = synthetic_samples(50, 2, seed=81)
@@ -612,8 +612,12 @@ def test_load_checks_schema_and_expectations(tmp_path):
         np.savez(tmp_path / name, **a)
         return tmp_path / name
 
-    with pytest.raises(SchemaError, match="schema version 2 is not supported"):
-        GRNNRegressor.load(rewrite("v.npz", header={"schema_version": 2}))
+    with pytest.raises(SchemaError, match="schema version 1 is not supported"):  # a map from before extra_
+        GRNNRegressor.load(rewrite("v.npz", header={"schema_version": 1}))
+    with pytest.raises(SchemaError, match="schema version 3 is not supported"):
+        GRNNRegressor.load(rewrite("v3.npz", header={"schema_version": 3}))
+    with pytest.raises(SchemaError, match="a row per sample"):
+        GRNNRegressor.load(rewrite("e.npz", extra_senses=np.zeros((59, 13))))
     with pytest.raises(SchemaError, match="not a dsmc.grnn artefact"):
         GRNNRegressor.load(rewrite("s.npz", header={"schema": "dsmc.capture"}))
     with pytest.raises(SchemaError, match="Y has 59 rows"):

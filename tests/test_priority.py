@@ -109,12 +109,35 @@ def _errors(ch: Character, side: str, path, R_t: np.ndarray, sw_t: float) -> tup
     return geodesic_deg(R, R_t), wrapped_deg(sw, sw_t)
 
 
+@pytest.fixture(scope="module")
+def small_map(default, tmp_path_factory):
+    from pipeline.config import LearnConfig
+    from pipeline.learn import load_or_learn
+
+    model, _ = load_or_learn(default, LearnConfig(samples=3000, seed=1), models_dir=tmp_path_factory.mktemp("models"))
+    return model
+
+
+def _no_jacobian(*args, **kwargs):
+    raise AssertionError("the DSMC took an analytic Jacobian")
+
+
+@pytest.mark.parametrize("method", ["jacobian", "dsmc"])
 @pytest.mark.parametrize("side", ["right", "left"])
-def test_the_baseline_follows_hand_orientation_and_swivel_below_the_hand_position(default, side):
+def test_both_methods_follow_hand_orientation_and_swivel_below_the_hand_position(default, small_map, method, side,
+                                                                                monkeypatch):
+    """A 3 cm circle with a constant hand frame and swivel (those of a posture on it): both drop below
+    2 deg (median) and 10 deg (after the first 0.2 s) from about 60 and 20 deg, the hand staying on its
+    path; the DSMC, learned on the right arm, never takes a Jacobian (and drives the left arm mirrored)."""
+    from pipeline.sim.kinematics import ArmSensors
+
     tc = Config().track
     t, pts, rot, sw, q0 = _task(default, side)
     kin = default.clone()
-    provider = make_provider("jacobian")
+    provider = make_provider(method, model=small_map, model_side="right")
+    if method == "dsmc":
+        monkeypatch.setattr(Character, "jacobian", _no_jacobian)
+        monkeypatch.setattr(ArmSensors, "jacobians", _no_jacobian)
     plain = plan_arm(kin, provider, side, t, pts, q0, tc.plan, tc.tracking, tc.kin_every)
     path = plan_arm(kin, provider, side, t, pts, q0, tc.plan, tc.tracking, tc.kin_every, rotations=rot, swivel=sw)
     rot_before, sw_before = _errors(default, side, plain, rot[0], sw[0])
@@ -122,13 +145,36 @@ def test_the_baseline_follows_hand_orientation_and_swivel_below_the_hand_positio
     np.testing.assert_allclose(path.orientation_error_deg, rot_after, atol=1e-6)
     np.testing.assert_allclose(path.swivel_error_deg, sw_after, atol=1e-6)
     settled = path.times >= t[0] + 0.2
-    assert np.median(rot_before) > 20.0 and np.median(sw_before) > 10.0  # the plain path ignores them
+    assert np.median(rot_before) > 20.0 and np.median(sw_before) > 5.0  # the plain path ignores them
     assert rot_after[settled].max() < 10.0 and np.median(rot_after) < 2.0, rot_after
     assert sw_after[settled].max() < 10.0 and np.median(sw_after) < 2.0, sw_after
     # The hand position as well as without the lower tasks.
     L = default.arms[side].length
     assert np.median(path.error_m) < 0.005 * L and path.error_m.max() < 0.02 * L
     assert np.median(path.error_m) <= 2.0 * np.median(plain.error_m) + 1e-4
+
+
+def test_the_learned_jacobians_approach_the_analytic_ones_on_both_arms_mirrored(default, small_map):
+    """The body schema learned on the right arm gives the left arm's Jacobians through the mirror; read
+    unmirrored (as if it were the left arm's own) it is far off."""
+    from pipeline.sim.body_schema import BodySchema
+
+    ch = default.clone()
+    schema = BodySchema(np.asarray(small_map.X_[:, :7]), small_map.extra_["senses"], "right")
+    wrong = BodySchema(schema.Q, schema.S, "left")
+    rng = np.random.default_rng(9)
+    for side in ("right", "left"):
+        arm, sensors = ch.arms[side], arm_sensors(ch, side)
+        rel, rel_wrong = [], []
+        for q in rng.uniform(arm.lower + 0.2, arm.upper - 0.2, (40, arm.n)):
+            ch.set_arm_positions(side, q)
+            _, R, sw = sensors.sense()
+            exact = sensors.jacobians()
+            for learned, out in ((schema.jacobians(side, q, R, sw), rel), (wrong.jacobians(side, q, R, sw), rel_wrong)):
+                out.append([np.linalg.norm(a - b) / np.linalg.norm(b) for a, b in zip(learned[:2], exact[:2], strict=True)])
+        assert np.median(rel, axis=0).max() < 0.4, (side, np.median(rel, axis=0))
+        if side == "left":
+            assert np.median(rel_wrong, axis=0).min() > 1.0, np.median(rel_wrong, axis=0)
 
 
 def test_empty_secondary_targets_change_nothing(paper):

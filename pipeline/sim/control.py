@@ -27,7 +27,6 @@ from scipy.spatial.transform import Rotation
 from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
 from pipeline.sim.character import Arm, Character, check_state
 from pipeline.sim.kinematics import arm_sensors
-from pipeline.sim.priority import secondary_step
 
 
 def triple_pole_gains(inertia: np.ndarray | float, bandwidth_hz: float) -> tuple[np.ndarray | float, ...]:
@@ -242,13 +241,12 @@ class DirectionProvider(Protocol):
         of a unit joint step (m/rad) if the provider knows it, else None (the loop estimates it)."""
         ...
 
-    def secondary(
-        self, character: Character, arm: Arm, q_arm: np.ndarray, dq1: np.ndarray, w_rot: np.ndarray | None,
-        w_swivel: float | None, lam: float, max_step: float,
-    ) -> np.ndarray:
-        """The planner's lower-priority step ``(n_arm,)`` rad: the hand orientation (``w_rot`` ``(3,)`` rad,
-        world), then the elbow swivel (``w_swivel`` rad), in the null space of the hand position's step
-        ``dq1`` (:mod:`pipeline.sim.priority`); None: no such task this step."""
+    def task_jacobians(
+        self, character: Character, arm: Arm, q_arm: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The Jacobians of the planner's prioritised steps (pipeline/sim/priority.py) at posture ``q_arm``,
+        the character's current state: hand position ``(3, n_arm)`` m/rad, hand rotation ``(3, n_arm)``
+        (world angular velocity per unit joint rate) and elbow swivel ``(1, n_arm)`` (None: no swivel)."""
         ...
 
 
@@ -296,21 +294,12 @@ class JacobianDirection:
         ju = jac @ u
         return u, math.sqrt(ju @ ju)
 
-    def secondary(
-        self, character: Character, arm: Arm, q_arm: np.ndarray, dq1: np.ndarray, w_rot: np.ndarray | None,
-        w_swivel: float | None, lam: float, max_step: float,
-    ) -> np.ndarray:
-        """The hand orientation's and then the swivel's step ``(n_arm,)`` rad in the null space of the hand
-        position (:func:`pipeline.sim.priority.secondary_step`) on DART's analytic Jacobians at the current
-        state (the posture ``q_arm``): ``w_rot`` ``(3,)`` rad the rotation (world) and ``w_swivel`` rad the
-        swivel change asked for this step (None: no such task), ``dq1`` the primary's step."""
-        J1, Jw, Jsw = arm_sensors(character, arm.side).jacobians()
-        tasks = []
-        if w_rot is not None:
-            tasks.append((Jw, w_rot))
-        if w_swivel is not None and Jsw is not None:
-            tasks.append((Jsw, np.array([w_swivel])))
-        return secondary_step(J1, dq1, tasks, lam, max_step)
+    def task_jacobians(
+        self, character: Character, arm: Arm, q_arm: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """DART's analytic Jacobians of the hand position, the hand rotation and the swivel at the current
+        state (:meth:`pipeline.sim.kinematics.ArmSensors.jacobians`)."""
+        return arm_sensors(character, arm.side).jacobians()
 
 
 @dataclass
@@ -647,7 +636,12 @@ def make_provider(
     if method == "dsmc":
         if model is None:
             raise ValueError("the dsmc controller needs a learned map")
+        from pipeline.sim.body_schema import BodySchema
         from pipeline.sim.dsmc import DSMCDirection
 
-        return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=(dsmc or DSMCConfig()).search_eps)
+        d = dsmc or DSMCConfig()
+        senses = getattr(model, "extra_", {}).get("senses")
+        schema = None if senses is None else BodySchema(np.asarray(model.X_[:, : model.n_state_]), senses, model_side,
+                                                         n_neighbors=d.local_neighbors)
+        return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=d.search_eps, schema=schema)
     raise ValueError(f"unknown controller {method!r}")

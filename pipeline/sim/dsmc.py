@@ -15,7 +15,9 @@ import numpy as np
 
 from pipeline.canonical import SIDES
 from pipeline.grnn import GRNNRegressor
+from pipeline.sim.body_schema import BodySchema
 from pipeline.sim.character import Arm, Character
+from pipeline.sim.kinematics import arm_sensors
 
 MIRROR = np.array([1.0, -1.0, 1.0])
 """The sagittal (x-z plane) mirror, diagonal: a direction seen by one arm is ``MIRROR * d`` for the other."""
@@ -73,10 +75,23 @@ class DSMCDirection:
     queries: int = 0
     use_map_gain: bool = False
     search_eps: float = 0.0
+    schema: BodySchema | None = None
     _previous: dict = field(default_factory=dict, repr=False)
 
     def reset(self) -> None:
         self._previous.clear()
+
+    def task_jacobians(
+        self, character: Character, arm: Arm, q_arm: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The Jacobians the arm regresses on what it sensed while exploring
+        (:meth:`pipeline.sim.body_schema.BodySchema.jacobians`) around ``q_arm``, where it senses its hand
+        frame and swivel now (forward kinematics, no derivative of it): hand position ``(3, n)``, hand
+        rotation ``(3, n)``, swivel ``(1, n)`` or None."""
+        if self.schema is None:
+            raise ValueError("this DSMC map carries no body schema: it cannot follow a hand orientation or swivel")
+        _, R, sw = arm_sensors(character, arm.side).sense()
+        return self.schema.jacobians(arm.side, q_arm, R, sw)
 
 
     def direction(

@@ -42,10 +42,14 @@ from pipeline.signal_filters import zero_phase_lowpass
 from pipeline.sim.character import Character, check_state
 from pipeline.sim.control import triple_pole_gains
 from pipeline.sim.kinematics import arm_sensors
-from pipeline.sim.priority import rotation_error, wrap
+from pipeline.sim.priority import PriorityStep, rotation_error, wrap
 
 PATH_FILTER_ORDER = 2
 """Butterworth order of the planned joint path's zero-phase low-pass (``track.plan.cutoff_hz``)."""
+
+
+JACOBIAN_REFRESH_RAD = 0.1
+"""rad: the planner takes the task Jacobians afresh once the posture has moved this far from where they were taken."""
 
 
 @dataclass(frozen=True)
@@ -109,7 +113,7 @@ def plan_arm(
 
     Where a sample has a hand orientation or swivel target, the steps follow, by priority, the hand
     position (the provider's direction, as without them), then the orientation, then the swivel, each in
-    the null space of those above (the provider's ``secondary``, :mod:`pipeline.sim.priority`); the
+    the null space of those above (the provider's ``task_jacobians``, :mod:`pipeline.sim.priority`); the
     sample is done when all three are within their tolerances (``track.plan``), or when the position is
     and the others stop improving (a target out of the arm's reach or limits).
 
@@ -155,6 +159,7 @@ def plan_arm(
     rot_ref = _rotation_targets(grid, times, rotations) if rotations is not None and plan.orientation_gain > 0 else None
     sw_ref = _swivel_targets(grid, times, swivel) if swivel is not None and plan.swivel_gain > 0 else None
     sensors = arm_sensors(character, side) if rot_ref is not None or sw_ref is not None else None
+    jac_cache: list = [None, None, {}]
     q = np.clip(np.asarray(q_start, dtype=np.float64), arm.lower, arm.upper)
     gain = 0.5 * L
     Q = np.empty((n, arm.n))
@@ -168,7 +173,7 @@ def plan_arm(
         sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
         if R_t is not None or sw_t is not None:
             q, gain, k = _prioritised(character, provider, sensors, q, s, ref[i], R_t, sw_t, gain, tol, g_floor,
-                                      plan, loop, end_point)
+                                      plan, loop, end_point, jac_cache)
             steps += k
             Q[i] = q
             continue
@@ -209,32 +214,53 @@ def plan_arm(
                      sw_err if sw_ref is not None else np.empty(0))
 
 
-def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, end_point):
+def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, end_point,
+                 cache):
     """One sample of :func:`plan_arm` with a hand orientation target ``R_t`` ``(3, 3)`` and/or a swivel
-    target ``sw_t`` rad (None: none): ``(q, gain, provider steps)``."""
+    target ``sw_t`` rad (None: none): ``(q, gain, provider steps)``. ``cache``: the task Jacobians
+    ``[posture, (J_pos, J_rot, J_swivel), {tasks: PriorityStep}]`` carried from sample to sample.
+
+    The provider's task Jacobians are taken afresh only once the posture has moved
+    :data:`JACOBIAN_REFRESH_RAD` from where they were (the primary, which senses the hand, takes back
+    what a slightly stale null space lets the lower tasks move it); a task within its tolerance asks
+    for no change, which holds it while the others move.
+    """
     arm = character.arms[sensors.arm.side]
     rot_tol, sw_tol = math.radians(plan.orientation_tol_deg), math.radians(plan.swivel_tol_deg)
     zero = np.zeros(arm.n)
+    prio = None
     steps = 0
     best = math.inf
     for _ in range(plan.iters):
+        if prio is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
+            if cache[0] is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
+                cache[:] = [q, provider.task_jacobians(character, arm, q), {}]
+            J1, J_rot, J_sw = cache[1]
+            if sw_t is not None and (J_sw is None or not np.isfinite(J_sw).all()):
+                sw_t = None  # a straight arm has no swivel
+            which = (R_t is not None, sw_t is not None)
+            if which not in cache[2]:
+                cache[2][which] = PriorityStep(J1, [J for J, on in zip((J_rot, J_sw), which, strict=True) if on],
+                                               plan.secondary_lambda)
+            prio = cache[2][which]
         e = target - s
         r = math.sqrt(e @ e)
         _, R, sw = sensors.sense()
-        w_rot = w_sw = None
-        left = 0.0  # the secondary errors, in tolerances
+        w = []
+        left = 0.0  # the lower tasks' errors, in tolerances
         if R_t is not None:
             er = rotation_error(R_t, R)
             a = math.sqrt(float(er @ er))
-            if a > rot_tol:
-                w_rot, left = plan.orientation_gain * er, a / rot_tol
-        if sw_t is not None and not math.isnan(sw):
-            d = wrap(sw_t - sw)
-            if abs(d) > sw_tol:
-                w_sw, left = plan.swivel_gain * d, max(left, abs(d) / sw_tol)
+            w.append(plan.orientation_gain * er if a > rot_tol else np.zeros(3))
+            left = max(left, a / rot_tol) if a > rot_tol else left
+        if sw_t is not None:
+            d = 0.0 if math.isnan(sw) else wrap(sw_t - sw)
+            w.append(np.array([plan.swivel_gain * d if abs(d) > sw_tol else 0.0]))
+            left = max(left, abs(d) / sw_tol) if abs(d) > sw_tol else left
         if r <= tol and (left == 0.0 or left > 0.95 * best):
             break  # all within tolerance, or the lower tasks stopped improving (out of reach or at limits)
-        best = min(best, left) if r <= tol else best
+        if r <= tol:
+            best = min(best, left)
         dq1, g = zero, None
         if r > tol:
             u, g = provider.direction(character, arm, q, e / r)
@@ -242,10 +268,7 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
             nu = math.sqrt(u @ u)
             if nu >= 1e-12:
                 dq1 = (min(loop.eta_max, r / max(g if g is not None else gain, g_floor)) / nu) * u
-        dq = dq1
-        if w_rot is not None or w_sw is not None:
-            dq = dq1 + provider.secondary(character, arm, q, dq1, w_rot, w_sw, plan.secondary_lambda, loop.eta_max)
-        q_new = np.clip(q + dq, arm.lower, arm.upper)
+        q_new = np.clip(q + dq1 + prio.step(dq1, w, loop.eta_max), arm.lower, arm.upper)
         s_new = end_point(q_new)
         n1 = math.sqrt(float(dq1 @ dq1))
         if g is None and n1 > 1e-9:
