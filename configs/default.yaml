@@ -65,6 +65,7 @@ track:  # Stage 5: the simulation and the control loops shared by the DSMC and t
     orientation_tol_deg: 2.0  # A sample's hand orientation is reached within this angle, degrees.
     swivel_tol_deg: 2.0  # A sample's elbow swivel is reached within this angle, degrees.
     secondary_lambda: 0.05  # Damping of the orientation and swivel tasks' pseudo-inverses, rad.
+    secondary_max_step: 0.05  # Largest joint step of the orientation and swivel tasks per iteration, rad (their leak into the hand position through a learned null space grows with it).
   jacobian:  # The analytic baseline's direction provider: damped least squares + null-space limit avoidance (dsmc.md 2.7).
     dls_lambda: 0.03  # Damping of the damped-least-squares Jacobian inverse, metres.
     nullspace_k: 0.5  # Weight of the null-space joint-limit avoidance term (0 disables it).

@@ -296,6 +296,9 @@ class PlanConfig(Section):
                                 between(0.0, 180.0, "degrees", open_lo=True))
     secondary_lambda: float = key(0.05, "Damping of the orientation and swivel tasks' pseudo-inverses, rad.",
                                   at_least(0.0, "rad"))
+    secondary_max_step: float = key(0.05, "Largest joint step of the orientation and swivel tasks per iteration, rad "
+                                          "(their leak into the hand position through a learned null space grows with it).",
+                                    between(0.0, math.pi, "rad", open_lo=True))
 
 
 @dataclass(frozen=True)

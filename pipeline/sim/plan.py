@@ -48,8 +48,15 @@ PATH_FILTER_ORDER = 2
 """Butterworth order of the planned joint path's zero-phase low-pass (``track.plan.cutoff_hz``)."""
 
 
-JACOBIAN_REFRESH_RAD = 0.1
+JACOBIAN_REFRESH_RAD = 0.2
 """rad: the planner takes the task Jacobians afresh once the posture has moved this far from where they were taken."""
+
+POSITION_ONLY_ITERS = 3
+"""The last iterations of a sample with lower tasks are the hand position's alone: it takes back what the
+lower tasks' steps leaked into it through a stale or learned null space."""
+
+FIRST_SAMPLE_ITERS_FACTOR = 10
+"""The first sample with lower tasks may take this many times ``track.plan.iters`` iterations."""
 
 
 @dataclass(frozen=True)
@@ -172,8 +179,11 @@ def plan_arm(
         R_t = None if rot_ref is None or np.isnan(rot_ref[i, 0, 0]) else rot_ref[i]
         sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
         if R_t is not None or sw_t is not None:
+            # The start posture (inverse kinematics of the first target) ignores the lower tasks: the first
+            # sample may take longer to meet them, so that the path does not begin with a swing.
+            iters = plan.iters * (FIRST_SAMPLE_ITERS_FACTOR if i == 0 else 1)
             q, gain, k = _prioritised(character, provider, sensors, q, s, ref[i], R_t, sw_t, gain, tol, g_floor,
-                                      plan, loop, end_point, jac_cache)
+                                      plan, loop, end_point, jac_cache, iters)
             steps += k
             Q[i] = q
             continue
@@ -215,15 +225,16 @@ def plan_arm(
 
 
 def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, end_point,
-                 cache):
+                 cache, iters):
     """One sample of :func:`plan_arm` with a hand orientation target ``R_t`` ``(3, 3)`` and/or a swivel
     target ``sw_t`` rad (None: none): ``(q, gain, provider steps)``. ``cache``: the task Jacobians
     ``[posture, (J_pos, J_rot, J_swivel), {tasks: PriorityStep}]`` carried from sample to sample.
 
     The provider's task Jacobians are taken afresh only once the posture has moved
     :data:`JACOBIAN_REFRESH_RAD` from where they were (the primary, which senses the hand, takes back
-    what a slightly stale null space lets the lower tasks move it); a task within its tolerance asks
-    for no change, which holds it while the others move.
+    what a slightly stale null space lets the lower tasks move it, alone in the last
+    :data:`POSITION_ONLY_ITERS` iterations); the lower tasks' step is at most ``track.plan.secondary_max_step``;
+    a task within its tolerance asks for no change, which holds it while the others move.
     """
     arm = character.arms[sensors.arm.side]
     rot_tol, sw_tol = math.radians(plan.orientation_tol_deg), math.radians(plan.swivel_tol_deg)
@@ -231,7 +242,7 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
     prio = None
     steps = 0
     best = math.inf
-    for _ in range(plan.iters):
+    for it in range(iters):
         if prio is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
             if cache[0] is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
                 cache[:] = [q, provider.task_jacobians(character, arm, q), {}]
@@ -257,8 +268,8 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
             d = 0.0 if math.isnan(sw) else wrap(sw_t - sw)
             w.append(np.array([plan.swivel_gain * d if abs(d) > sw_tol else 0.0]))
             left = max(left, abs(d) / sw_tol) if abs(d) > sw_tol else left
-        if r <= tol and (left == 0.0 or left > 0.95 * best):
-            break  # all within tolerance, or the lower tasks stopped improving (out of reach or at limits)
+        if r <= tol and (left == 0.0 or left > best - 0.1):
+            break  # all within tolerance, or the lower tasks gain under a tenth of a tolerance (out of reach, limits)
         if r <= tol:
             best = min(best, left)
         dq1, g = zero, None
@@ -268,7 +279,8 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
             nu = math.sqrt(u @ u)
             if nu >= 1e-12:
                 dq1 = (min(loop.eta_max, r / max(g if g is not None else gain, g_floor)) / nu) * u
-        q_new = np.clip(q + dq1 + prio.step(dq1, w, loop.eta_max), arm.lower, arm.upper)
+        dq2 = prio.step(dq1, w, plan.secondary_max_step) if it < iters - POSITION_ONLY_ITERS else zero
+        q_new = np.clip(q + dq1 + dq2, arm.lower, arm.upper)
         s_new = end_point(q_new)
         n1 = math.sqrt(float(dq1 @ dq1))
         if g is None and n1 > 1e-9:
