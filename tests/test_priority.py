@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -114,8 +116,35 @@ def small_map(default, tmp_path_factory):
     from pipeline.config import LearnConfig
     from pipeline.learn import load_or_learn
 
-    model, _ = load_or_learn(default, LearnConfig(samples=3000, seed=1), models_dir=tmp_path_factory.mktemp("models"))
+    model, info = load_or_learn(default, LearnConfig(samples=3000, seed=1), models_dir=tmp_path_factory.mktemp("models"))
+    _MAP_FILE["path"] = info["path"]
     return model
+
+
+_MAP_FILE: dict[str, str] = {}
+
+
+def test_a_map_without_its_body_schema_is_refused_and_relearned(default, small_map, tmp_path):
+    import shutil
+
+    from pipeline import learn
+    from pipeline.canonical import load_npz_safe
+    from pipeline.config import LearnConfig
+    from pipeline.errors import SchemaError
+
+    cfg = LearnConfig(samples=3000, seed=1)
+    path = tmp_path / Path(_MAP_FILE["path"]).name
+    arrays = {k: np.array(v) for k, v in load_npz_safe(_MAP_FILE["path"]).items() if k != "extra_senses"}
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    shutil.copy(Path(_MAP_FILE["path"]).with_suffix(".json"), path.with_suffix(".json"))
+    with pytest.raises(SchemaError, match="body schema"):
+        learn.load_cached_map(path, default, cfg)
+    model, info = learn.load_or_learn(default, cfg, tmp_path)
+    assert not info["cached"] and "refused" in info["warnings"][0]
+    np.testing.assert_array_equal(model.extra_["senses"], small_map.extra_["senses"])
+    again, info = learn.load_or_learn(default, cfg, tmp_path)
+    assert info["cached"] and np.array_equal(again.extra_["senses"], small_map.extra_["senses"], equal_nan=True)
 
 
 def _no_jacobian(*args, **kwargs):
