@@ -163,6 +163,9 @@ def plan_arm(
         fast.set_arm_positions(side, q)
         return fast.end_point(side)
 
+    for name, a, shape in (("rotations", rotations, (len(times), 3, 3)), ("swivel", swivel, (len(times),))):
+        if a is not None and np.shape(a) != shape:
+            raise ValueError(f"{name} must be {shape}, one per target, got {np.shape(a)}")
     rot_ref = _rotation_targets(grid, times, rotations) if rotations is not None and plan.orientation_gain > 0 else None
     sw_ref = _swivel_targets(grid, times, swivel) if swivel is not None and plan.swivel_gain > 0 else None
     sensors = arm_sensors(character, side) if rot_ref is not None or sw_ref is not None else None
