@@ -60,11 +60,18 @@ track:  # Stage 5: the simulation and the control loops shared by the DSMC and t
     tol_rel: 0.001  # A sample is reached within this fraction of the arm length.
     posture_k: 0.1  # Pull towards the middle of the joint ranges before each sample, as a fraction of a radian (0 disables it).
     cutoff_hz: 12.0  # Zero-phase low-pass cutoff of the joint path, Hz (0 disables it).
+    orientation_gain: 1.0  # Hand orientation task (second priority, where the capture has it): the share of its error each step asks to correct (0 disables the task).
+    swivel_gain: 1.0  # Elbow swivel task (third priority, where the capture has it): the share of its error each step asks to correct (0 disables the task).
+    orientation_tol_deg: 2.0  # A sample's hand orientation is reached within this angle, degrees.
+    swivel_tol_deg: 2.0  # A sample's elbow swivel is reached within this angle, degrees.
+    secondary_lambda: 0.05  # Damping of the orientation and swivel tasks' pseudo-inverses, rad.
+    secondary_max_step: 0.05  # Largest joint step of the orientation and swivel tasks per iteration, rad (their leak into the hand position through a learned null space grows with it).
   jacobian:  # The analytic baseline's direction provider: damped least squares + null-space limit avoidance (dsmc.md 2.7).
     dls_lambda: 0.03  # Damping of the damped-least-squares Jacobian inverse, metres.
     nullspace_k: 0.5  # Weight of the null-space joint-limit avoidance term (0 disables it).
   dsmc:  # The DSMC's direction provider: the learned map (section learn) queried in the Jacobian's place.
     search_eps: 0.5  # Map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; 0.5 halves a controller's query and leaves its pointing as exact, ``dsmc bench map``).
+    local_neighbors: 60  # Hand orientation and swivel tasks: the explored postures nearest the current one whose sensed hand frame and swivel are regressed into a local Jacobian (pipeline/sim/body_schema.py).
 
 learn:  # How the sensory-motor map is learned by exploring the character's own arm (dsmc.md section 4).
   learner: active  # naive: the paper's joint-space novelty test (section 4.1); active: the sensory-space novelty test (section 4.2 A) with joint-limit-aware exploration.

@@ -285,6 +285,20 @@ class PlanConfig(Section):
                                 "radian (0 disables it).", between(0.0, 1.0, "rad"))
     cutoff_hz: float = key(12.0, "Zero-phase low-pass cutoff of the joint path, Hz (0 disables it).",
                            at_least(0.0, "Hz", " (0 disables it)"))
+    orientation_gain: float = key(1.0, "Hand orientation task (second priority, where the capture has it): the share "
+                                       "of its error each step asks to correct (0 disables the task).",
+                                  between(0.0, 1.0))
+    swivel_gain: float = key(1.0, "Elbow swivel task (third priority, where the capture has it): the share of its "
+                                  "error each step asks to correct (0 disables the task).", between(0.0, 1.0))
+    orientation_tol_deg: float = key(2.0, "A sample's hand orientation is reached within this angle, degrees.",
+                                     between(0.0, 180.0, "degrees", open_lo=True))
+    swivel_tol_deg: float = key(2.0, "A sample's elbow swivel is reached within this angle, degrees.",
+                                between(0.0, 180.0, "degrees", open_lo=True))
+    secondary_lambda: float = key(0.05, "Damping of the orientation and swivel tasks' pseudo-inverses, rad.",
+                                  at_least(0.0, "rad"))
+    secondary_max_step: float = key(0.05, "Largest joint step of the orientation and swivel tasks per iteration, rad "
+                                          "(their leak into the hand position through a learned null space grows with it).",
+                                    between(0.0, math.pi, "rad", open_lo=True))
 
 
 @dataclass(frozen=True)
@@ -304,6 +318,9 @@ class DSMCConfig(Section):
     search_eps: float = key(
         0.5, "Map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; "
              "0.5 halves a controller's query and leaves its pointing as exact, ``dsmc bench map``).", at_least(0.0))
+    local_neighbors: int = key(60, "Hand orientation and swivel tasks: the explored postures nearest the current one "
+                                   "whose sensed hand frame and swivel are regressed into a local Jacobian "
+                                   "(pipeline/sim/body_schema.py).", Rule(lambda v: 10 <= v <= 10_000, "must be in [10, 10000]"))
 
 
 @dataclass(frozen=True)

@@ -288,7 +288,7 @@ class Character:
                                torso if self.torso_moves else None, np.array(self.torso_neutral))
         if self.torso_moves:
             for chain in self._chains.values():
-                chain.frame = self._fixed_from_world
+                chain.frame = self.fixed_from_world
         if spec.self_collision:
             self._filter_designed_contacts()
 
@@ -300,7 +300,7 @@ class Character:
             body = body.getParentBodyNode()
         return False
 
-    def _fixed_from_world(self) -> np.ndarray:
+    def fixed_from_world(self) -> np.ndarray:
         """``(4, 4)``: world -> torso-fixed frame at the current state (``T_torso_neutral inv(T_torso_now)``)."""
         T = self._torso.getWorldTransform().matrix()
         R = self.torso_neutral[:3, :3] @ T[:3, :3].T
@@ -321,7 +321,7 @@ class Character:
         p = np.asarray(points, dtype=np.float64)
         if not self.torso_moves:
             return p
-        M = self._fixed_from_world()
+        M = self.fixed_from_world()
         return p @ M[:3, :3].T + M[:3, 3]
 
     def _filter_designed_contacts(self) -> None:

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
 from pipeline.sim.character import Arm, Character, check_state
+from pipeline.sim.kinematics import arm_sensors
 
 
 def triple_pole_gains(inertia: np.ndarray | float, bandwidth_hz: float) -> tuple[np.ndarray | float, ...]:
@@ -240,6 +241,14 @@ class DirectionProvider(Protocol):
         of a unit joint step (m/rad) if the provider knows it, else None (the loop estimates it)."""
         ...
 
+    def task_jacobians(
+        self, character: Character, arm: Arm, q_arm: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """The Jacobians of the planner's prioritised steps (pipeline/sim/priority.py) at posture ``q_arm``,
+        the character's current state: hand position ``(3, n_arm)`` m/rad, hand rotation ``(3, n_arm)``
+        (world angular velocity per unit joint rate) and elbow swivel ``(1, n_arm)`` (None: no swivel)."""
+        ...
+
 
 @dataclass
 class JacobianDirection:
@@ -284,6 +293,13 @@ class JacobianDirection:
         u = v / n
         ju = jac @ u
         return u, math.sqrt(ju @ ju)
+
+    def task_jacobians(
+        self, character: Character, arm: Arm, q_arm: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """DART's analytic Jacobians of the hand position, the hand rotation and the swivel at the current
+        state (:meth:`pipeline.sim.kinematics.ArmSensors.jacobians`)."""
+        return arm_sensors(character, arm.side).jacobians()
 
 
 @dataclass
@@ -639,7 +655,12 @@ def make_provider(
     if method == "dsmc":
         if model is None:
             raise ValueError("the dsmc controller needs a learned map")
+        from pipeline.sim.body_schema import BodySchema
         from pipeline.sim.dsmc import DSMCDirection
 
-        return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=(dsmc or DSMCConfig()).search_eps)
+        d = dsmc or DSMCConfig()
+        senses = getattr(model, "extra_", {}).get("senses")
+        schema = None if senses is None else BodySchema(np.asarray(model.X_[:, : model.n_state_]), senses, model_side,
+                                                         n_neighbors=d.local_neighbors)
+        return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=d.search_eps, schema=schema)
     raise ValueError(f"unknown controller {method!r}")
