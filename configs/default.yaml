@@ -29,6 +29,7 @@ track:  # Stage 5: the simulation and the control loops shared by the DSMC and t
   kin_every: 10  # Physics steps per kinematic tick of the outer loop (10 gives 100 Hz).
   max_joint_velocity: 100.0  # Joint speed (rad/s) beyond which the simulation counts as diverged.
   loop: planned  # Tracking a capture: planned runs the outer loop ahead on the character's kinematics (an internal model) and the body follows the smoothed joint path by computed torque; sensory is the paper's loop, the map queried at the measured posture through the dynamics (see pipeline/sim/plan.py).
+  follow: []  # Retargeted channels the character follows besides the hand paths: hand_orientation, swivel (the arms' lower-priority tasks), torso, head (the waist and neck). Empty: the hand paths alone, the rest at its neutral posture; every channel found is measured either way (README, The whole upper body's posture).
   pid:  # The per-joint PID and its gain design (dsmc.md 2.3), shared by every loop.
     inertia_floor: 0.002  # Smallest effective joint inertia (kg m^2) used to derive gains, for light distal joints.
     gain_schedule_every: 10  # Re-derive the PID gains from the current posture's inertia every this many kinematic ticks (10: at 10 Hz; 0: never, the gains of each reach's start posture). Each costs the whole body's mass matrix.

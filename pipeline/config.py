@@ -323,6 +323,10 @@ class DSMCConfig(Section):
                                    "(pipeline/sim/body_schema.py).", Rule(lambda v: 10 <= v <= 10_000, "must be in [10, 10000]"))
 
 
+FOLLOW_CHANNELS = ("hand_orientation", "swivel", "torso", "head")
+"""The channels ``track.follow`` may name."""
+
+
 @dataclass(frozen=True)
 class TrackConfig(Section):
     """Stage 5: the simulation and the control loops shared by the DSMC and the analytic baseline (dsmc.md section 2)."""
@@ -338,6 +342,11 @@ class TrackConfig(Section):
         "planned", "Tracking a capture: planned runs the outer loop ahead on the character's kinematics (an internal "
                    "model) and the body follows the smoothed joint path by computed torque; sensory is the paper's "
                    "loop, the map queried at the measured posture through the dynamics (see pipeline/sim/plan.py).")
+    follow: tuple[str, ...] = key(
+        (), "Retargeted channels the character follows besides the hand paths: hand_orientation, swivel (the arms' "
+            "lower-priority tasks), torso, head (the waist and neck). Empty: the hand paths alone, the rest at its "
+            "neutral posture; every channel found is measured either way (README, The whole upper body's posture).",
+        distinct(FOLLOW_CHANNELS, allow_empty=True))
     pid: PIDConfig = section(PIDConfig)
     reach: ReachConfig = section(ReachConfig)
     tracking: TrackingConfig = section(TrackingConfig)

@@ -21,6 +21,7 @@ and one bad capture never stops the others.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import math
@@ -229,8 +230,9 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
                 if chan.hand_rotation_valid.any():
                     tj[-1]["hand_rotation"] = rots[-1].tolist()
         if segs:
-            has_rot = any(np.isfinite(r).any() for r in rots)
-            has_sw = any(np.isfinite(a).any() for a in swivel)
+            follow = cfg.track.follow
+            has_rot = "hand_orientation" in follow and any(np.isfinite(r).any() for r in rots)
+            has_sw = "swivel" in follow and any(np.isfinite(a).any() for a in swivel)
             plans[side] = Plan(side, segs, rotations=tuple(rots) if has_rot else (),
                                swivel=tuple(swivel) if has_sw else ())
             captured[side] = caps
@@ -241,6 +243,16 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
         raise PipelineError(f"{capture.source.file}: nothing to track within run.max_duration_s = {limit}")
     return Prepared(capture, table, rt, plans, captured, sub_stats, targets_json, timings,
                     channels=dict(rt.channels), body=rt.body)
+
+
+def followed_body(body: BodyChannels | None, follow: Sequence[str]) -> BodyChannels | None:
+    """The torso and head targets the character follows (``track.follow``): a channel not followed is
+    invalid throughout, which holds its joint at its neutral posture; None where neither is followed."""
+    if body is None or not {"torso", "head"} & set(follow):
+        return None
+    return dataclasses.replace(
+        body, torso_valid=body.torso_valid if "torso" in follow else np.zeros_like(body.torso_valid),
+        head_valid=body.head_valid if "head" in follow else np.zeros_like(body.head_valid))
 
 
 def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]:
@@ -269,7 +281,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         if method == "dsmc":
             timings["learn_s"] = time.perf_counter() - t
             t = time.perf_counter()
-        res = track(ch, provider, plans, cfg, method, body=pr.body)
+        res = track(ch, provider, plans, cfg, method, body=followed_body(pr.body, cfg.track.follow))
         timings[f"track_{method}_s"] = time.perf_counter() - t
         tracks[method] = res
         if res.status != "ok":

@@ -182,6 +182,10 @@ def track(
             paths[side] = plan_arm(ch, provider, side, task.times(), task.points(), q_start, tc.plan, tk, tc.kin_every,
                                    rotations=np.concatenate(p.rotations) if len(p.rotations) else None,
                                    swivel=np.concatenate(p.swivel) if len(p.swivel) else None)
+            if len(p.rotations) or len(p.swivel):
+                # The orientation and swivel tasks turn the arm away from its position-only start: the
+                # body starts where its plan does, or its first step would be a jump.
+                q[ch.arms[side].dofs] = paths[side].q[0]
         ch.set_positions(q)
         ch.set_velocities(np.zeros(ch.n_dofs))
         ctl: Controller | PathFollower = PathFollower(

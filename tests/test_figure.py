@@ -186,7 +186,8 @@ def test_posture_metrics_are_zero_against_the_characters_own_figure(walk_run):
     assert whole["mpjpe_mm"] == pytest.approx(0.0, abs=1e-6)
     assert whole["torso_deg_median"] == pytest.approx(0.0, abs=1e-5)
     assert whole["head_deg_median"] == pytest.approx(0.0, abs=1e-5)
-    assert whole["penetration_frames_frac"] is None and whole["penetration_max_mm"] is None  # not measured
+    # The default character's self-collision measures penetration, the capture's channels aside.
+    assert whole["penetration_frames_frac"] is not None and whole["penetration_max_mm"] >= 0.0
 
     # a known error: every captured elbow 20 mm forward, the right hand turned 10 degrees about its own
     # axis, the left swivel 0.2 rad off; the other landmarks exact.
@@ -214,7 +215,8 @@ def test_what_the_capture_lacks_is_null(walk_run):
         assert all(m[k] is None for k in ("swivel_deg_median", "swivel_deg_rms", "hand_orientation_deg_median",
                                           "hand_orientation_deg_rms"))
         assert m["landmark_error_mm"] == {k: None for k in ARM_LANDMARKS}
-    assert all(v is None for v in whole.values())
+    # Penetration is the simulation's own (self-collision), whatever the capture has.
+    assert all(v is None for k, v in whole.items() if not k.startswith("penetration"))
     arms, body = _own_channels(ch, pr, res)
     no_hand = {s: dataclasses.replace(a, hand_rotation_valid=np.zeros_like(a.hand_rotation_valid), radial_cue=None)
                for s, a in arms.items()}

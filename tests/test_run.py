@@ -167,8 +167,15 @@ def test_prepare_keyframes_the_channels_at_the_hand_targets(name):
     from pipeline.run import prepare
     from pipeline.sim.character import Character
 
-    cfg = Config()
-    ch = Character.load(cfg.character.name)
+    from pipeline.config import load_config
+    from pipeline.run import followed_body
+
+    ch = Character.load(Config().character.name)
+    # By default (track.follow empty) the plans carry the hand paths alone; the channels are measured.
+    plain = prepare(SAMPLES / name, Config(), ch)
+    assert all(not p.rotations and not p.swivel for p in plain.plans.values())
+    assert followed_body(plain.body, ()) is None
+    cfg = load_config(overrides=["track.follow=[hand_orientation,swivel,torso,head]"])
     pr = prepare(SAMPLES / name, cfg, ch)
     assert set(pr.channels) == set(pr.plans)
     for side, plan in pr.plans.items():
@@ -187,3 +194,5 @@ def test_prepare_keyframes_the_channels_at_the_hand_targets(name):
     want_head = {"ktk_kinematics_tennis_serve.c3d": "points", "cmu_12_01_walk.bvh": "joints",
                  "pyomeca_markers.trc": None}[name]
     assert found["head"]["source"] == want_head and pr.body.sources["head"] == want_head
+    torso_only = followed_body(pr.body, ("torso",))
+    assert np.array_equal(torso_only.torso_valid, pr.body.torso_valid) and not torso_only.head_valid.any()

@@ -232,10 +232,19 @@ def test_without_body_channels_the_trunk_holds_neutral(default):
     assert np.degrees(np.abs(res.q[:, default.body_dofs]).max()) < 1.0
 
 
-def test_a_path_through_the_body_stops_at_its_surface(default):
-    """The right hand's path runs from in front of the chest straight back into it: the hand stops at the
-    torso's surface (DART's contact holds it; frictionless, it slides round to the torso's side), the
-    targets inside are not reached, and the contact is recorded with its pair."""
+def test_a_path_through_the_body_stops_at_its_surface(tmp_path):
+    """With ``self_collision: hands``, the right hand's path runs from in front of the chest straight back
+    into it: the hand stops at the torso's surface (DART's contact holds it; frictionless, it slides round
+    to the torso's side), the targets inside are not reached, and the contact is recorded with its pair."""
+    from pathlib import Path
+
+    import pipeline
+
+    spec = Path(pipeline.__file__).parent / "characters" / "default.yaml"
+    text = spec.read_text()
+    assert "\nself_collision: measure" in text
+    (tmp_path / "hands.yaml").write_text(text.replace("\nself_collision: measure", "\nself_collision: hands"))
+    default = Character.load(tmp_path / "hands.yaml")
     cfg, provider = _jacobian_cfg()
     sh = default.shoulder_point("right")
     t = np.arange(201) / 100.0

@@ -200,7 +200,7 @@ class Builder:
         if rgba is not None:
             node.createVisualAspect().setRGBA(np.asarray(rgba, float))
         mode = self.shapes_self_collide
-        if collide and (mode is True or (mode in ("arms", "hands") and arm_collider(bn.getName()) is not None)):
+        if collide and (mode is True or (mode in ("arms", "hands", "measure") and arm_collider(bn.getName()) is not None)):
             # Only worth its cost when something can collide: with self-collision off there is
             # nothing else in the world, and FCL would still run its broad phase every step.
             node.createCollisionAspect()
@@ -276,7 +276,7 @@ class Builder:
         box = l_trunk - l_lpt
         self.shape(torso, dart.dynamics.BoxShape(np.array([0.65 * width, width, box])), np.eye(3), np.array([0.0, 0.0, l_lpt + box / 2]), _COLOURS["torso"],
                    collide=spec.self_collision is True)
-        if spec.self_collision in ("arms", "hands"):
+        if spec.self_collision in ("arms", "hands", "measure"):
             self.trunk_collider(torso, 0.65 * width, width, l_lpt, l_trunk)
         self.capsule(torso, (0.0, -self.half_width, l_trunk), (0.0, self.half_width, l_trunk), 0.9 * self._limb_radius("upper_arm"), _COLOURS["torso"])
         self.capsule(torso, (0.0, 0.0, l_trunk), (0.0, 0.0, z_cerv - z_midh), 0.055 * s, _COLOURS["head"])

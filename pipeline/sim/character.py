@@ -332,7 +332,7 @@ class Character:
         filt = option.collisionFilter
         self._count_option = option
         mode = self.spec.self_collision
-        if mode in ("arms", "hands"):
+        if mode in ("arms", "hands", "measure"):
             # Contacts only between the pairs of arm_collision_pair (a hand or forearm with the trunk, the head
             # or the other arm), with "hands" only those with a hand; every such pair is counted
             # (deepest_contact), by its own filter on the same collision group.
@@ -345,7 +345,8 @@ class Character:
                     pair = arm_collision_pair(na, nb)
                     if not pair:
                         count.addBodyNodePairToBlackList(a, b)
-                    if not pair or (mode == "hands" and not (na.endswith("_hand") or nb.endswith("_hand"))):
+                    hand = na.endswith("_hand") or nb.endswith("_hand")
+                    if not pair or mode == "measure" or (mode == "hands" and not hand):
                         filt.addBodyNodePairToBlackList(a, b)
         for bn in self._bodies:
             parent = bn.getParentBodyNode()

@@ -146,8 +146,8 @@ class CharacterSpec:
     """Physics time step, s (Character.load(dt=...) overrides it)."""
     enforce_limits: bool = True
     """DART enforces the joint limits (constraint solver); the controller should also clamp its targets."""
-    self_collision: bool | Literal["arms", "hands"] = False
-    """``arms``: the hands and forearms collide with the torso, the head and the other arm (not the pelvis),
+    self_collision: bool | Literal["arms", "hands", "measure"] = False
+    """``measure``: the pairs of ``arms`` are detected and counted (penetration), none collides; ``arms``: the hands and forearms collide with the torso, the head and the other arm (not the pelvis),
     and each upper arm with the other arm (DART's contacts on the capsules and boxes, Bullet; fingers
     excluded); ``hands``: the same pairs are detected and counted, but only those with a hand collide
     (a forearm passes through the torso, counted); true: every pair of non-adjacent bodies (fingers
