@@ -163,12 +163,9 @@ def test_report_and_compare_commands(batch):
 
 @pytest.mark.parametrize("name", ["ktk_kinematics_tennis_serve.c3d", "cmu_12_01_walk.bvh", "pyomeca_markers.trc"])
 def test_prepare_keyframes_the_channels_at_the_hand_targets(name):
-    from pipeline.config import Config
-    from pipeline.run import prepare
+    from pipeline.config import Config, load_config
+    from pipeline.run import followed_body, prepare
     from pipeline.sim.character import Character
-
-    from pipeline.config import load_config
-    from pipeline.run import followed_body
 
     ch = Character.load(Config().character.name)
     # By default (track.follow empty) the plans carry the hand paths alone; the channels are measured.
