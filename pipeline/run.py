@@ -54,7 +54,7 @@ from pipeline.export.motion import export_capture
 from pipeline.ingest import expand_inputs, ingest_one
 from pipeline.provenance import readable_sha256, versions
 from pipeline.sim.bodies import body_tree, posed
-from pipeline.sim.figure import FigureSpec, figure_at, figure_spec
+from pipeline.sim.figure import FigureSpec, figure_at, figure_spec, sensed_from_cue
 
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
@@ -209,6 +209,10 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
         segs, caps, stats, tj = [], [], [], []
         chan = rt.channels.get(side)
         rots, swivel = [], []
+        # The plans' hand frames are the ones the character senses (its palm's radial axis), whatever
+        # radial cue the capture's came from; the channels keep the cue's, as the metrics compare them.
+        to_sensed = (sensed_from_cue(ch, figure_spec(ch), side, chan.radial_cue)
+                     if chan is not None and chan.hand_rotation_valid.any() else np.eye(3))
         for seg in arm_path.segments:
             times, points = seg.times, seg.points
             if limit is not None:
@@ -223,7 +227,7 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
             tj.append({"times": tg.times.tolist(), "points": tg.points.tolist(), "stats": tg.stats})
             if chan is not None:
                 # Keyframes of the orientation channels at the hand targets' times (NaN where not captured).
-                rots.append(sample_rotations(chan.time, chan.hand_rotation, chan.hand_rotation_valid, tg.times))
+                rots.append(sample_rotations(chan.time, chan.hand_rotation, chan.hand_rotation_valid, tg.times) @ to_sensed)
                 swivel.append(sample_angle(chan.time, chan.swivel, chan.swivel_valid, tg.times))
                 if chan.swivel_valid.any():
                     tj[-1]["swivel_rad"] = swivel[-1].tolist()

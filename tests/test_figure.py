@@ -230,3 +230,28 @@ def test_what_the_capture_lacks_is_null(walk_run):
     assert whole["mpjpe_mm"] == pytest.approx(0.0, abs=1e-6)
     assert metrics.penetration_metrics(np.array([0.0, 0.006, 0.002, 0.011])) == {
         "penetration_frames_frac": 0.5, "penetration_max_mm": pytest.approx(11.0)}
+
+
+def test_the_sensed_hand_frame_is_a_cues_frame_turned_by_a_constant():
+    """The planner senses its hand frame with the palm's radial axis (ArmSensors); a capture's comes from
+    its radial cue. Both lie on the hand body, so sensed_from_cue's C maps one onto the other at every
+    posture: 0 for pair and rest (the palm's axis), the thumb's 25.6 degrees."""
+    from pipeline.sim.figure import body_poses, sensed_from_cue
+    from pipeline.sim.kinematics import arm_sensors
+
+    ch = Character.load("default")
+    spec = figure_spec(ch)
+    rng = np.random.default_rng(1)
+    Q = np.tile(np.array(ch.neutral), (5, 1))
+    for side in ch.sides:
+        arm = ch.arms[side]
+        Q[:, arm.dofs] = rng.uniform(arm.lower, arm.upper, (5, arm.n))
+    poses = body_poses(ch, spec, Q)
+    for side in ch.sides:
+        arm = ch.arms[side]
+        _, sensed, _ = arm_sensors(ch, side).sense_many(Q[:, arm.dofs])
+        for cue in ("pair", "thumb", "rest"):
+            C = sensed_from_cue(ch, spec, side, cue)
+            arms, _ = figure(spec, np.zeros(5), poses, {side: cue})
+            np.testing.assert_allclose(arms[side].hand_rotation @ C, sensed, atol=1e-9)
+        assert anatomy.geodesic_deg(sensed_from_cue(ch, spec, side, "thumb"), np.eye(3)) == pytest.approx(25.6, abs=0.1)

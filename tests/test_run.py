@@ -166,6 +166,7 @@ def test_prepare_keyframes_the_channels_at_the_hand_targets(name):
     from pipeline.config import Config, load_config
     from pipeline.run import followed_body, prepare
     from pipeline.sim.character import Character
+    from pipeline.sim.figure import figure_spec, sensed_from_cue
 
     ch = Character.load(Config().character.name)
     # By default (track.follow empty) the plans carry the hand paths alone; the channels are measured.
@@ -184,7 +185,9 @@ def test_prepare_keyframes_the_channels_at_the_hand_targets(name):
             # The targets' times are capture frames: the keyframes are the channels at those frames.
             idx = np.searchsorted(chan.time, times)
             np.testing.assert_allclose(sw, chan.swivel[idx], atol=1e-12)
-            np.testing.assert_allclose(rot, chan.hand_rotation[idx], atol=1e-9)
+            # ... the hand frames turned into the one the character senses (constant on its hand).
+            C = sensed_from_cue(ch, figure_spec(ch), side, chan.radial_cue)
+            np.testing.assert_allclose(rot, chan.hand_rotation[idx] @ C, atol=1e-9)
             assert len(tj["swivel_rad"]) == len(times) and len(tj["hand_rotation"]) == len(times)
     assert pr.body is pr.retargeted.body and pr.body is not None
     found = pr.retargeted.to_json()["channels"]

@@ -157,7 +157,8 @@ def _radial_points(skel, side: str, hand_body: str, wrist: tuple[str, np.ndarray
     """Per radial cue (:data:`pipeline.anatomy.RADIAL_CUES`) the (from, to) points, each (body, offset):
     ``pair``, the little finger's MCP centre to the index's; ``thumb``, the wrist joint centre to the
     thumb's CMC centre (both MCP and CMC on the palm's side of their joints); where the hand lacks those
-    fingers, the end point to a point along the hand body's x axis (the built-in palm's radial axis)."""
+    fingers, the end point to a point along the hand body's x axis (the built-in palm's radial axis);
+    ``rest``, the rest pose's forward direction: that x axis too."""
 
     def base(finger_body: str):
         bn = skel.getBodyNode(finger_body)
@@ -170,6 +171,8 @@ def _radial_points(skel, side: str, hand_body: str, wrist: tuple[str, np.ndarray
     return {
         "pair": (little, index) if index is not None and little is not None else fallback,
         "thumb": (wrist, thumb) if thumb is not None else fallback,
+        # A skeleton's rest pose faces forward, as the character's zero posture does with the palm's x.
+        "rest": fallback,
     }
 
 
@@ -273,3 +276,17 @@ def figure_at(character, spec: FigureSpec, times: np.ndarray, q: np.ndarray, t: 
     t = np.asarray(t, dtype=np.float64)
     Q = np.stack([np.interp(t, times, q[:, j]) for j in range(q.shape[1])], axis=1) if len(t) else np.empty((0, q.shape[1]))
     return figure(spec, t, body_poses(character, spec, Q), radial_cues)
+
+
+def sensed_from_cue(character, spec: FigureSpec, side: str, cue: str | None) -> np.ndarray:
+    """``(3, 3)`` C with ``F_sensed = F_cue @ C``: the hand frame the planner senses
+    (:class:`pipeline.sim.kinematics.ArmSensors`, the palm's radial axis) from the one a capture's radial
+    ``cue`` gives (:func:`figure`). Every point of both lies on the hand body, so C is constant; a capture's
+    hand-frame targets become the planner's by it."""
+    from pipeline.sim.kinematics import arm_sensors
+
+    arm = character.arms[side]
+    Q = np.array(character.neutral, dtype=np.float64)[None, :]
+    arms, _ = figure(spec, np.zeros(1), body_poses(character, spec, Q), {side: cue})
+    _, R_sensed, _ = arm_sensors(character, side).sense_many(Q[:, arm.dofs])
+    return arms[side].hand_rotation[0].T @ R_sensed[0]
