@@ -205,13 +205,14 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
     limit = cfg.run.max_duration_s
     plans, targets_json, captured = {}, {}, {}
     sub_stats: dict[str, list[dict[str, Any]]] = {}
+    spec = figure_spec(ch) if rt.channels else None
     for side, arm_path in rt.arms.items():
         segs, caps, stats, tj = [], [], [], []
         chan = rt.channels.get(side)
         rots, swivel = [], []
         # The plans' hand frames are the ones the character senses (its palm's radial axis), whatever
         # radial cue the capture's came from; the channels keep the cue's, as the metrics compare them.
-        to_sensed = (sensed_from_cue(ch, figure_spec(ch), side, chan.radial_cue)
+        to_sensed = (sensed_from_cue(ch, spec, side, chan.radial_cue)
                      if chan is not None and chan.hand_rotation_valid.any() else np.eye(3))
         for seg in arm_path.segments:
             times, points = seg.times, seg.points
