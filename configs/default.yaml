@@ -27,9 +27,10 @@ character:  # Which simulated character to build.
 track:  # Stage 5: the simulation and the control loops shared by the DSMC and the analytic baseline (dsmc.md section 2).
   dt: 0.001  # Physics and PID time step, seconds (1 kHz).
   kin_every: 10  # Physics steps per kinematic tick of the outer loop (10 gives 100 Hz).
-  max_joint_velocity: 100.0  # Joint speed (rad/s) beyond which the simulation counts as diverged.
+  max_joint_velocity: 100.0  # A driven joint's speed (rad/s) beyond which the simulation counts as diverged (the passive fingers' states need only stay finite).
   loop: planned  # Tracking a capture: planned runs the outer loop ahead on the character's kinematics (an internal model) and the body follows the smoothed joint path by computed torque; sensory is the paper's loop, the map queried at the measured posture through the dynamics (see pipeline/sim/plan.py).
-  follow: []  # Retargeted channels the character follows besides the hand paths: hand_orientation, swivel (the arms' lower-priority tasks), torso, head (the waist and neck). Empty: the hand paths alone, the rest at its neutral posture; every channel found is measured either way (README, The whole upper body's posture).
+  follow: [hand_orientation, swivel, torso, head]  # Retargeted channels the character follows besides the hand paths, where the capture has them: hand_orientation, swivel (the arms' lower-priority tasks), torso, head (the waist and neck). Empty: the hand paths alone, the rest at its neutral posture; every channel found is measured either way (README, The whole upper body's posture).
+  trunk_cutoff_hz: 2.0  # Zero-phase low-pass cutoff of the torso and head targets, Hz (0 disables it): the waist carries the arms and the head, and a faster trunk asks for more than its torque limits (at 4 Hz a tennis serve's trunk saturates the waist and neck and the simulation diverges).
   pid:  # The per-joint PID and its gain design (dsmc.md 2.3), shared by every loop.
     inertia_floor: 0.002  # Smallest effective joint inertia (kg m^2) used to derive gains, for light distal joints.
     gain_schedule_every: 10  # Re-derive the PID gains from the current posture's inertia every this many kinematic ticks (10: at 10 Hz; 0: never, the gains of each reach's start posture). Each costs the whole body's mass matrix.

@@ -295,6 +295,26 @@ def _query_us(model, ch, side: str, n: int = 300, eps: float = 0.0) -> float:
     return float(np.median(times) * 1e6)
 
 
+def bare_stepping_seconds(ch, steps: int, clock: Callable[[], float] = time.process_time) -> float:
+    """Seconds (``clock``) that ``steps`` bare physics steps of ``ch`` take: the same two DART calls the
+    controllers make per step, with zero torque, from ``ch``'s neutral posture at rest (restarted there, so
+    that the limp body never falls into a costlier contact state)."""
+    import numpy as np
+
+    zero = np.zeros(ch.n_dofs)
+    fast = ch.fast
+    ch.reset()
+    t0 = clock()
+    for _ in range(steps):
+        fast.set_forces(zero)
+        fast.step()
+    return clock() - t0
+
+
+BARE_STEPS = 5000
+"""Physics steps of bare stepping that ``dsmc bench track`` times beside each capture's tracking."""
+
+
 def bench_step(
     cfg: Config, *, character: str | None = None, steps: int = 20000, models: str | None = None
 ) -> dict[str, Any]:
@@ -327,22 +347,11 @@ def bench_step(
     centre = base.end_point(side) + np.array([0.1, 0.0, 0.1])
     block = max(100, steps // 10)
     kin_every = cfg.track.kin_every
-    zero = np.zeros(base.n_dofs)
 
     bare_ch = base.clone()
-    fast = bare_ch.fast
-    q0 = bare_ch.positions().copy()
 
     def bare() -> float:
-        # The same two DART calls the controller makes per step, with zero torque; restarted from the
-        # neutral posture each block so that the limp body never falls into a costlier contact state.
-        bare_ch.set_positions(q0)
-        bare_ch.set_velocities(zero)
-        t0 = time.process_time()
-        for _ in range(block):
-            fast.set_forces(zero)
-            fast.step()
-        return time.process_time() - t0
+        return bare_stepping_seconds(bare_ch, block)
 
     def controlled(kind: str | None):
         ch = base.clone()
@@ -654,11 +663,14 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
 
     Per input: the capture's duration, the time spent preparing it (ingest, retarget, subsample), and
     per method the wall time of the simulation, its steps and real-time factor (simulated seconds per
-    wall second). The learned map is loaded (or learned) once, before any timing.
+    wall second). The learned map is loaded (or learned) once, before any timing. ``bare_real_time_factor``
+    is that of :data:`BARE_STEPS` bare physics steps of the same character (zero torque) timed in the same
+    run, and each method's ``bare_ratio`` its real-time factor over that one, which carries from machine to
+    machine. The character follows the channels of ``track.follow``, as in ``dsmc run``.
     """
     from pipeline.ingest import expand_inputs
     from pipeline.learn import load_or_learn
-    from pipeline.run import prepare
+    from pipeline.run import followed_body, prepare
     from pipeline.sim.character import Character
     from pipeline.track import track
 
@@ -674,15 +686,20 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
             "targets": {s: int(sum(len(t) for t, _ in p.segments)) for s, p in pr.plans.items()},
             "prepare_s": time.perf_counter() - t0,
         }
+        bare_s = bare_stepping_seconds(ch.clone(), BARE_STEPS, time.perf_counter)
+        bare_rtf = BARE_STEPS * ch.dt / bare_s if bare_s > 0 else None
+        entry["bare_real_time_factor"] = bare_rtf
+        body = followed_body(pr.body, cfg.track.follow)
         for method in cfg.run.methods:
             provider = _provider(cfg, method, model)
             t0 = time.perf_counter()
-            res = track(ch, provider, pr.plans, cfg, method)
+            res = track(ch, provider, pr.plans, cfg, method, body=body)
             wall = time.perf_counter() - t0
+            rtf = res.steps * ch.dt / wall if wall > 0 else None
             entry[method] = {
                 "status": res.status, "wall_s": wall, "steps": res.steps, "loop": res.loop,
-                "plan_s": res.plan_seconds,
-                "real_time_factor": res.steps * ch.dt / wall if wall > 0 else None,
+                "plan_s": res.plan_seconds, "real_time_factor": rtf,
+                "bare_ratio": rtf / bare_rtf if rtf and bare_rtf else None,
             }
         results.append(entry)
     return {"benchmark": "track", "character": ch.name, "results": results, "machine": _machine()}

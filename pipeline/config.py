@@ -336,17 +336,24 @@ class TrackConfig(Section):
                     between(0.0, 0.01, "s (at least 100 Hz physics)", open_lo=True))
     kin_every: int = key(10, "Physics steps per kinematic tick of the outer loop (10 gives 100 Hz).",
                          Rule(lambda v: 1 <= v <= 1000, "must be in [1, 1000] physics steps"))
-    max_joint_velocity: float = key(100.0, "Joint speed (rad/s) beyond which the simulation counts as diverged.",
+    max_joint_velocity: float = key(100.0, "A driven joint's speed (rad/s) beyond which the simulation counts as diverged (the "
+                                           "passive fingers' states need only stay finite).",
                                     above(0.0, "rad/s"))
     loop: Literal["planned", "sensory"] = key(
         "planned", "Tracking a capture: planned runs the outer loop ahead on the character's kinematics (an internal "
                    "model) and the body follows the smoothed joint path by computed torque; sensory is the paper's "
                    "loop, the map queried at the measured posture through the dynamics (see pipeline/sim/plan.py).")
     follow: tuple[str, ...] = key(
-        (), "Retargeted channels the character follows besides the hand paths: hand_orientation, swivel (the arms' "
-            "lower-priority tasks), torso, head (the waist and neck). Empty: the hand paths alone, the rest at its "
-            "neutral posture; every channel found is measured either way (README, The whole upper body's posture).",
+        FOLLOW_CHANNELS, "Retargeted channels the character follows besides the hand paths, where the capture has "
+                         "them: hand_orientation, swivel (the arms' lower-priority tasks), torso, head (the waist and "
+                         "neck). Empty: the hand paths alone, the rest at its neutral posture; every channel found is "
+                         "measured either way (README, The whole upper body's posture).",
         distinct(FOLLOW_CHANNELS, allow_empty=True))
+    trunk_cutoff_hz: float = key(
+        2.0, "Zero-phase low-pass cutoff of the torso and head targets, Hz (0 disables it): the waist carries the "
+             "arms and the head, and a faster trunk asks for more than its torque limits (at 4 Hz a tennis "
+             "serve's trunk saturates the waist and neck and the simulation diverges).",
+        at_least(0.0, "Hz", " (0 disables it)"))
     pid: PIDConfig = section(PIDConfig)
     reach: ReachConfig = section(ReachConfig)
     tracking: TrackingConfig = section(TrackingConfig)

@@ -424,11 +424,20 @@ FIGURE_BONES = (
 
 
 def figure(capture: Capture, lm: LandmarkTable) -> CaptureFigure:
-    """The capture as drawn beside the simulation: every point and the landmarks' stick figure."""
+    """The capture as drawn beside the simulation: every point, the landmarks' stick figure and, for a
+    skeletal capture, its whole skeleton (each joint to its parent, each ``<joint>_End`` to its joint)."""
     names = lm.names
     bones = tuple((names.index(a), names.index(b)) for a, b in FIGURE_BONES if a in names and b in names)
+    point_bones: list[tuple[int, int]] = []
+    sk = capture.skeleton
+    if sk is not None:
+        point_bones = [(j, int(p)) for j, p in enumerate(sk.parents.tolist()) if p >= 0]
+        joint = {n: j for j, n in enumerate(sk.joint_names)}
+        for i, n in enumerate(capture.point_names[len(sk.joint_names):], start=len(sk.joint_names)):
+            if n.endswith("_End") and n[: -len("_End")] in joint:
+                point_bones.append((i, joint[n[: -len("_End")]]))
     return CaptureFigure(capture.time, capture.points, lm.positions, capture.point_names, names, bones,
-                         capture.rate_hz)
+                         capture.rate_hz, tuple(point_bones))
 
 
 def table(capture: Capture, lm: LandmarkMap, cfg: LandmarksConfig) -> LandmarkTable:

@@ -390,7 +390,8 @@ def in_span(ch: ArmChannels | BodyChannels, t0: float, t1: float) -> ArmChannels
     if isinstance(ch, ArmChannels):
         return replace(ch, time=ch.time[keep], landmarks=ch.landmarks[keep], landmarks_valid=ch.landmarks_valid[keep],
                        swivel=ch.swivel[keep], swivel_valid=ch.swivel_valid[keep],
-                       hand_rotation=ch.hand_rotation[keep], hand_rotation_valid=ch.hand_rotation_valid[keep])
+                       hand_rotation=ch.hand_rotation[keep], hand_rotation_valid=ch.hand_rotation_valid[keep],
+                       own_landmarks=None if ch.own_landmarks is None else ch.own_landmarks[keep])
     return replace(ch, time=ch.time[keep], torso=ch.torso[keep], torso_valid=ch.torso_valid[keep],
                    head=ch.head[keep], head_valid=ch.head_valid[keep])
 
@@ -420,12 +421,15 @@ def arm_posture_metrics(cap: ArmChannels | None, sim: ArmChannels | None) -> dic
     Returns a JSON-ready dict: ``swivel_deg_median``, ``swivel_deg_rms`` (the elbow's swivel error,
     wrapped to [0, 180] deg, over the frames where both swivels are defined); ``hand_orientation_deg_median``,
     ``hand_orientation_deg_rms`` (the geodesic angle between the hand frames, deg, where both are valid);
-    ``landmark_error_mm``: per landmark (:data:`ARM_LANDMARKS`) the median distance, mm. The simulation
-    is compared synchronously (no time shift). A metric with no frame to compare (the capture lacks its
-    channel) is None, never 0.
+    ``landmark_error_mm``: per landmark (:data:`ARM_LANDMARKS`) the median distance, mm;
+    ``landmark_error_capture_mm``: the same at the capture's own size, the character's landmarks taken
+    relative to its shoulder and divided by ``cap.scale`` against the capture's own (``cap.own_landmarks``):
+    the error a capture's user reads in their subject's units. The simulation is compared synchronously (no
+    time shift). A metric with no frame to compare (the capture lacks its channel) is None, never 0.
     """
     out: dict[str, Any] = {"swivel_deg_median": None, "swivel_deg_rms": None, "hand_orientation_deg_median": None,
-                           "hand_orientation_deg_rms": None, "landmark_error_mm": {k: None for k in ARM_LANDMARKS}}
+                           "hand_orientation_deg_rms": None, "landmark_error_mm": {k: None for k in ARM_LANDMARKS},
+                           "landmark_error_capture_mm": {k: None for k in ARM_LANDMARKS}}
     if cap is None or sim is None:
         return out
     _same_clock(cap, sim)
@@ -435,18 +439,26 @@ def arm_posture_metrics(cap: ArmChannels | None, sim: ArmChannels | None) -> dic
     ok = cap.hand_rotation_valid & sim.hand_rotation_valid
     ang = anatomy.geodesic_deg(sim.hand_rotation[ok], cap.hand_rotation[ok])
     out["hand_orientation_deg_median"], out["hand_orientation_deg_rms"] = _median(ang), _rms(ang)
-    err = _landmark_errors(cap, sim)
-    for k, name in enumerate(ARM_LANDMARKS):
-        e = err[:, k]
-        med = _median(e[np.isfinite(e)])
-        out["landmark_error_mm"][name] = None if med is None else 1000.0 * med
+    for key, capture_scale in (("landmark_error_mm", False), ("landmark_error_capture_mm", True)):
+        if capture_scale and cap.own_landmarks is None:
+            continue
+        err = _landmark_errors(cap, sim, capture_scale)
+        for k, name in enumerate(ARM_LANDMARKS):
+            e = err[:, k]
+            med = _median(e[np.isfinite(e)])
+            out[key][name] = None if med is None else 1000.0 * med
     return out
 
 
-def _landmark_errors(cap: ArmChannels, sim: ArmChannels) -> np.ndarray:
-    """``(T, 4)`` m, the distance of each landmark, NaN where either side lacks it."""
+def _landmark_errors(cap: ArmChannels, sim: ArmChannels, capture_scale: bool = False) -> np.ndarray:
+    """``(T, 4)`` m, the distance of each landmark, NaN where either side lacks it; with ``capture_scale``,
+    at the capture's size (see :func:`arm_posture_metrics`)."""
     ok = cap.landmarks_valid & sim.landmarks_valid
-    d = np.linalg.norm(np.where(ok[..., None], sim.landmarks - cap.landmarks, np.nan), axis=-1)
+    if capture_scale:
+        diff = (sim.landmarks - sim.landmarks[:, :1]) / cap.scale - cap.own_landmarks
+    else:
+        diff = sim.landmarks - cap.landmarks
+    d = np.linalg.norm(np.where(ok[..., None], diff, np.nan), axis=-1)
     return np.where(ok, d, np.nan)
 
 
@@ -466,27 +478,29 @@ def body_metrics(
 
     Returns a JSON-ready dict: ``mpjpe_mm`` (per frame the mean distance over the arms' valid landmarks,
     shoulder, elbow, wrist and hand, on the character's bone lengths in the torso-fixed frame; its mean
-    over the frames with any, mm); ``torso_deg_median`` and ``head_deg_median`` (geodesic angles, deg,
+    over the frames with any, mm); ``mpjpe_capture_mm`` (the same at the capture's own size, see
+    :func:`arm_posture_metrics`); ``torso_deg_median`` and ``head_deg_median`` (geodesic angles, deg,
     over the valid frames); ``penetration_frames_frac`` (the share of recorded frames penetrating deeper
     than :data:`PENETRATION_LIMIT_M`) and ``penetration_max_mm``. What cannot be compared is None, never 0.
     """
-    out: dict[str, Any] = {"mpjpe_mm": None, "torso_deg_median": None, "head_deg_median": None,
-                           "penetration_frames_frac": None, "penetration_max_mm": None}
-    times, errs = [], []
-    for side, cap in cap_arms.items():
-        if side in sim_arms:
-            _same_clock(cap, sim_arms[side])
-            times.append(np.repeat(cap.time, 4))
-            errs.append(_landmark_errors(cap, sim_arms[side]).ravel())
-    if errs:
-        # Frames are matched by their time, so arms on clocks of their own still pool per frame.
-        t, e = np.concatenate(times), np.concatenate(errs)
-        ok = np.isfinite(e)
-        frames, inverse = np.unique(t[ok], return_inverse=True)
-        if len(frames):
-            total = np.bincount(inverse, weights=e[ok], minlength=len(frames))
-            count = np.bincount(inverse, minlength=len(frames))
-            out["mpjpe_mm"] = 1000.0 * float(np.mean(total / count))
+    out: dict[str, Any] = {"mpjpe_mm": None, "mpjpe_capture_mm": None, "torso_deg_median": None,
+                           "head_deg_median": None, "penetration_frames_frac": None, "penetration_max_mm": None}
+    for key, capture_scale in (("mpjpe_mm", False), ("mpjpe_capture_mm", True)):
+        times, errs = [], []
+        for side, cap in cap_arms.items():
+            if side in sim_arms and not (capture_scale and cap.own_landmarks is None):
+                _same_clock(cap, sim_arms[side])
+                times.append(np.repeat(cap.time, 4))
+                errs.append(_landmark_errors(cap, sim_arms[side], capture_scale).ravel())
+        if errs:
+            # Frames are matched by their time, so arms on clocks of their own still pool per frame.
+            t, e = np.concatenate(times), np.concatenate(errs)
+            ok = np.isfinite(e)
+            frames, inverse = np.unique(t[ok], return_inverse=True)
+            if len(frames):
+                total = np.bincount(inverse, weights=e[ok], minlength=len(frames))
+                count = np.bincount(inverse, minlength=len(frames))
+                out[key] = 1000.0 * float(np.mean(total / count))
     if cap_body is not None and sim_body is not None:
         _same_clock(cap_body, sim_body)
         for key in ("torso", "head"):

@@ -52,13 +52,14 @@ BODY = "body"
 """``results.<method>.body``: the whole body's metrics beside the arms (pipeline.metrics.BODY)."""
 # Shown on a capture's page even where null everywhere (the capture lacks the channel: "—").
 _POSTURE_KEYS = {"swivel_deg_median", "swivel_deg_rms", "hand_orientation_deg_median", "hand_orientation_deg_rms",
-                 "landmark_error_mm"}
+                 "landmark_error_mm", "landmark_error_capture_mm"}
 # Which way is better, for colouring differences: -1 lower is better, +1 higher is better.
 _BETTER = {"rmse_m": -1, "rmse_lag_m": -1, "rmse_lag_rel": -1, "max_error_m": -1, "via_error_mean_m": -1,
            "via_error_max_m": -1, "dtw_m": -1, "frechet_m": -1, "torque_saturation_frac": -1,
            "targets_reached": 1, "targets_reached_frac": 1, "targets_within_1pct": 1, "speed_corr": 1,
            "swivel_deg_median": -1, "swivel_deg_rms": -1, "hand_orientation_deg_median": -1,
-           "hand_orientation_deg_rms": -1, "landmark_error_mm": -1, "mpjpe_mm": -1, "torso_deg_median": -1,
+           "hand_orientation_deg_rms": -1, "landmark_error_mm": -1, "landmark_error_capture_mm": -1, "mpjpe_mm": -1,
+           "mpjpe_capture_mm": -1, "torso_deg_median": -1,
            "head_deg_median": -1, "penetration_frames_frac": -1, "penetration_max_mm": -1}
 
 _env = None

@@ -27,7 +27,7 @@ character's world frame (right-handed, Z up), as everywhere in the pipeline (see
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -153,6 +153,7 @@ def retarget(
                                        chained)
         arms[side] = _retarget_arm(lm, cfg, side, np.asarray(shoulders[side], float), float(arm_lengths[side]),
                                    warnings, where, torso[side], channels[side], bones)
+        channels[side] = replace(channels[side], scale=float(arms[side].stats["scale"]))
         own = {n for lmk in ARM for n in lm.sources.get(f"{side}_{lmk}", ())}
         arms[side].stats["spikes"] = int(sum(lm.spikes.get(n, 0) for n in own))
     if not any(a.segments for a in arms.values()):
@@ -513,7 +514,9 @@ def _arm_channels(lm: LandmarkTable, side: str, shoulder_c: np.ndarray, bones: t
     else:
         v_H = v_H & v_R
         H = np.where(v_H[:, None, None], H, np.nan)
-    return ArmChannels(side, *_frozen(t.copy(), L, ok, sw, v_sw, H, v_H), cue, source)
+    own = np.stack([np.zeros((n, 3)), d_ua, d_ua + d_fa, d_ua + d_fa + d_hd], axis=1)
+    own[~ok] = np.nan
+    return ArmChannels(side, *_frozen(t.copy(), L, ok, sw, v_sw, H, v_H), cue, source, *_frozen(own))
 
 
 def _hand_rotation(lm: LandmarkTable, side: str, joints: _Joints | None

@@ -63,7 +63,7 @@ SUMMARY_METRICS = (
 """``summary.csv``'s path metrics, per method and arm (``<method>_<arm>_<metric>``)."""
 SUMMARY_POSTURE = ("swivel_deg_median", "hand_orientation_deg_median")
 """``summary.csv``'s posture metrics, per method and arm, after the path metrics."""
-SUMMARY_BODY = ("mpjpe_mm", "torso_deg_median", "head_deg_median", "penetration_max_mm")
+SUMMARY_BODY = ("mpjpe_mm", "mpjpe_capture_mm", "torso_deg_median", "head_deg_median", "penetration_max_mm")
 """``summary.csv``'s whole-body metrics, per method (``<method>_body_<metric>``)."""
 
 

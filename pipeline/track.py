@@ -144,7 +144,7 @@ def track(
         method: the name recorded (``dsmc`` or ``jacobian``).
         body: the torso's and head's target orientations (torso in pelvis, head in torso) on the
             capture's clock; None or invalid rows: the waist and neck hold their neutral posture.
-            Smoothed at ``track.plan.cutoff_hz``. Ignored by a character without a waist or neck.
+            Smoothed at ``track.trunk_cutoff_hz``. Ignored by a character without a waist or neck.
         progress: optional callback with the fraction simulated, in [0, 1].
     """
     tc, rc = cfg.track, cfg.run
@@ -165,7 +165,7 @@ def track(
     trunk = None
     if ch.body_dofs.size:
         # The trunk's targets at every step; it starts on the first, at rest, like the arms.
-        trunk = body_targets(ch.trunk, body, t0 + np.arange(n_steps + 1) * dt, tc.plan.cutoff_hz)
+        trunk = body_targets(ch.trunk, body, t0 + np.arange(n_steps + 1) * dt, tc.trunk_cutoff_hz)
         q[ch.body_dofs] = trunk[0][0]
     for side, task in tasks.items():
         q[ch.arms[side].dofs] = _start_posture(ch, q, side, task.vias[0].point)

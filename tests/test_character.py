@@ -700,11 +700,11 @@ def test_arm_kinematics_live_in_the_torso_fixed_frame(default, paper):
 
 
 def test_arm_self_collision(default, paper):
-    """self_collision: measure (the default's): nothing touches at the neutral posture; a forearm pushed into the
-    torso is counted (DART lets it pass), the fingers and the bodies of one arm never are."""
+    """self_collision: arms (the default's): nothing touches at the neutral posture; a forearm set into the
+    torso is detected and counted, the fingers and the bodies of one arm never are."""
     from pipeline.sim.builder import arm_collision_pair
 
-    assert default.spec.self_collision == "measure" and paper.spec.self_collision is False
+    assert default.spec.self_collision == "arms" and paper.spec.self_collision is False
     assert math.isnan(paper.deepest_contact()[0])
     c = default.clone()
     assert c.deepest_contact() == (0.0, "")

@@ -144,3 +144,25 @@ def test_bench_step_and_map_json(tmp_path):
     assert [i["chunk"] for i in d["synthetic"]["insert"]] == [1, 256]
     for i in d["synthetic"]["insert"]:
         assert i["rebuilds"] >= 1 and i["points_per_s"] > 0
+
+
+def test_bench_track_times_bare_stepping_beside_tracking(tmp_path):
+    """``dsmc bench track`` on the short TRC sample: per method a real-time factor and its ratio to bare
+    stepping of the same character timed in the same run (controlled steps cost more than bare ones)."""
+    from dsmc_testutil import SAMPLES
+
+    out = tmp_path / "track.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "bench", "track", str(SAMPLES / "pyomeca_markers.trc"),
+         "--models", str(tmp_path / "models"), "--no-progress", "--set", "learn.samples=400",
+         "--set", "track.follow=[hand_orientation,swivel,torso,head]", "--json", str(out)],
+        capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    (r,) = json.loads(out.read_text())["results"]
+    assert r["bare_real_time_factor"] > 1.0
+    for method in ("dsmc", "jacobian"):
+        m = r[method]
+        assert m["status"] == "ok"
+        assert m["bare_ratio"] == m["real_time_factor"] / r["bare_real_time_factor"]
+        assert 0.0 < m["bare_ratio"] < 1.5, m

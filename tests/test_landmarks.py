@@ -161,3 +161,25 @@ def test_extra_names_never_change_the_chosen_preset():
     lm = landmarks.resolve(cap)
     assert lm.preset == "plug_in_gait" and lm.points["right_radial"] == ("RWRA",)
     assert "head_left" not in lm.points
+
+
+def test_a_skeletal_captures_figure_has_its_whole_skeleton():
+    """The capture panel's figure of a BVH: a bone from every joint to its parent and from every End Site to
+    its joint (the skeleton's own lengths in every frame); a marker capture has none."""
+    cap = read_capture(SAMPLES / "cmu_12_01_walk.bvh", IngestConfig())
+    lm = landmarks.resolve(cap, "auto", {}, require=True)
+    fig = landmarks.figure(cap, landmarks.table(cap, lm, LandmarksConfig()))
+    sk = cap.skeleton
+    J = len(sk.joint_names)
+    ends = [n for n in cap.point_names[J:] if n.endswith("_End")]
+    assert len(fig.point_bones) == (J - 1) + len(ends) and ends
+    children = {a for a, _ in fig.point_bones}
+    assert children == set(range(1, J)) | {J + i for i in range(len(ends))}
+    for a, b in fig.point_bones:
+        if a < J:
+            assert b == sk.parents[a]
+        length = np.linalg.norm(fig.points[:, a] - fig.points[:, b], axis=1)
+        assert np.ptp(length) < 1e-6  # a rigid bone of the skeleton, not a marker pair
+    trc = read_capture(SAMPLES / "pyomeca_markers.trc", IngestConfig())
+    assert landmarks.figure(trc, landmarks.table(trc, landmarks.resolve(trc, "auto", {}, require=True),
+                                                 LandmarksConfig())).point_bones == ()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -161,7 +162,9 @@ def test_posture_metrics_known_errors():
     assert same == {"swivel_deg_median": 0.0, "swivel_deg_rms": 0.0,
                     "hand_orientation_deg_median": pytest.approx(0.0, abs=1e-5),
                     "hand_orientation_deg_rms": pytest.approx(0.0, abs=1e-5),
-                    "landmark_error_mm": {"shoulder": 0.0, "elbow": 0.0, "wrist": 0.0, "hand": 0.0}}
+                    "landmark_error_mm": {"shoulder": 0.0, "elbow": 0.0, "wrist": 0.0, "hand": 0.0},
+                    # no own landmarks (as on the character's side): nothing at the capture's size
+                    "landmark_error_capture_mm": {"shoulder": None, "elbow": None, "wrist": None, "hand": None}}
     # swivel off by 2, 2, 2, 4, 4 degrees (wrapped across +-180 for one frame); the hand turned 3, 3, 3, 6, 6
     off = np.radians([2.0, 2.0, 2.0, 4.0, 4.0])
     sw = cap.swivel.copy()
@@ -250,3 +253,26 @@ def test_posture_metrics_take_the_capture_frames_inside_the_simulated_span():
     assert body.torso.shape == (4, 3, 3) and body.sources == {"torso": "points", "head": "points"}
     with pytest.raises(ValueError, match="capture's clock"):
         metrics.arm_posture_metrics(cap, inside)
+
+
+def test_landmark_errors_at_the_captures_own_size():
+    """A capture 1.25x smaller than the character (scale = 1.25): its own landmarks are the character's
+    relative to the shoulder divided by 1.25, so a 10 mm elbow error on the character reads 8 mm at the
+    capture's size; the shoulder is the origin of both. Without own landmarks (the character's side) the
+    capture-size errors are None."""
+    sim = _arm(T=6)
+    rel = (sim.landmarks - sim.landmarks[:, :1]) / 1.25
+    cap = _arm(T=6, landmarks=sim.landmarks.copy(), own_landmarks=rel.copy(), scale=1.25)
+    m = metrics.arm_posture_metrics(cap, sim)
+    assert m["landmark_error_capture_mm"] == pytest.approx({k: 0.0 for k in ("shoulder", "elbow", "wrist", "hand")},
+                                                            abs=1e-9)
+    moved = sim.landmarks.copy()
+    moved[:, 1] += [0.0, 0.0, 0.010]
+    m = metrics.arm_posture_metrics(cap, dataclasses.replace(sim, landmarks=moved))
+    assert m["landmark_error_mm"]["elbow"] == pytest.approx(10.0) and m["landmark_error_capture_mm"]["elbow"] == pytest.approx(8.0)
+    assert m["landmark_error_capture_mm"]["wrist"] == pytest.approx(0.0, abs=1e-9)
+    body = metrics.body_metrics({"right": cap}, {"right": dataclasses.replace(sim, landmarks=moved)}, None, None, None)
+    assert body["mpjpe_mm"] == pytest.approx(2.5) and body["mpjpe_capture_mm"] == pytest.approx(2.0)
+    plain = metrics.arm_posture_metrics(_arm(T=6), sim)
+    assert plain["landmark_error_capture_mm"] == {k: None for k in ("shoulder", "elbow", "wrist", "hand")}
+    assert metrics.body_metrics({"right": _arm(T=6)}, {"right": sim}, None, None, None)["mpjpe_capture_mm"] is None

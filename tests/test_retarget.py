@@ -195,6 +195,23 @@ def test_chained_landmarks_have_the_characters_bone_lengths():
                 v = ok[:, k + 1]
                 np.testing.assert_allclose(np.linalg.norm(L[v, k + 1] - L[v, k], axis=1), BONES[side][k], rtol=1e-9)
             assert np.isnan(L[~ok]).all()
+            # The capture's own landmarks: the same directions at the capture's own bone lengths, from its
+            # shoulder; the scaled hand path points where the own wrist (or hand) does (it is that times the
+            # arm's scale, clamped within the character's reach).
+            own = ch.own_landmarks
+            assert ch.scale == rt.arms[side].stats["scale"] and np.isnan(own[~ok]).all()
+            for k in range(3):
+                v = ok[:, k + 1]
+                d_own, d_ch = own[v, k + 1] - own[v, k], L[v, k + 1] - L[v, k]
+                np.testing.assert_allclose(d_own / np.linalg.norm(d_own, axis=1)[:, None],
+                                           d_ch / BONES[side][k], atol=1e-9)
+            end = 3 if rt.arms[side].stats["end"] == "hand" else 2
+            seg = rt.arms[side].segments[0]
+            i = np.searchsorted(ch.time, seg.times[0])
+            if ok[i, end]:
+                a, b = seg.points[0] - SHOULDERS[side], ch.scale * own[i, end]
+                np.testing.assert_allclose(a / np.linalg.norm(a), b / np.linalg.norm(b), atol=1e-6)
+                assert np.linalg.norm(a) <= np.linalg.norm(b) + 1e-9
             # The scaled path's swivel is the capture's own (a uniform scale keeps the angle); the chained
             # path's is the chain's (its bones' ratio moves the shoulder -> wrist axis): a few degrees apart.
             from pipeline.anatomy import swivel, wrapped_deg

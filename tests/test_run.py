@@ -82,10 +82,10 @@ def test_metrics_json_has_the_posture_metrics_null_where_the_capture_lacks_them(
             r = m["results"][method][side]
             for key in ("swivel_deg_median", "swivel_deg_rms", "hand_orientation_deg_median", "hand_orientation_deg_rms"):
                 assert key in r and (r[key] is None or r[key] >= 0), (method, side, key)
-            assert set(r["landmark_error_mm"]) == {"shoulder", "elbow", "wrist", "hand"}
+            assert set(r["landmark_error_mm"]) == set(r["landmark_error_capture_mm"]) == {"shoulder", "elbow", "wrist", "hand"}
         body = m["results"][method]["body"]
-        assert set(body) == {"mpjpe_mm", "torso_deg_median", "head_deg_median", "penetration_frames_frac",
-                             "penetration_max_mm"}
+        assert set(body) == {"mpjpe_mm", "mpjpe_capture_mm", "torso_deg_median", "head_deg_median",
+                             "penetration_frames_frac", "penetration_max_mm"}
         if not channels:  # before the retarget's channels: every posture metric is null, never 0
             assert all(v is None for k, v in body.items() if not k.startswith("penetration"))
     rows = {r["capture"]: r for r in csv.DictReader((out / "summary.csv").open())}
@@ -169,11 +169,12 @@ def test_prepare_keyframes_the_channels_at_the_hand_targets(name):
     from pipeline.sim.figure import figure_spec, sensed_from_cue
 
     ch = Character.load(Config().character.name)
-    # By default (track.follow empty) the plans carry the hand paths alone; the channels are measured.
-    plain = prepare(SAMPLES / name, Config(), ch)
+    # With track.follow empty the plans carry the hand paths alone; the channels are measured.
+    plain = prepare(SAMPLES / name, load_config(overrides=["track.follow=[]"]), ch)
     assert all(not p.rotations and not p.swivel for p in plain.plans.values())
     assert followed_body(plain.body, ()) is None
-    cfg = load_config(overrides=["track.follow=[hand_orientation,swivel,torso,head]"])
+    cfg = Config()  # by default it follows all four channels
+    assert cfg.track.follow == ("hand_orientation", "swivel", "torso", "head")
     pr = prepare(SAMPLES / name, cfg, ch)
     assert set(pr.channels) == set(pr.plans)
     for side, plan in pr.plans.items():

@@ -232,19 +232,12 @@ def test_without_body_channels_the_trunk_holds_neutral(default):
     assert np.degrees(np.abs(res.q[:, default.body_dofs]).max()) < 1.0
 
 
-def test_a_path_through_the_body_stops_at_its_surface(tmp_path):
-    """With ``self_collision: hands``, the right hand's path runs from in front of the chest straight back
-    into it: the hand stops at the torso's surface (DART's contact holds it; frictionless, it slides round
-    to the torso's side), the targets inside are not reached, and the contact is recorded with its pair."""
-    from pathlib import Path
-
-    import pipeline
-
-    spec = Path(pipeline.__file__).parent / "characters" / "default.yaml"
-    text = spec.read_text()
-    assert "\nself_collision: measure" in text
-    (tmp_path / "hands.yaml").write_text(text.replace("\nself_collision: measure", "\nself_collision: hands"))
-    default = Character.load(tmp_path / "hands.yaml")
+def test_a_path_through_the_body_stops_at_its_surface(default):
+    """With the default's ``self_collision: arms``, the right hand's path runs from in front of the chest
+    straight back into it: the hand stops at the torso's surface (DART's contact holds it; frictionless, it
+    slides round to the torso's side), the targets inside are not reached, and the contact is recorded with
+    its pair."""
+    assert default.spec.self_collision == "arms"
     cfg, provider = _jacobian_cfg()
     sh = default.shoulder_point("right")
     t = np.arange(201) / 100.0
@@ -292,3 +285,37 @@ def test_track_npz_carries_the_penetration_and_reads_records_without_it(tmp_path
     assert back.methods["jacobian"].penetration_m is None and back.methods["jacobian"].penetration_pair == ()
     with pytest.raises(ValueError, match="penetration_pair"):
         dc.replace(rec, methods={"dsmc": dc.replace(m, penetration_pair=pairs[:2])}).save(tmp_path / "bad.npz")
+
+
+def test_saturated_torques_give_the_free_joints_their_accelerations(default):
+    """On the default character's mass matrix (arms and trunk): where the waist cannot give the asked
+    acceleration, its torques sit at their limits and the other joints' torques are those that give *them*
+    their asked accelerations with the waist moving as its clipped torques make it (forward dynamics
+    M^-1 (tau - h) on the same block); without saturation it is plain ``M acc + h``."""
+    from pipeline.sim.plan import saturated_torques
+
+    ch = default.clone()
+    dofs = np.concatenate([ch.arms[s].dofs for s in ch.sides] + [ch.body_dofs])
+    q = ch.positions().copy()
+    q[ch.arms["right"].dofs[:4]] = [0.4, -0.3, 0.2, 1.1]
+    ch.set_positions(q)
+    M = ch.mass_matrix()[np.ix_(dofs, dofs)]
+    h = ch.fast.coriolis_gravity()[dofs]
+    tau_max = np.concatenate([ch.arms[s].torque_limits for s in ch.sides] + [j.torque_limits for j in ch.trunk.values()])
+    rng = np.random.default_rng(3)
+    calm = rng.normal(0.0, 0.5, len(dofs))
+    np.testing.assert_allclose(saturated_torques(M, calm, h, tau_max), M @ calm + h, rtol=0, atol=1e-12)
+    waist = np.isin(dofs, ch.trunk["waist"].dofs)
+    fast = calm.copy()
+    fast[waist] = [400.0, -300.0, 250.0]  # rad/s^2: far past what 200 N·m gives the upper body
+    assert (np.abs(M @ fast + h)[waist] > tau_max[waist]).all()
+    tau = saturated_torques(M, fast, h, tau_max)
+    assert (np.abs(tau) <= tau_max + 1e-9).all()
+    np.testing.assert_allclose(np.abs(tau[waist]), tau_max[waist])
+    got = np.linalg.solve(M, tau - h)
+    free = np.abs(np.abs(tau) - tau_max) > 1e-9
+    assert free.sum() >= len(dofs) - 6
+    np.testing.assert_allclose(got[free], fast[free], rtol=0, atol=1e-9)
+    # Plain clipping would have given the arms torques for a waist that does not move so.
+    plain = np.clip(M @ fast + h, -tau_max, tau_max)
+    assert np.abs(np.linalg.solve(M, plain - h)[free] - fast[free]).max() > 1.0

@@ -127,3 +127,24 @@ def test_settings_are_checked():
         VideoConfig(formats=("avi",))
     with pytest.raises(ConfigError, match="video.width"):
         VideoConfig(width=641)
+
+
+def test_the_capture_panel_draws_a_skeletons_bones(capture_folder):
+    """A figure with point bones (a BVH's whole skeleton) gets them drawn in the capture panel only."""
+    import dataclasses
+
+    from pipeline.viz.video import _SKELETON
+
+    data = load_track(capture_folder)
+    assert data.point_bones == []  # markers: no skeleton
+    s = VideoConfig()
+    t = float(data.frame_times(s)[0])
+    n = data.capture_points.shape[1]
+    chain = dataclasses.replace(data, point_bones=[(i, i + 1) for i in range(n - 1)], _renderers={})
+    a, b = render_frame(data, s, t), render_frame(chain, s, t)
+    sim = slice(40, 720), slice(0, int(0.6 * 1280))
+    cap = slice(40, 720), slice(int(0.6 * 1280) + 2, 1280)
+    assert np.array_equal(a[sim], b[sim])
+    changed = np.abs(a[cap].astype(int) - b[cap].astype(int)).max(axis=2) > 30
+    assert changed.sum() > 300
+    assert (np.abs(b[cap].astype(int) - np.array(_SKELETON)).max(axis=2) < 12).sum() > 100

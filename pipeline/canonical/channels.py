@@ -37,6 +37,9 @@ class ArmChannels:
             None where the capture has no cue (no hand orientation then).
         hand_rotation_source: what gave the hand orientation: ``"points"`` (hand and wrist markers) or
             ``"joints"`` (a skeleton's wrist rotation), None where the capture lacks it.
+        own_landmarks: ``(T, 4, 3)`` m, the capture's own landmarks at its own size: each relative to its
+            shoulder, in its torso frame (valid where ``landmarks_valid``); None on the character's side.
+        scale: the character's arm length over the capture's (the scaled hand path's factor).
     """
 
     side: str
@@ -49,6 +52,8 @@ class ArmChannels:
     hand_rotation_valid: np.ndarray
     radial_cue: str | None = None
     hand_rotation_source: str | None = None
+    own_landmarks: np.ndarray | None = None
+    scale: float = 1.0
 
 
 @dataclass(frozen=True, eq=False)

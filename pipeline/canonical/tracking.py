@@ -130,6 +130,8 @@ class CaptureFigure:
         time: ``(T,)`` s; points: ``(T, P, 3)`` m, every capture point (NaN in gaps);
         landmarks: ``(T, L, 3)`` m; point_names, landmark_names: their names;
         bones: index pairs into the landmarks (the stick figure); rate_hz: the capture's frame rate.
+        point_bones: index pairs into the points, a skeletal capture's whole skeleton (each joint to its
+            parent, each End Site to its joint); empty for markers.
     """
 
     time: np.ndarray
@@ -139,6 +141,7 @@ class CaptureFigure:
     landmark_names: tuple[str, ...]
     bones: tuple[tuple[int, int], ...]
     rate_hz: float
+    point_bones: tuple[tuple[int, int], ...] = ()
 
 
 METHOD_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*")
@@ -255,6 +258,8 @@ class TrackRecord:
         arr(f.landmarks, "figure.landmarks", (len(f.time), len(f.landmark_names), 3), finite=False)
         if any(not (0 <= i < len(f.landmark_names)) for bone in f.bones for i in bone):
             raise ValueError("figure.bones: an index names no landmark")
+        if any(not (0 <= i < len(f.point_names)) for bone in f.point_bones for i in bone):
+            raise ValueError("figure.point_bones: an index names no point")
 
     def save(self, path: str | Path) -> Path:
         """Write ``path`` atomically (schema :data:`TRACK_SCHEMA`)."""
@@ -265,7 +270,8 @@ class TrackRecord:
             "schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "capture": self.capture, "methods": {},
             "character": self.character,
             "capture_figure": {"point_names": list(f.point_names), "landmark_names": list(f.landmark_names),
-                               "landmark_bones": [list(b) for b in f.bones], "rate_hz": f.rate_hz},
+                               "landmark_bones": [list(b) for b in f.bones], "rate_hz": f.rate_hz,
+                               "point_bones": [list(b) for b in f.point_bones]},
             "arm_length_m": dict(self.arm_length_m), "shoulders": {s: list(v) for s, v in self.shoulders.items()},
             "arm_dofs": {s: list(v) for s, v in self.arm_dofs.items()},
             "torque_limits": {s: list(v) for s, v in self.torque_limits.items()}, "shapes": list(self.shapes),
@@ -355,7 +361,7 @@ def _track_from(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Tr
     figure = CaptureFigure(
         num("capture/time"), num("capture/points"), num("capture/landmarks"), tuple(fig.get("point_names", [])),
         tuple(fig.get("landmark_names", [])), tuple((int(a), int(b)) for a, b in fig.get("landmark_bones", [])),
-        float(fig.get("rate_hz") or 0.0))
+        float(fig.get("rate_hz") or 0.0), tuple((int(a), int(b)) for a, b in fig.get("point_bones", [])))
     shapes = meta.get("shapes", [])
     if not isinstance(shapes, list):
         raise TypeError("shapes is not a list")

@@ -11,10 +11,11 @@ sex: male               # male | female: which de Leva table
 root: fixed             # fixed: the root (pelvis; torso without a waist) welded to the world; free: FreeJoint held by stiff springs (root_hold)
 dt: 0.001               # physics time step, s (Character.load(dt=...) overrides)
 enforce_limits: true    # DART enforces joint limits
-self_collision: measure # measure: a hand or forearm in the torso, the head or the other arm is detected and
-                        # counted (penetration), not stopped; hands: a hand collides with them (a forearm is
-                        # counted); arms: forearms collide too; true: every non-adjacent pair; false: shapes
-                        # are for drawing only. Fingers never collide. (hands/arms: see README, Self-collision)
+self_collision: arms    # arms: a hand or forearm collides with the torso, the head and the other arm (DART's
+                        # contacts stop it at the surface; the depth is counted); hands: only a hand collides
+                        # (a forearm is counted); measure: detected and counted, not stopped; true: every
+                        # non-adjacent pair; false: shapes are for drawing only. Fingers never collide.
+                        # (README, Self-collision)
 
 trunk:
   waist: true           # pelvis -> torso, 3 DoF at the navel (de Leva's OMPH); trunk split as de Leva's

@@ -188,6 +188,8 @@ class Character:
         sides: the arms' sides, e.g. ``("left", "right")``.
         arms: per side, its :class:`Arm`.
         finger_dofs: ``(k,)`` int64 indices of the finger DoFs (springs hold them at neutral).
+        speed_watched: ``(n_dofs,)`` 1.0 where a joint's speed counts towards divergence
+            (:func:`check_state`), 0.0 on the passive finger DoFs (their states must still be finite).
         root_dofs: ``(6,)`` int64 indices of a free root's DoFs (rotation vector, then translation),
             empty for a fixed root.
         trunk: ``waist`` and/or ``neck`` -> :class:`~pipeline.sim.trunk.TrunkJoint` (built-in characters
@@ -247,6 +249,11 @@ class Character:
         where = str(self.source) if self.source is not None else name
         dof_index = {n: i for i, n in enumerate(self.dof_names)}
         self.finger_dofs = readonly([dof_index[n] for n in built.finger_dofs], np.int64)
+        # 1 on the DoFs whose speed tells a diverging simulation, 0 on the passive fingers: a phalanx, a few
+        # grams on a spring, flicks past 100 rad/s for a millisecond when its hand strikes the body.
+        watched = np.ones(len(self.dof_names))
+        watched[self.finger_dofs] = 0.0
+        self.speed_watched = readonly(watched, np.float64)
         rj = skel.getJoint(built.root_joint)
         self.root_dofs = readonly([rj.getIndexInSkeleton(i) for i in range(rj.getNumDofs())], np.int64)
 

@@ -579,7 +579,7 @@ class Controller:
         self.k += 1
 
     def _check(self, q_all: np.ndarray, qd_all: np.ndarray) -> None:
-        check_state(q_all, qd_all, self.max_joint_velocity, self.ch.dof_names)
+        check_state(q_all, qd_all * self.ch.speed_watched, self.max_joint_velocity, self.ch.dof_names)
 
     def _pack(self) -> None:
         """This tick's reference, through the setpoint-weighting prefilter, as whole-skeleton vectors.

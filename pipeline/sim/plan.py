@@ -327,6 +327,38 @@ def _swivel_targets(grid: np.ndarray, times: np.ndarray, swivel: np.ndarray) -> 
     return np.angle(np.exp(1j * (sw[k] + frac * d)))
 
 
+SATURATION_PASSES = 4
+"""Most passes of :func:`saturated_torques` (each adds the joints that the last one pushed past their limits)."""
+
+
+def saturated_torques(M: np.ndarray, acc: np.ndarray, h: np.ndarray, tau_max: np.ndarray) -> np.ndarray:
+    """Computed torques ``M acc + h`` ``(n,)`` N·m, consistent with the joints that saturate.
+
+    A joint whose torque is clipped at ``tau_max`` does not get its acceleration; the joints it is coupled
+    to through ``M`` ``(n, n)`` would otherwise be given torques for a motion that does not happen (the
+    waist saturating under a fast trunk while the arms are driven as if it followed). The saturated joints'
+    accelerations are those their clipped torques give, ``M_ss^-1 (tau_s - h_s - M_su acc_u)``, and the
+    others' torques are recomputed for them; a joint that this pushes past its limit joins the saturated
+    set, for at most :data:`SATURATION_PASSES` passes (then plain clipping).
+    """
+    tau = M @ acc + h
+    sat = np.abs(tau) > tau_max
+    if not sat.any():
+        return tau
+    for _ in range(SATURATION_PASSES):
+        tau_s = np.clip(tau[sat], -tau_max[sat], tau_max[sat])
+        free = ~sat
+        acc_s = np.linalg.solve(M[np.ix_(sat, sat)], tau_s - h[sat] - M[np.ix_(sat, free)] @ acc[free])
+        tau = np.empty_like(tau)
+        tau[sat] = tau_s
+        tau[free] = M[np.ix_(free, sat)] @ acc_s + M[np.ix_(free, free)] @ acc[free] + h[free]
+        over = free & (np.abs(tau) > tau_max)
+        if not over.any():
+            return tau
+        sat |= over
+    return np.clip(tau, -tau_max, tau_max)
+
+
 class PathFollower:
     """Both arms on their planned paths at the physics rate, by computed torque (see the module doc).
 
@@ -387,7 +419,7 @@ class PathFollower:
         ch, k, fast = self.ch, self.k, self._fast
         q_all = fast.positions()
         qd_all = fast.velocities()
-        check_state(q_all, qd_all, self.max_joint_velocity, ch.dof_names)
+        check_state(q_all, qd_all * ch.speed_watched, self.max_joint_velocity, ch.dof_names)
         dofs = self.dofs
         e = self._q_d[k] - q_all[dofs]
         ed = self._qd_d[k] - qd_all[dofs]
@@ -398,8 +430,7 @@ class PathFollower:
             # DART rebuilds the whole body's mass matrix after every step (0.13 ms at 54 DoF, three times
             # the step itself); the arm block changes little in one kinematic tick, so it is refreshed per tick.
             self._m = fast.mass_matrix()[self._ix]
-        tau_a = self._m @ acc + fast.coriolis_gravity()[dofs]
-        np.clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
+        tau_a = saturated_torques(self._m, acc, fast.coriolis_gravity()[dofs], self._tau_max)
         tau = np.zeros(ch.n_dofs)
         tau[dofs] = tau_a
         self.tau = tau

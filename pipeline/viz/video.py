@@ -13,7 +13,8 @@ A frame (``settings.width`` x ``settings.height``, BGR) holds:
   captured end-point path per arm (grey, the future lighter) and the targets (red, the past paler);
   the last 1.5 s of the simulated end point (fading; every other method's thinner) and where the
   capture's hand is at ``t`` (a green ring);
-* on the right (40%), the capture in its own frame: every marker (dots), the landmarks' stick figure
+* on the right (40%), the capture in its own frame: every marker or joint (dots), a skeletal capture's
+  whole skeleton (thin lines from each joint to its parent), the landmarks' stick figure
   (with a neck from the shoulders' midpoint to the trunk), the last 1.5 s of each hand and the same
   ring, on its own grid.
 
@@ -72,6 +73,7 @@ _TRAIL_OTHER = (0, 120, 245)
 _RING = (60, 165, 30)
 _MARKER = (175, 140, 105)
 _BONE = (70, 62, 56)
+_SKELETON = (150, 128, 110)
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,6 +103,8 @@ class TrackData:
     capture_landmarks: np.ndarray
     landmark_names: list[str]
     landmark_bones: list[tuple[int, int]]
+    point_bones: list[tuple[int, int]] = field(default_factory=list)
+    """Index pairs into ``capture_points``: a skeletal capture's whole skeleton (empty for markers)."""
     _renderers: dict[VideoConfig, _Renderer] = field(default_factory=dict, repr=False)
 
     def frame_times(self, settings: VideoConfig) -> np.ndarray:
@@ -134,7 +138,7 @@ def load_track(folder: str | Path, record: TrackRecord | None = None) -> TrackDa
         folder=folder, capture=r.capture or folder.name, methods=methods, shapes=list(r.shapes),
         captured={s: list(v) for s, v in r.captured.items()}, targets={s: list(v) for s, v in r.targets.items()},
         capture_time=f.time, capture_points=f.points, capture_landmarks=f.landmarks,
-        landmark_names=list(f.landmark_names), landmark_bones=list(f.bones),
+        landmark_names=list(f.landmark_names), landmark_bones=list(f.bones), point_bones=list(f.point_bones),
     )
 
 
@@ -710,7 +714,13 @@ class _Renderer:
             pts = cam.project(d.capture_landmarks[j0:i + 1:step, li])[0]
             self._polyline(img, pts, _mix(_SKY, _RING, 0.55), max(1, int(round(1.5 * k))))
         rm = int(max(1.5, 2.6 * k) * _ONE)
-        for uv in cam.project(d.capture_points[i])[0]:
+        pts = cam.project(d.capture_points[i])[0]
+        ts = max(1, int(round(1.5 * k)))
+        for a, b in d.point_bones:
+            # The whole skeleton (a BVH's every joint), thinner and paler than the landmarks' figure on it.
+            if np.isfinite(pts[a, 0]) and np.isfinite(pts[b, 0]):
+                cv2.line(img, _pt(pts[a]), _pt(pts[b]), _SKELETON, ts, cv2.LINE_AA, _SHIFT)
+        for uv in pts:
             if np.isfinite(uv[0]):
                 cv2.circle(img, _pt(uv), rm, _MARKER, -1, cv2.LINE_AA, _SHIFT)
         lm = cam.project(d.capture_landmarks[i])[0]
