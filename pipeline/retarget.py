@@ -7,7 +7,9 @@ mid-shoulder point, made orthogonal to ``y``; world Z where the capture has neit
 forward. The character's own torso frame is its world frame (it faces +X with its left on +Y, Z up),
 so with ``retarget.hand_path = scaled`` the path lands on the character at
 ``shoulder + scale * (R_torso^T (p - p_shoulder))`` with ``scale`` = the character's arm length over the
-capture's, measured on the capture's own landmarks; with ``chained``, it is the end of the capture's bone
+capture's, measured on the capture's own landmarks (where the capture's path ends at the wrist, the
+shoulder -> wrist lengths', and the end carried on along the captured forearm by the character's hand
+length, since the character's end point is its hand: ``hand_carried``); with ``chained``, it is the end of the capture's bone
 directions (shoulder -> elbow -> wrist -> hand, in that torso frame) chained from the character's shoulder
 with the character's own bone lengths (GMR's local scaling).
 
@@ -198,7 +200,11 @@ def _retarget_arm(
     length_cap = float(sum(bones))
     if not (np.isfinite(length_cap) and length_cap > 1e-3):
         raise InputError(file, f"{side} arm: its shoulder, elbow and wrist are never seen together, so its length is unknown")
-    scale = length_c / length_cap
+    # A capture whose path ends at the wrist is scaled on the character's shoulder -> wrist length, and its
+    # end carried on along the captured forearm by the character's hand: the character's end point is its
+    # hand, so that its wrist (not its hand) lands on the capture's scaled wrist.
+    carry_hand = not use_hand and char_bones is not None
+    scale = (char_bones[0] + char_bones[1] if carry_hand else length_c) / length_cap
 
     valid = v_sh & v_end
     rel = end - sh
@@ -229,6 +235,11 @@ def _retarget_arm(
             local = local + char_bones[2] * fore / np.where(valid, np.linalg.norm(fore, axis=1), 1.0)[:, None]
     else:
         local = scale * rel
+        if carry_hand:
+            fore = chan.landmarks[:, 2] - chan.landmarks[:, 1]
+            ok = chan.landmarks_valid[:, 2]
+            valid = valid & ok
+            local = local + char_bones[2] * fore / np.where(ok, np.linalg.norm(fore, axis=1), 1.0)[:, None]
     local = np.array(local, dtype=np.float64)
     local[~valid] = np.nan
 
@@ -272,6 +283,7 @@ def _retarget_arm(
     stats = {
         "end": "hand" if use_hand else "wrist",
         "hand_path": method,
+        "hand_carried": bool(method == "scaled" and carry_hand),
         "scale": scale,
         "capture_arm_length_m": length_cap,
         "character_arm_length_m": length_c,

@@ -359,3 +359,26 @@ def test_chained_path_without_a_hand_carries_the_forearm_on():
     fore = (L[:, 2] - L[:, 1]) / BONES["right"][1]
     np.testing.assert_allclose(arm.segments[0].points, L[:, 2] + BONES["right"][2] * fore, atol=1e-12)
     assert rt.found["right"]["hand_orientation"]["found"] is False  # no hand point: no hand frame
+
+
+def test_a_path_ending_at_the_wrist_carries_the_characters_hand_on_along_the_forearm():
+    """``retarget.end = wrist`` (as a capture without hand markers): the scale is the shoulder -> wrist
+    lengths' ratio, and the path is the scaled wrist carried on by the character's hand length along the
+    captured forearm, so that the character's end point (its hand) puts its wrist on the scaled wrist."""
+    cap = read_capture(SAMPLES / "ktk_kinematics_tennis_serve.c3d", IngestConfig())
+    rt = _channels(cap, dataclasses.replace(CFG, end="wrist"))
+    hand = _channels(cap)
+    for side in ("left", "right"):
+        arm, ch = rt.arms[side], rt.channels[side]
+        assert arm.stats["end"] == "wrist" and arm.stats["hand_carried"]
+        assert not hand.arms[side].stats["hand_carried"]
+        b = BONES[side]
+        assert arm.stats["scale"] == pytest.approx((b[0] + b[1]) / arm.stats["capture_arm_length_m"])
+        seg = arm.segments[0]
+        keep = ~seg.interpolated
+        i = np.searchsorted(ch.time, seg.times[keep])
+        fore = ch.own_landmarks[i, 2] - ch.own_landmarks[i, 1]
+        want = arm.stats["scale"] * ch.own_landmarks[i, 2] + b[2] * fore / np.linalg.norm(fore, axis=1)[:, None]
+        near = np.linalg.norm(want, axis=1) < CFG.reach_fraction * LENGTHS[side] - 1e-6  # not pulled back
+        assert near.mean() > 0.5
+        np.testing.assert_allclose(seg.points[keep][near] - SHOULDERS[side], want[near], atol=1e-9)
