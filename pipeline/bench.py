@@ -311,8 +311,10 @@ def bare_stepping_seconds(ch, steps: int, clock: Callable[[], float] = time.proc
     return clock() - t0
 
 
-BARE_STEPS = 5000
-"""Physics steps of bare stepping that ``dsmc bench track`` times beside each capture's tracking."""
+BARE_STEPS = 2000
+"""Physics steps per block of bare stepping that ``dsmc bench track`` times beside each capture's tracking."""
+BARE_BLOCKS = 3
+"""Blocks of bare stepping timed before the methods and as many after (their median is taken)."""
 
 
 def bench_step(
@@ -664,9 +666,9 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
     Per input: the capture's duration, the time spent preparing it (ingest, retarget, subsample), and
     per method the wall time of the simulation, its steps and real-time factor (simulated seconds per
     wall second). The learned map is loaded (or learned) once, before any timing. ``bare_real_time_factor``
-    is that of :data:`BARE_STEPS` bare physics steps of the same character (zero torque) timed in the same
-    run, and each method's ``bare_ratio`` its real-time factor over that one, which carries from machine to
-    machine. The character follows the channels of ``track.follow``, as in ``dsmc run``.
+    is that of bare physics steps of the same character (zero torque), the median of :data:`BARE_BLOCKS`
+    blocks of :data:`BARE_STEPS` steps timed before the methods and as many after, and each method's
+    ``bare_ratio`` its real-time factor over that one, which carries from machine to machine. The character follows the channels of ``track.follow``, as in ``dsmc run``.
     """
     from pipeline.ingest import expand_inputs
     from pipeline.learn import load_or_learn
@@ -686,9 +688,8 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
             "targets": {s: int(sum(len(t) for t, _ in p.segments)) for s, p in pr.plans.items()},
             "prepare_s": time.perf_counter() - t0,
         }
-        bare_s = bare_stepping_seconds(ch.clone(), BARE_STEPS, time.perf_counter)
-        bare_rtf = BARE_STEPS * ch.dt / bare_s if bare_s > 0 else None
-        entry["bare_real_time_factor"] = bare_rtf
+        bare_ch = ch.clone()
+        bare_s = [bare_stepping_seconds(bare_ch, BARE_STEPS, time.perf_counter) for _ in range(BARE_BLOCKS)]
         body = followed_body(pr.body, cfg.track.follow)
         for method in cfg.run.methods:
             provider = _provider(cfg, method, model)
@@ -699,8 +700,14 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
             entry[method] = {
                 "status": res.status, "wall_s": wall, "steps": res.steps, "loop": res.loop,
                 "plan_s": res.plan_seconds, "real_time_factor": rtf,
-                "bare_ratio": rtf / bare_rtf if rtf and bare_rtf else None,
             }
+        # Bare stepping timed before and after the methods, so that a drift of the machine's speed weighs on both.
+        bare_s += [bare_stepping_seconds(bare_ch, BARE_STEPS, time.perf_counter) for _ in range(BARE_BLOCKS)]
+        bare_rtf = BARE_STEPS * ch.dt / statistics.median(bare_s)
+        entry["bare_real_time_factor"] = bare_rtf
+        for method in cfg.run.methods:
+            rtf = entry[method]["real_time_factor"]
+            entry[method]["bare_ratio"] = rtf / bare_rtf if rtf else None
         results.append(entry)
     return {"benchmark": "track", "character": ch.name, "results": results, "machine": _machine()}
 

@@ -398,9 +398,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for r in result["results"]:
             line = f"{r['file']} ({r['duration_s']:.1f} s): prepare {r['prepare_s']:.2f} s"
             for m in cfg.run.methods:
-                line += f"; {m} {r[m]['wall_s']:.1f} s wall ({r[m]['real_time_factor']:.1f}x real time"
+                line += (f"; {m} {r[m]['wall_s']:.1f} s wall ({r[m]['real_time_factor']:.1f}x real time, "
+                         f"{r[m]['bare_ratio']:.2f}x bare stepping")
                 line += f", planning {r[m]['plan_s']:.1f} s)" if r[m]["loop"] == "planned" else ")"
-            print(line)
+            print(line + f"; bare stepping {r['bare_real_time_factor']:.1f}x real time")
     elif args.bench == "map":
         if min(args.samples, args.queries, args.learn_samples) < 1:
             raise UsageError("--samples", "--samples, --queries and --learn-samples must be at least 1")

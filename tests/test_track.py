@@ -124,12 +124,20 @@ def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper):
     path = plan_arm(kin, make_provider("jacobian"), "right", t[::6], p[::6], q0, tc.plan, tc.tracking, tc.kin_every)
     arm = paper.arms["right"]
     L = arm.length
-    assert np.allclose(np.diff(path.times)[:-1], 0.01) and 0 < np.diff(path.times)[-1] <= 0.01 + 1e-12
+    step = tc.kin_every * tc.plan.every * paper.dt  # track.plan.every kinematic ticks per sample
+    assert tc.plan.every == 2 and step == pytest.approx(0.02)
+    assert np.allclose(np.diff(path.times)[:-1], step) and 0 < np.diff(path.times)[-1] <= step + 1e-12
     assert path.times[0] == t[0] and path.times[-1] == t[::6][-1]
     assert path.q.shape == (len(path.times), arm.n)
     assert np.all(path.q >= arm.lower - 1e-12) and np.all(path.q <= arm.upper + 1e-12)
     # Within a few mm of the straight lines between the targets, after the 12 Hz smoothing too.
     assert np.median(path.error_m) < 0.005 * L and path.error_m.max() < 0.02 * L
+    # ... and between the samples too, where the body follows the path's cubic spline.
+    tt = np.arange(path.times[0], path.times[-1], 0.002)
+    qq, _, _ = path.sample(tt)
+    ref = np.stack([np.interp(tt, t[::6], p[::6][:, j]) for j in range(3)], axis=1)
+    between = np.linalg.norm(np.array([kin.fk("right", x) for x in qq]) - ref, axis=1)
+    assert np.median(between) < 0.005 * L and between.max() < 0.02 * L
     q, qd, qdd = path.sample(np.array([path.times[0] - 1.0, path.times[-1] + 1.0]))
     np.testing.assert_allclose(q, path.q[[0, -1]]) and np.testing.assert_array_equal(qd, 0.0)
 

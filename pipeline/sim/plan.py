@@ -10,16 +10,19 @@ Here the same outer loop — the same direction provider (the DSMC's learned map
 baseline), the same step law — runs first on the character's kinematics, as on an internal model:
 it senses the end point of the posture it commands (forward kinematics; no Jacobian for the DSMC), and
 iterates on each sample of the target path (the via-points joined by straight lines, at the kinematic
-rate) until it is within ``track.plan_tol_rel`` of the arm length. A small pull towards the middle of
-the joint ranges before each sample (``track.plan_posture_k``, the H(q) of the baseline's null-space
+rate, every ``track.plan.every`` ticks) until it is within ``track.plan.tol_rel`` of the arm length. Each
+sample starts from the last one carried on by the path's own velocity. A small pull towards the middle
+of the joint ranges before each sample (``track.plan.posture_k``, the H(q) of the baseline's null-space
 term, dsmc.md 2.7) keeps the redundant arm away from its limits; the provider's next steps take back
-whatever it moves the end point, so what remains of it lies in the null space. The joint path is
+whatever it moves the end point, so what remains of it lies in the null space (a sample with both a
+hand orientation and a swivel target gets no pull: those tasks leave no redundancy to resolve). The joint path is
 smoothed (the zero-phase low-pass of pipeline/signal_filters.py, ``track.plan_cutoff_hz``), because the map's answers carry a little
 null-space noise from step to step, and the simulated body follows it with computed torques::
 
     tau = M(q) (qdd_d + Kd (qd_d - qd) + Kp (q_d - q) + Ki int (q_d - q)) + h(q, qd)
 
-clipped at the torque limits, where M and h are DART's mass matrix (refreshed at the kinematic rate)
+within the torque limits (a saturated joint's coupling accounted for, :func:`saturated_torques`), where M and h
+are DART's mass matrix (refreshed at the kinematic rate)
 and Coriolis and gravity forces (the arm block: the fingers are passive springs): the feed-forward a
 motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking.bandwidth_hz``
 (the PID's law per unit inertia, :func:`pipeline.sim.control.triple_pole_gains`).
@@ -65,8 +68,8 @@ class JointPath:
 
     Attributes:
         side: the arm.
-        times: ``(T,)`` s, capture clock, at the kinematic rate from the first target's time; the last is
-            the last target's time.
+        times: ``(T,)`` s, capture clock, every ``track.plan.every`` kinematic ticks from the first target's
+            time; the last is the last target's time.
         q: ``(T, n_arm)`` rad, the smoothed path (inside the joint limits).
         error_m: ``(T,)`` m, distance of the path's end point (forward kinematics) from the target path.
         iterations: provider steps taken while planning.
@@ -134,7 +137,7 @@ def plan_arm(
         q_start: ``(n_arm,)`` rad, the posture at the first target.
         plan: the planned loop's settings (``track.plan``).
         loop: the tracking loop's step law: ``eta_max`` the largest step, ``gain_floor`` its floor.
-        kin_every: the path is sampled every ``kin_every`` physics steps (the kinematic rate).
+        kin_every: physics steps per kinematic tick; the path is sampled every ``plan.every`` ticks.
         rotations: ``(K, 3, 3)`` the hand frame's targets at ``times`` (world; NaN rows: none), or None;
             between two the target turns at a constant rate (slerp).
         swivel: ``(K,)`` rad, the swivel's targets at ``times`` (NaN: none), or None; linear in between.
@@ -142,7 +145,7 @@ def plan_arm(
     arm = character.arms[side]
     fast = character.fast
     L = arm.length
-    rate = 1.0 / (kin_every * character.dt)
+    rate = 1.0 / (kin_every * plan.every * character.dt)
     n = max(1, int(math.floor((times[-1] - times[0]) * rate + 1e-9)) + 1)
     grid = times[0] + np.arange(n) / rate
     # The path ends on the last target: its time is the last sample (a sliver of a step is merged into it).
@@ -175,18 +178,23 @@ def plan_arm(
     Q = np.empty((n, arm.n))
     steps = 0
     for i in range(n):
-        if plan.posture_k > 0.0 and i > 0:
+        R_t = None if rot_ref is None or np.isnan(rot_ref[i, 0, 0]) else rot_ref[i]
+        sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
+        if i >= 2:
+            # Each sample starts where the last two point (the path's own velocity), nearer its target.
+            q = np.clip(q + (Q[i - 1] - Q[i - 2]), arm.lower, arm.upper)
+        if plan.posture_k > 0.0 and i > 0 and (R_t is None or sw_t is None):
+            # The pull resolves the redundancy that the tasks leave; with both lower tasks the 7-DoF arm
+            # has none left, and the pull would only be undone by them.
             grad = -2.0 * (q - mid) * inv_half2
             q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), arm.lower, arm.upper)
         s = end_point(q)
-        R_t = None if rot_ref is None or np.isnan(rot_ref[i, 0, 0]) else rot_ref[i]
-        sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
         if R_t is not None or sw_t is not None:
             # The start posture (inverse kinematics of the first target) ignores the lower tasks: the first
             # sample may take longer to meet them, so that the path does not begin with a swing.
             iters = plan.iters * (FIRST_SAMPLE_ITERS_FACTOR if i == 0 else 1)
             q, gain, k = _prioritised(character, provider, sensors, q, s, ref[i], R_t, sw_t, gain, tol, g_floor,
-                                      plan, loop, end_point, jac_cache, iters)
+                                      plan, loop, jac_cache, iters)
             steps += k
             Q[i] = q
             continue
@@ -227,8 +235,7 @@ def plan_arm(
                      sw_err if sw_ref is not None else np.empty(0))
 
 
-def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, end_point,
-                 cache, iters):
+def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, cache, iters):
     """One sample of :func:`plan_arm` with a hand orientation target ``R_t`` ``(3, 3)`` and/or a swivel
     target ``sw_t`` rad (None: none): ``(q, gain, provider steps)``. ``cache``: the task Jacobians
     ``[posture, (J_pos, J_rot, J_swivel), {tasks: PriorityStep}]`` carried from sample to sample.
@@ -245,6 +252,8 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
     prio = None
     steps = 0
     best = math.inf
+    fast = character.fast
+    _, R, sw = sensors.sense()
     for it in range(iters):
         if prio is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
             if cache[0] is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
@@ -259,7 +268,6 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
             prio = cache[2][which]
         e = target - s
         r = math.sqrt(e @ e)
-        _, R, sw = sensors.sense()
         w = []
         left = 0.0  # the lower tasks' errors, in tolerances
         if R_t is not None:
@@ -284,7 +292,8 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
                 dq1 = (min(loop.eta_max, r / max(g if g is not None else gain, g_floor)) / nu) * u
         dq2 = prio.step(dq1, w, plan.secondary_max_step) if it < iters - POSITION_ONLY_ITERS else zero
         q_new = np.clip(q + dq1 + dq2, arm.lower, arm.upper)
-        s_new = end_point(q_new)
+        fast.set_arm_positions(arm.side, q_new)
+        s_new, R, sw = sensors.sense()  # the end point with the hand frame and swivel, in one reading
         n1 = math.sqrt(float(dq1 @ dq1))
         if g is None and n1 > 1e-9:
             # The online gain from the primary's share of the step: the lower tasks' moves lie in its null space.
