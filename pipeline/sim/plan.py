@@ -10,9 +10,8 @@ Here the same outer loop — the same direction provider (the DSMC's learned map
 baseline), the same step law — runs first on the character's kinematics, as on an internal model:
 it senses the end point of the posture it commands (forward kinematics; no Jacobian for the DSMC), and
 iterates on each sample of the target path (the via-points joined by straight lines, at the kinematic
-rate, every ``track.plan.every`` ticks) until it is within ``track.plan.tol_rel`` of the arm length. Each
-sample starts from the last one carried on by the path's own velocity. A small pull towards the middle
-of the joint ranges before each sample (``track.plan.posture_k``, the H(q) of the baseline's null-space
+rate, every ``track.plan.every`` ticks) until it is within ``track.plan.tol_rel`` of the arm length. A
+small pull towards the middle of the joint ranges before each sample (``track.plan.posture_k``, the H(q) of the baseline's null-space
 term, dsmc.md 2.7) keeps the redundant arm away from its limits; the provider's next steps take back
 whatever it moves the end point, so what remains of it lies in the null space (a sample with both a
 hand orientation and a swivel target gets no pull: those tasks leave no redundancy to resolve). The joint path is
@@ -180,9 +179,6 @@ def plan_arm(
     for i in range(n):
         R_t = None if rot_ref is None or np.isnan(rot_ref[i, 0, 0]) else rot_ref[i]
         sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
-        if i >= 2:
-            # Each sample starts where the last two point (the path's own velocity), nearer its target.
-            q = np.clip(q + (Q[i - 1] - Q[i - 2]), arm.lower, arm.upper)
         if plan.posture_k > 0.0 and i > 0 and (R_t is None or sw_t is None):
             # The pull resolves the redundancy that the tasks leave; with both lower tasks the 7-DoF arm
             # has none left, and the pull would only be undone by them.
