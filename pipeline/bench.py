@@ -665,10 +665,13 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
 
     Per input: the capture's duration, the time spent preparing it (ingest, retarget, subsample), and
     per method the wall time of the simulation, its steps and real-time factor (simulated seconds per
-    wall second). The learned map is loaded (or learned) once, before any timing. ``bare_real_time_factor``
-    is that of bare physics steps of the same character (zero torque), the median of :data:`BARE_BLOCKS`
-    blocks of :data:`BARE_STEPS` steps timed before the methods and as many after, and each method's
-    ``bare_ratio`` its real-time factor over that one, which carries from machine to machine. The character follows the channels of ``track.follow``, as in ``dsmc run``.
+    wall second). The learned map is loaded (or learned) once, before any timing.
+
+    ``bare_real_time_factor`` is that of bare physics steps of the same character (zero torque): the median
+    of :data:`BARE_BLOCKS` blocks of :data:`BARE_STEPS` steps timed before the methods and as many after.
+    Each method's ``bare_ratio`` is its real-time factor over that one, both in process CPU time (this
+    machine's wall-clock speed drifts by half between runs; CPU time drifts far less), so that it carries
+    from machine to machine. The character follows the channels of ``track.follow``, as in ``dsmc run``.
     """
     from pipeline.ingest import expand_inputs
     from pipeline.learn import load_or_learn
@@ -689,25 +692,24 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
             "prepare_s": time.perf_counter() - t0,
         }
         bare_ch = ch.clone()
-        bare_s = [bare_stepping_seconds(bare_ch, BARE_STEPS, time.perf_counter) for _ in range(BARE_BLOCKS)]
+        bare_s = [bare_stepping_seconds(bare_ch, BARE_STEPS) for _ in range(BARE_BLOCKS)]
         body = followed_body(pr.body, cfg.track.follow)
         for method in cfg.run.methods:
             provider = _provider(cfg, method, model)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = track(ch, provider, pr.plans, cfg, method, body=body)
-            wall = time.perf_counter() - t0
-            rtf = res.steps * ch.dt / wall if wall > 0 else None
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             entry[method] = {
-                "status": res.status, "wall_s": wall, "steps": res.steps, "loop": res.loop,
-                "plan_s": res.plan_seconds, "real_time_factor": rtf,
+                "status": res.status, "wall_s": wall, "cpu_s": cpu, "steps": res.steps, "loop": res.loop,
+                "plan_s": res.plan_seconds, "real_time_factor": res.steps * ch.dt / wall if wall > 0 else None,
             }
         # Bare stepping timed before and after the methods, so that a drift of the machine's speed weighs on both.
-        bare_s += [bare_stepping_seconds(bare_ch, BARE_STEPS, time.perf_counter) for _ in range(BARE_BLOCKS)]
+        bare_s += [bare_stepping_seconds(bare_ch, BARE_STEPS) for _ in range(BARE_BLOCKS)]
         bare_rtf = BARE_STEPS * ch.dt / statistics.median(bare_s)
         entry["bare_real_time_factor"] = bare_rtf
         for method in cfg.run.methods:
-            rtf = entry[method]["real_time_factor"]
-            entry[method]["bare_ratio"] = rtf / bare_rtf if rtf else None
+            m = entry[method]
+            m["bare_ratio"] = m["steps"] * ch.dt / m["cpu_s"] / bare_rtf if m["cpu_s"] > 0 else None
         results.append(entry)
     return {"benchmark": "track", "character": ch.name, "results": results, "machine": _machine()}
 

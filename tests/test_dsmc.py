@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 from dsmc_testutil import ROOT
 
 from pipeline.config import LearnConfig, TrackConfig
@@ -148,7 +149,7 @@ def test_bench_step_and_map_json(tmp_path):
 
 def test_bench_track_times_bare_stepping_beside_tracking(tmp_path):
     """``dsmc bench track`` on the short TRC sample: per method a real-time factor and its ratio to bare
-    stepping of the same character timed in the same run (controlled steps cost more than bare ones)."""
+    stepping of the same character timed in the same run, in CPU time (controlled steps cost more than bare ones)."""
     from dsmc_testutil import SAMPLES
 
     out = tmp_path / "track.json"
@@ -164,5 +165,6 @@ def test_bench_track_times_bare_stepping_beside_tracking(tmp_path):
     for method in ("dsmc", "jacobian"):
         m = r[method]
         assert m["status"] == "ok"
-        assert m["bare_ratio"] == m["real_time_factor"] / r["bare_real_time_factor"]
+        assert m["bare_ratio"] == pytest.approx(m["steps"] * 0.001 / m["cpu_s"] / r["bare_real_time_factor"])
+        assert 0 < m["cpu_s"] <= m["wall_s"] * 1.05
         assert 0.0 < m["bare_ratio"] < 1.5, m
