@@ -46,9 +46,10 @@ from pipeline.errors import InputError
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT / "data" / "samples"
+FIXTURES = ROOT / "data" / "fixtures"
 
-FORMATS = ("bvh", "c3d", "trc", "csv", "mcap")
-TEXT_FORMATS = ("bvh", "trc", "csv")
+FORMATS = ("bvh", "c3d", "trc", "csv", "mcap", "tsv")
+TEXT_FORMATS = ("bvh", "trc", "csv", "tsv")
 KINDS = (
     "truncate", "flip", "shuffle", "duplicate", "huge_count", "nan_inf", "empty", "wrong_ext", "garbage",
     "encoding",
@@ -80,7 +81,10 @@ def crop_text(data: bytes, fmt: str, frames: int) -> bytes:
         at = next(i for i, ln in enumerate(lines) if ln.lstrip().lower().startswith(b"frame time"))
         head = [re.sub(rb"(Frames:\s*)\d+", rb"\g<1>%d" % frames, ln) for ln in lines[: at + 1]]
         return b"".join(head + lines[at + 1 : at + 1 + frames])
-    head = 6 if fmt in ("trc", "csv") else 0
+    if fmt == "tsv":
+        head = next((i + 1 for i, ln in enumerate(lines[:64]) if ln.lower().startswith(b"frame\t")), 12)
+    else:
+        head = 6 if fmt in ("trc", "csv") else 0
     return b"".join(lines[: head + frames])
 
 
@@ -102,7 +106,8 @@ def default_seeds(full: bool = False, shared: Path | None = None) -> list[Seed]:
     from pipeline.formats import read_capture
 
     seeds: list[Seed] = []
-    for p in sorted(SAMPLES.iterdir()):
+    # The bundled samples, and the fixtures of the formats no sample covers (data/fixtures).
+    for p in sorted(SAMPLES.iterdir()) + sorted(FIXTURES.iterdir()):
         fmt = p.suffix.lower().lstrip(".")
         if fmt not in FORMATS:
             continue
@@ -221,6 +226,11 @@ def _huge_text(data: bytes, fmt: str, rng: np.random.Generator) -> bytes:
                 a, b = _pick(rng, spans)
                 return data[:a] + big + data[b:]
         return re.sub(rb"(Frame Time:[ \t]*)\S+", rb"\g<1>" + _pick(rng, (b"1e-300", b"1e300", b"0", b"-1")), data, count=1)
+    if fmt == "tsv" and rng.random() < 0.6:
+        for i, ln in enumerate(lines[:16]):
+            if ln.startswith((b"NO_OF_FRAMES", b"NO_OF_MARKERS", b"FREQUENCY")) and rng.random() < 0.6:
+                lines[i] = ln.split(b"\t", 1)[0] + b"\t" + big + b"\n"
+        return b"".join(lines)
     if fmt == "trc" and len(lines) > 2 and rng.random() < 0.6:
         sep = b"\t" if b"\t" in lines[1] else (b"," if b"," in lines[1] else None)
         keys = [k.strip().lower() for k in lines[1].split(sep)]

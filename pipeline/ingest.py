@@ -1,4 +1,4 @@
-"""Stage 1, ingest: capture files (BVH, C3D, TRC, CSV, MCAP) -> canonical captures (``.npz``)."""
+"""Stage 1, ingest: capture files (BVH, C3D, TRC, CSV, MCAP, Qualisys TSV) -> canonical captures (``.npz``)."""
 
 from __future__ import annotations
 

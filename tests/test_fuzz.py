@@ -25,7 +25,7 @@ from pipeline.errors import CaptureFormatError, ConfigError
 from pipeline.formats.trc import read as _REAL_TRC_READ
 
 #: Examples per (reader, mutation kind); the C3D reader costs a worker process per file.
-EXAMPLES = {"bvh": 4, "c3d": 3, "trc": 4, "csv": 3, "mcap": 3}
+EXAMPLES = {"bvh": 4, "c3d": 3, "trc": 4, "csv": 3, "mcap": 3, "tsv": 3}
 
 
 @pytest.fixture(scope="module")

@@ -45,7 +45,7 @@ class Source:
     """Where a capture came from, and what its file said about itself.
 
     Attributes:
-        format: reader that parsed it: ``"bvh" | "c3d" | "trc" | "csv" | "mcap"``.
+        format: reader that parsed it: ``"bvh" | "c3d" | "trc" | "csv" | "mcap" | "tsv"``.
         file: the file's name (no folder, so outputs do not leak local paths).
         sha256: hex digest of the file's bytes.
         units: length unit of the file's coordinates as found (``"mm"``, ``"m"``, ``"cm"``,

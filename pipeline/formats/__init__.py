@@ -21,6 +21,7 @@ READERS: dict[str, str] = {
     ".trc": "pipeline.formats.trc",
     ".csv": "pipeline.formats.delimited",
     ".mcap": "pipeline.formats.mcapfile",
+    ".tsv": "pipeline.formats.tsv",
 }
 
 FORMATS = tuple(ext.lstrip(".") for ext in READERS)
