@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -405,6 +405,58 @@ def parse_numeric(rows: Sequence[Sequence[str]], width: int, path: Path, line_no
             except ValueError:
                 raise CaptureFormatError(path, f"line {n}, column {j + 1}: {c.strip()[:40]!r} is not a number") from None
     raise CaptureFormatError(path, "unparseable numbers in the data")  # pragma: no cover
+
+
+def is_number(cell: str) -> bool:
+    """Whether a text cell parses as a float."""
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def marker_table(
+    path: Path, text: str, lines: Sequence[str], start: int, split: Callable[[str], list[str]],
+    names: Sequence[str], first: int, label: str, names_from: str, warnings: list[str],
+) -> tuple[list[str], np.ndarray]:
+    """A marker table's data rows from line index ``start``: ``(names, (N, first + 3 * markers) float64)``.
+
+    ``first`` leading columns (frame, time), then x y z per marker. Blank lines are skipped; a file cut
+    mid-line (no final newline, its last row shorter than the one before or than ``names`` implies)
+    loses that row with a warning. The marker count is what the widest row holds (never a header's
+    count): columns past ``names`` are unnamed markers (a warning naming ``names_from``). ``label``
+    names the format in the errors.
+    """
+    rows: list[list[str]] = []
+    raw_counts: list[int] = []
+    line_nos: list[int] = []
+    for i in range(start, len(lines)):
+        line = lines[i]
+        if not line.strip(" \t,\r"):
+            continue
+        cells = split(line)
+        raw_counts.append(len(cells))
+        while cells and not cells[-1].strip():
+            cells.pop()
+        rows.append(cells)
+        line_nos.append(i + 1)
+    ref = raw_counts[-2] if len(rows) >= 2 else first + 3 * len(names)
+    if rows and not text.endswith(("\n", "\r")) and raw_counts[-1] < ref:
+        warnings.append(f"last line ({line_nos[-1]}) is incomplete (file truncated?); dropped")
+        rows.pop()
+        line_nos.pop()
+    if not rows:
+        raise CaptureFormatError(path, f"no data rows after the {label} header")
+    widest = max(len(r) for r in rows)
+    n_data = max(0, -(-(widest - first) // 3))
+    n_markers = max(len(names), n_data)
+    if n_data > len(names):
+        warnings.append(f"data rows hold {n_data} markers but {names_from} lists {len(names)}; extra ones unnamed")
+    out = list(names) + [""] * (n_markers - len(names))
+    if n_markers == 0:
+        raise CaptureFormatError(path, f"the {label} file names no markers and its rows hold no coordinates")
+    return out, parse_numeric(rows, first + 3 * n_markers, path, line_nos)
 
 
 def grid_time(t: np.ndarray, rate_hz: float) -> tuple[np.ndarray | None, str]:

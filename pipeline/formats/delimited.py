@@ -24,6 +24,7 @@ from pipeline.formats._common import (
     choose_up,
     finite_or_nan,
     grid_time,
+    is_number,
     marker_capture,
     parse_numeric,
     parse_unit,
@@ -53,14 +54,6 @@ _TIME_COL = re.compile(
     re.IGNORECASE,
 )
 _TIME_UNITS = {"s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0, "ms": 1e-3, "us": 1e-6}
-
-
-def _is_number(cell: str) -> bool:
-    try:
-        float(cell)
-    except ValueError:
-        return False
-    return True
 
 
 def _blank(cells: Sequence[str]) -> bool:
@@ -154,7 +147,7 @@ def _read_vicon(path: Path, rows: list[list[str]], text: str, cfg: IngestConfig)
             path, "the Trajectories section is cut short: expected rate, labels, axes and units lines before the data"
         )
     rate_cells = [c.strip() for c in rows[s + 1] if c.strip()]
-    file_rate = float(rate_cells[0]) if rate_cells and _is_number(rate_cells[0]) else None
+    file_rate = float(rate_cells[0]) if rate_cells and is_number(rate_cells[0]) else None
     if file_rate is None:
         warnings.append("no frame rate on the line after 'Trajectories'")
     elif not (math.isfinite(file_rate) and file_rate > 0):
@@ -411,7 +404,7 @@ def read(path: Path, cfg: IngestConfig) -> Capture:
         return _read_vicon(path, rows, text, cfg)
     header = [c.strip() for c in rows[first]]
     nonblank = [c for c in header if c]
-    if nonblank and sum(_is_number(c) for c in nonblank) > len(nonblank) / 2:
+    if nonblank and sum(is_number(c) for c in nonblank) > len(nonblank) / 2:
         raise CaptureFormatError(path, f"no header line (the first line holds numbers, so its columns have no names); {EXPECTED}")
     if _ktk_columns(header) and header[0].lower() == "time":
         return _read_ktk(path, header, rows, first, text, cfg)

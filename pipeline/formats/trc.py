@@ -21,7 +21,7 @@ from pipeline.formats._common import (
     finite_or_nan,
     grid_time,
     marker_capture,
-    parse_numeric,
+    marker_table,
     parse_unit,
     rate_from_time,
     read_text,
@@ -138,39 +138,9 @@ def read(path: Path, cfg: IngestConfig) -> Capture:
     else:
         warnings.append("no 'X1 Y1 Z1 ...' line after the marker names; data read from line 5")
 
-    rows: list[list[str]] = []
-    raw_counts: list[int] = []
-    line_nos: list[int] = []
-    for i in range(start, len(lines)):
-        line = lines[i]
-        if not line.strip(" \t,\r"):
-            continue
-        cells = split_cells(line, delim)
-        raw_counts.append(len(cells))
-        while cells and not cells[-1].strip():
-            cells.pop()
-        rows.append(cells)
-        line_nos.append(i + 1)
-    # A file cut mid-line ends without a newline and with a shorter last row (than the row before, or
-    # than the names line implies): drop that partial row.
-    ref = raw_counts[-2] if len(rows) >= 2 else 2 + 3 * len(names)
-    if rows and not text.endswith(("\n", "\r")) and raw_counts[-1] < ref:
-        warnings.append(f"last line ({line_nos[-1]}) is incomplete (file truncated?); dropped")
-        rows.pop()
-        line_nos.pop()
-    if not rows:
-        raise CaptureFormatError(path, "no data rows after the TRC header")
-
-    widest = max(len(r) for r in rows)
-    n_data = max(0, -(-(widest - 2) // 3))
-    n_markers = max(len(names), n_data)
-    if n_data > len(names):
-        warnings.append(f"data rows hold {n_data} markers but the names line lists {len(names)}; extra ones unnamed")
-    names = list(names) + [""] * (n_markers - len(names))
-    if n_markers == 0:
-        raise CaptureFormatError(path, "the TRC file names no markers and its rows hold no coordinates")
-
-    table = parse_numeric(rows, 2 + 3 * n_markers, path, line_nos)
+    names, table = marker_table(path, text, lines, start, lambda line: split_cells(line, delim), names, 2, "TRC",
+                                "the names line", warnings)
+    n_markers = len(names)
     n_frames = table.shape[0]
     raw = finite_or_nan(table[:, 2:].reshape(n_frames, n_markers, 3))
     time_col = table[:, 1]

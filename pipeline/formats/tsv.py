@@ -17,8 +17,9 @@ from pipeline.formats._common import (
     choose_up,
     finite_or_nan,
     grid_time,
+    is_number,
     marker_capture,
-    parse_numeric,
+    marker_table,
     rate_from_time,
     read_text,
     resolve_rate,
@@ -102,7 +103,7 @@ def read(path: Path, cfg: IngestConfig) -> Capture:
         if key.upper() in HEADER_KEYS or (key.isupper() and key.replace("_", "").isalnum()):
             header[key.upper()] = [c.strip() for c in cells[1:]]
             continue
-        if key and _is_number(key):
+        if key and is_number(key):
             start = i  # an older export: the data begin right after the header
             break
         if not line.strip():
@@ -114,45 +115,16 @@ def read(path: Path, cfg: IngestConfig) -> Capture:
     included = (header.get("DATA_INCLUDED") or ["3D"])[0].upper()
     if included != "3D":
         raise CaptureFormatError(path, f"DATA_INCLUDED is {included!r}: only 3D marker exports are read")
-    names = [n for n in header.get("MARKER_NAMES", [])]
+    names = list(header.get("MARKER_NAMES", []))
     while names and not names[-1]:
         names.pop()
     first = 2 if col_heads is not None else 0
     if not names and col_heads is not None:
         names = [h.rsplit(" ", 1)[0] for h in col_heads[first::3] if h]
 
-    rows: list[list[str]] = []
-    line_nos: list[int] = []
-    raw_counts: list[int] = []
-    for i in range(start, len(lines)):
-        line = lines[i]
-        if not line.strip(" \t\r"):
-            continue
-        cells = line.split("\t")
-        raw_counts.append(len(cells))
-        while cells and not cells[-1].strip():
-            cells.pop()
-        rows.append(cells)
-        line_nos.append(i + 1)
-    ref = raw_counts[-2] if len(rows) >= 2 else first + 3 * len(names)
-    if rows and not text.endswith(("\n", "\r")) and raw_counts[-1] < ref:
-        warnings.append(f"last line ({line_nos[-1]}) is incomplete (file truncated?); dropped")
-        rows.pop()
-        line_nos.pop()
-    if not rows:
-        raise CaptureFormatError(path, "no data rows after the TSV header")
-
-    widest = max(len(r) for r in rows)
-    n_data = max(0, -(-(widest - first) // 3))
-    n_markers = max(len(names), n_data)
-    if n_data > len(names):
-        warnings.append(f"data rows hold {n_data} markers but MARKER_NAMES lists {len(names)}; extra ones unnamed")
-    names = list(names) + [""] * (n_markers - len(names))
-    if n_markers == 0:
-        raise CaptureFormatError(path, "the TSV file names no markers and its rows hold no coordinates")
-
-    width = first + 3 * n_markers
-    table = parse_numeric(rows, width, path, line_nos)
+    names, table = marker_table(path, text, lines, start, lambda line: line.split("\t"), names, first, "TSV",
+                                "MARKER_NAMES", warnings)
+    n_markers = len(names)
     n_frames = table.shape[0]
     raw = finite_or_nan(table[:, first:].reshape(n_frames, n_markers, 3))
     at_origin = (raw == 0.0).all(axis=2)
@@ -200,10 +172,3 @@ def read(path: Path, cfg: IngestConfig) -> Capture:
         time_s=time_s, extra=extra, warnings=warnings,
     )
 
-
-def _is_number(cell: str) -> bool:
-    try:
-        float(cell)
-    except ValueError:
-        return False
-    return True
