@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import math
 import weakref
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -376,6 +377,21 @@ class ArmSensors:
         if self._elbow is not None:
             out["elbow"] = self._point(self._elbow)
         return out
+
+    @contextmanager
+    def torso_still(self) -> Iterator[None]:
+        """Within it, the torso does not move (only this arm does, as in the planner), so the torso-fixed
+        frame is read once instead of at every :meth:`sense`."""
+        frame = self._frame
+        if frame is None:
+            yield
+            return
+        M = frame()
+        self._frame = lambda: M
+        try:
+            yield
+        finally:
+            self._frame = frame
 
     def sense(self) -> tuple[np.ndarray, np.ndarray, float]:
         """The current ``(end point (3,) m, hand frame (3, 3), swivel rad or NaN)`` in the world frame.

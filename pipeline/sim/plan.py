@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -174,6 +175,31 @@ def plan_arm(
     jac_cache: list = [None, None, {}]
     q = np.clip(np.asarray(q_start, dtype=np.float64), arm.lower, arm.upper)
     gain = 0.5 * L
+    with sensors.torso_still() if sensors is not None else nullcontext():
+        Q, steps = _plan_samples(character, provider, arm, sensors, grid, ref, rot_ref, sw_ref, q, gain, tol, g_floor,
+                                 mid, inv_half2, plan, loop, end_point, jac_cache)
+    Q, smoothed = zero_phase_lowpass(Q, rate, plan.cutoff_hz, PATH_FILTER_ORDER)
+    if smoothed:
+        Q = np.clip(Q, arm.lower, arm.upper)
+    err = np.array([math.sqrt(float(((end_point(qq) - p) ** 2).sum())) for qq, p in zip(Q, ref, strict=True)])
+    if sensors is None:
+        return JointPath(side, grid, Q, err, steps)
+    rot_err, sw_err = np.full(n, np.nan), np.full(n, np.nan)
+    for i, qq in enumerate(Q):
+        fast.set_arm_positions(side, qq)
+        _, R, sw = sensors.sense()
+        if rot_ref is not None and not np.isnan(rot_ref[i, 0, 0]):
+            rot_err[i] = math.degrees(float(np.linalg.norm(rotation_error(rot_ref[i], R))))
+        if sw_ref is not None:
+            sw_err[i] = abs(math.degrees(wrap(sw_ref[i] - sw)))
+    return JointPath(side, grid, Q, err, steps, rot_err if rot_ref is not None else np.empty(0),
+                     sw_err if sw_ref is not None else np.empty(0))
+
+
+def _plan_samples(character, provider, arm, sensors, grid, ref, rot_ref, sw_ref, q, gain, tol, g_floor, mid, inv_half2,
+                  plan, loop, end_point, jac_cache):
+    """The samples' loop of :func:`plan_arm`, from posture ``q``: ``(Q (n, n_arm) rad, provider steps)``."""
+    n = len(grid)
     Q = np.empty((n, arm.n))
     steps = 0
     for i in range(n):
@@ -213,22 +239,7 @@ def plan_arm(
                 gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / dq
             q, s = q_new, s_new
         Q[i] = q
-    Q, smoothed = zero_phase_lowpass(Q, rate, plan.cutoff_hz, PATH_FILTER_ORDER)
-    if smoothed:
-        Q = np.clip(Q, arm.lower, arm.upper)
-    err = np.array([math.sqrt(float(((end_point(qq) - p) ** 2).sum())) for qq, p in zip(Q, ref, strict=True)])
-    if sensors is None:
-        return JointPath(side, grid, Q, err, steps)
-    rot_err, sw_err = np.full(n, np.nan), np.full(n, np.nan)
-    for i, qq in enumerate(Q):
-        fast.set_arm_positions(side, qq)
-        _, R, sw = sensors.sense()
-        if rot_ref is not None and not np.isnan(rot_ref[i, 0, 0]):
-            rot_err[i] = math.degrees(float(np.linalg.norm(rotation_error(rot_ref[i], R))))
-        if sw_ref is not None:
-            sw_err[i] = abs(math.degrees(wrap(sw_ref[i] - sw)))
-    return JointPath(side, grid, Q, err, steps, rot_err if rot_ref is not None else np.empty(0),
-                     sw_err if sw_ref is not None else np.empty(0))
+    return Q, steps
 
 
 def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, cache, iters):
