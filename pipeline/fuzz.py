@@ -107,7 +107,7 @@ def default_seeds(full: bool = False, shared: Path | None = None) -> list[Seed]:
 
     seeds: list[Seed] = []
     # The bundled samples, and the fixtures of the formats no sample covers (data/fixtures).
-    for p in sorted(SAMPLES.iterdir()) + sorted(FIXTURES.iterdir()):
+    for p in sorted(SAMPLES.iterdir()) + (sorted(FIXTURES.iterdir()) if FIXTURES.is_dir() else []):
         fmt = p.suffix.lower().lstrip(".")
         if fmt not in FORMATS:
             continue
