@@ -282,7 +282,7 @@ class PlanConfig(Section):
     every: int = key(2, "Kinematic ticks per sample of the planned path (2: 50 Hz at the default 100 Hz ticks), "
                         "which the body follows as a cubic spline: the path is low-passed at cutoff_hz anyway, and "
                         "planning at half the rate halves the DSMC's planning with the bundled samples' wrist errors "
-                        "within 0.06 percentage points.", Rule(lambda v: 1 <= v <= 10, "must be in [1, 10]"))
+                        "within 0.11 percentage point.", Rule(lambda v: 1 <= v <= 10, "must be in [1, 10]"))
     tol_rel: float = key(0.001, "A sample is reached within this fraction of the arm length.",
                          between(0.0, 0.5, "(fraction of the arm length)", open_lo=True))
     posture_k: float = key(0.1, "Pull towards the middle of the joint ranges before each sample, as a fraction of a "

@@ -264,7 +264,6 @@ def track(
     )
 
 
-
 def _poses(T: np.ndarray) -> np.ndarray:
     """``(B, 4, 4)`` transforms -> ``(B, 7)`` [x, y, z, qx, qy, qz, qw]."""
     from scipy.spatial.transform import Rotation

@@ -11,11 +11,12 @@ baseline), the same step law — runs first on the character's kinematics, as on
 it senses the end point of the posture it commands (forward kinematics; no Jacobian for the DSMC), and
 iterates on each sample of the target path (the via-points joined by straight lines, at the kinematic
 rate, every ``track.plan.every`` ticks) until it is within ``track.plan.tol_rel`` of the arm length. A
-small pull towards the middle of the joint ranges before each sample (``track.plan.posture_k``, the H(q) of the baseline's null-space
-term, dsmc.md 2.7) keeps the redundant arm away from its limits; the provider's next steps take back
-whatever it moves the end point, so what remains of it lies in the null space (a sample with both a
-hand orientation and a swivel target gets no pull: those tasks leave no redundancy to resolve). The joint path is
-smoothed (the zero-phase low-pass of pipeline/signal_filters.py, ``track.plan_cutoff_hz``), because the map's answers carry a little
+small pull towards the middle of the joint ranges before each sample (``track.plan.posture_k``, the H(q)
+of the baseline's null-space term, dsmc.md 2.7) keeps the redundant arm away from its limits; the
+provider's next steps take back whatever it moves the end point, so what remains of it lies in the null
+space (a sample with both a hand orientation and a swivel target gets no pull: those tasks leave no
+redundancy to resolve). The joint path is smoothed (the zero-phase low-pass of
+pipeline/signal_filters.py, ``track.plan.cutoff_hz``), because the map's answers carry a little
 null-space noise from step to step, and the simulated body follows it with computed torques::
 
     tau = M(q) (qdd_d + Kd (qd_d - qd) + Kp (q_d - q) + Ki int (q_d - q)) + h(q, qd)
@@ -175,71 +176,63 @@ def plan_arm(
     jac_cache: list = [None, None, {}]
     q = np.clip(np.asarray(q_start, dtype=np.float64), arm.lower, arm.upper)
     gain = 0.5 * L
-    with sensors.torso_still() if sensors is not None else nullcontext():
-        Q, steps = _plan_samples(character, provider, arm, sensors, grid, ref, rot_ref, sw_ref, q, gain, tol, g_floor,
-                                 mid, inv_half2, plan, loop, end_point, jac_cache)
-    Q, smoothed = zero_phase_lowpass(Q, rate, plan.cutoff_hz, PATH_FILTER_ORDER)
-    if smoothed:
-        Q = np.clip(Q, arm.lower, arm.upper)
-    err = np.array([math.sqrt(float(((end_point(qq) - p) ** 2).sum())) for qq, p in zip(Q, ref, strict=True)])
-    if sensors is None:
-        return JointPath(side, grid, Q, err, steps)
-    rot_err, sw_err = np.full(n, np.nan), np.full(n, np.nan)
-    for i, qq in enumerate(Q):
-        fast.set_arm_positions(side, qq)
-        _, R, sw = sensors.sense()
-        if rot_ref is not None and not np.isnan(rot_ref[i, 0, 0]):
-            rot_err[i] = math.degrees(float(np.linalg.norm(rotation_error(rot_ref[i], R))))
-        if sw_ref is not None:
-            sw_err[i] = abs(math.degrees(wrap(sw_ref[i] - sw)))
-    return JointPath(side, grid, Q, err, steps, rot_err if rot_ref is not None else np.empty(0),
-                     sw_err if sw_ref is not None else np.empty(0))
-
-
-def _plan_samples(character, provider, arm, sensors, grid, ref, rot_ref, sw_ref, q, gain, tol, g_floor, mid, inv_half2,
-                  plan, loop, end_point, jac_cache):
-    """The samples' loop of :func:`plan_arm`, from posture ``q``: ``(Q (n, n_arm) rad, provider steps)``."""
-    n = len(grid)
     Q = np.empty((n, arm.n))
     steps = 0
-    for i in range(n):
-        R_t = None if rot_ref is None or np.isnan(rot_ref[i, 0, 0]) else rot_ref[i]
-        sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
-        if plan.posture_k > 0.0 and i > 0 and (R_t is None or sw_t is None):
-            # The pull resolves the redundancy that the tasks leave; with both lower tasks the 7-DoF arm
-            # has none left, and the pull would only be undone by them.
-            grad = -2.0 * (q - mid) * inv_half2
-            q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), arm.lower, arm.upper)
-        s = end_point(q)
-        if R_t is not None or sw_t is not None:
-            # The start posture (inverse kinematics of the first target) ignores the lower tasks: the first
-            # sample may take longer to meet them, so that the path does not begin with a swing.
-            iters = plan.iters * (FIRST_SAMPLE_ITERS_FACTOR if i == 0 else 1)
-            q, gain, k = _prioritised(character, provider, sensors, q, s, ref[i], R_t, sw_t, gain, tol, g_floor,
-                                      plan, loop, jac_cache, iters)
-            steps += k
+    # Only this arm moves while it is planned: the torso-fixed frame the sensors read is read once.
+    with sensors.torso_still() if sensors is not None else nullcontext():
+        for i in range(n):
+            R_t = None if rot_ref is None or np.isnan(rot_ref[i, 0, 0]) else rot_ref[i]
+            sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
+            if plan.posture_k > 0.0 and i > 0 and (R_t is None or sw_t is None):
+                # The pull resolves the redundancy that the tasks leave; with both lower tasks the 7-DoF arm
+                # has none left, and the pull would only be undone by them.
+                grad = -2.0 * (q - mid) * inv_half2
+                q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), arm.lower, arm.upper)
+            s = end_point(q)
+            if R_t is not None or sw_t is not None:
+                # The start posture (inverse kinematics of the first target) ignores the lower tasks: the first
+                # sample may take longer to meet them, so that the path does not begin with a swing.
+                iters = plan.iters * (FIRST_SAMPLE_ITERS_FACTOR if i == 0 else 1)
+                q, gain, k = _prioritised(character, provider, sensors, q, s, ref[i], R_t, sw_t, gain, tol, g_floor,
+                                          plan, loop, jac_cache, iters)
+                steps += k
+                Q[i] = q
+                continue
+            for _ in range(plan.iters):
+                e = ref[i] - s
+                r = math.sqrt(e @ e)
+                if r <= tol:
+                    break
+                u, g = provider.direction(character, arm, q, e / r)
+                steps += 1
+                nu = math.sqrt(u @ u)
+                if nu < 1e-12:
+                    break
+                eta = min(loop.eta_max, r / max(g if g is not None else gain, g_floor))
+                q_new = np.clip(q + (eta / nu) * u, arm.lower, arm.upper)
+                s_new = end_point(q_new)
+                dq = math.sqrt(float((q_new - q) @ (q_new - q)))
+                if g is None and dq > 1e-9:
+                    # The step law's online gain estimate (dsmc.md 2.2 step 5), from the motion just sensed.
+                    gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / dq
+                q, s = q_new, s_new
             Q[i] = q
-            continue
-        for _ in range(plan.iters):
-            e = ref[i] - s
-            r = math.sqrt(e @ e)
-            if r <= tol:
-                break
-            u, g = provider.direction(character, arm, q, e / r)
-            steps += 1
-            nu = math.sqrt(u @ u)
-            if nu < 1e-12:
-                break
-            eta = min(loop.eta_max, r / max(g if g is not None else gain, g_floor))
-            q_new = np.clip(q + (eta / nu) * u, arm.lower, arm.upper)
-            s_new = end_point(q_new)
-            dq = math.sqrt(float((q_new - q) @ (q_new - q)))
-            if g is None and dq > 1e-9:
-                # The step law's online gain estimate (dsmc.md 2.2 step 5), from the motion just sensed.
-                gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / dq
-            q, s = q_new, s_new
-        Q[i] = q
-    return Q, steps
+        Q, smoothed = zero_phase_lowpass(Q, rate, plan.cutoff_hz, PATH_FILTER_ORDER)
+        if smoothed:
+            Q = np.clip(Q, arm.lower, arm.upper)
+        err = np.array([math.sqrt(float(((end_point(qq) - p) ** 2).sum())) for qq, p in zip(Q, ref, strict=True)])
+        if sensors is None:
+            return JointPath(side, grid, Q, err, steps)
+        rot_err, sw_err = np.full(n, np.nan), np.full(n, np.nan)
+        for i, qq in enumerate(Q):
+            fast.set_arm_positions(side, qq)
+            _, R, sw = sensors.sense()
+            if rot_ref is not None and not np.isnan(rot_ref[i, 0, 0]):
+                rot_err[i] = math.degrees(float(np.linalg.norm(rotation_error(rot_ref[i], R))))
+            if sw_ref is not None:
+                sw_err[i] = abs(math.degrees(wrap(sw_ref[i] - sw)))
+    return JointPath(side, grid, Q, err, steps, rot_err if rot_ref is not None else np.empty(0),
+                     sw_err if sw_ref is not None else np.empty(0))
 
 
 def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, cache, iters):
