@@ -60,6 +60,7 @@ track:  # Stage 5: the simulation and the control loops shared by the DSMC and t
   plan:  # The planned loop (``track.loop = planned``, pipeline/sim/plan.py): the outer loop run ahead on the kinematics.
     iters: 10  # Most outer-loop steps per sample of the target path.
     every: 2  # Kinematic ticks per sample of the planned path (2: 50 Hz at the default 100 Hz ticks), which the body follows as a cubic spline: the path is low-passed at cutoff_hz anyway, and planning at half the rate halves the DSMC's planning with the bundled samples' wrist errors within 0.11 percentage point.
+    warm_start: 0.8  # Each sample starts from the last sample's posture moved on by this share of the last sample's joint step, where that brings the hand closer to the new target (0 disables it): fewer map queries per sample.
     tol_rel: 0.001  # A sample is reached within this fraction of the arm length.
     posture_k: 0.1  # Pull towards the middle of the joint ranges before each sample, as a fraction of a radian (0 disables it).
     cutoff_hz: 12.0  # Zero-phase low-pass cutoff of the joint path, Hz (0 disables it).

@@ -283,6 +283,9 @@ class PlanConfig(Section):
                         "which the body follows as a cubic spline: the path is low-passed at cutoff_hz anyway, and "
                         "planning at half the rate halves the DSMC's planning with the bundled samples' wrist errors "
                         "within 0.11 percentage point.", Rule(lambda v: 1 <= v <= 10, "must be in [1, 10]"))
+    warm_start: float = key(0.8, "Each sample starts from the last sample's posture moved on by this share of the "
+                                 "last sample's joint step, where that brings the hand closer to the new target "
+                                 "(0 disables it): fewer map queries per sample.", between(0.0, 1.0))
     tol_rel: float = key(0.001, "A sample is reached within this fraction of the arm length.",
                          between(0.0, 0.5, "(fraction of the arm length)", open_lo=True))
     posture_k: float = key(0.1, "Pull towards the middle of the joint ranges before each sample, as a fraction of a "

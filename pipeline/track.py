@@ -189,7 +189,7 @@ def track(
         ch.set_positions(q)
         ch.set_velocities(np.zeros(ch.n_dofs))
         ctl: Controller | PathFollower = PathFollower(
-            ch, paths, t0, n_steps, bandwidth_hz=tk.bandwidth_hz, kin_every=tc.kin_every,
+            ch, paths, t0, n_steps, bandwidth_hz=tk.bandwidth_hz,
             max_joint_velocity=tc.max_joint_velocity, body=trunk)
     else:
         ctl = Controller(ch, provider, tk, tc.pid, kin_every=tc.kin_every, max_joint_velocity=tc.max_joint_velocity)

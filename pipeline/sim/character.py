@@ -125,7 +125,7 @@ class FastHandle:
     """
 
     __slots__ = ("positions", "velocities", "set_forces", "step", "mass_matrix", "coriolis_gravity",
-                 "gravity_forces", "_set_positions", "_arm_dofs", "_end_frames", "_torso", "_torso_R", "_torso_t")
+                 "gravity_forces", "_set_positions", "_set_accelerations", "_inverse_dynamics", "_forces", "_arm_dofs", "_end_frames", "_torso", "_torso_R", "_torso_t")
 
     def __init__(self, skeleton: Any, world: Any, arm_dofs: dict[str, list[int]], end_frames: dict[str, Any],
                  torso: Any = None, torso_neutral: np.ndarray | None = None):
@@ -137,6 +137,9 @@ class FastHandle:
         self.coriolis_gravity = skeleton.getCoriolisAndGravityForces
         self.gravity_forces = skeleton.getGravityForces
         self._set_positions = skeleton.setPositions
+        self._set_accelerations = skeleton.setAccelerations
+        self._inverse_dynamics = skeleton.computeInverseDynamics
+        self._forces = skeleton.getForces
         self._arm_dofs = arm_dofs
         self._end_frames = end_frames
         # A torso that can move (a waist, a free root): end points are read in the torso-fixed frame, as
@@ -145,6 +148,18 @@ class FastHandle:
         Tn = np.eye(4) if torso_neutral is None else np.asarray(torso_neutral, dtype=np.float64)
         self._torso_R = None if np.array_equal(Tn[:3, :3], np.eye(3)) else Tn[:3, :3].copy()
         self._torso_t = Tn[:3, 3].copy()
+
+    def inverse_dynamics(self, acc: np.ndarray) -> np.ndarray:
+        """``(n_dofs,)`` N·m, ``M(q) acc + c(q, qd) + g(q)`` for accelerations ``acc`` ``(n_dofs,)`` rad/s^2 at the
+        current state: DART's recursive Newton-Euler pass (springs, damping and external forces left out).
+
+        Why not ``mass_matrix() @ acc + coriolis_gravity()``: after a step DART rebuilds the whole mass
+        matrix (about 0.25 ms at 60 DoF, three times the step) and the Coriolis terms (27 us), where one
+        recursive pass takes 10 us. It sets the skeleton's accelerations and joint forces (the next
+        ``set_forces`` and ``step`` replace both)."""
+        self._set_accelerations(acc)
+        self._inverse_dynamics(False, False, False)
+        return self._forces()
 
     def set_arm_positions(self, side: str, q_arm: np.ndarray) -> None:
         """Set one arm's ``(n_arm,)`` coordinates, rad, in the arm's DoF order; the other DoFs keep theirs."""
@@ -550,6 +565,18 @@ class Character:
     def set_velocities(self, qd: np.ndarray) -> None:
         """Set all ``(n_dofs,)`` generalized velocities."""
         self.skeleton.setVelocities(self._vec(qd, self.n_dofs, "qd"))
+
+    def inverse_dynamics(self, acc: np.ndarray) -> np.ndarray:
+        """``(n_dofs,)`` N·m, ``M(q) acc + c(q, qd) + g(q)`` for accelerations ``acc`` ``(n_dofs,)`` rad/s^2 at the
+        current state: DART's recursive Newton-Euler pass (springs, damping and external forces left out).
+
+        Why not ``mass_matrix() @ acc + coriolis_gravity()``: after a step DART rebuilds the whole mass
+        matrix (about 0.25 ms at 60 DoF, three times the step) and the Coriolis terms (27 us), where one
+        recursive pass takes 10 us. It sets the skeleton's accelerations and joint forces (the next
+        ``set_forces`` and ``step`` replace both)."""
+        self._set_accelerations(acc)
+        self._inverse_dynamics(False, False, False)
+        return self._forces()
 
     def set_arm_positions(self, side: str, q_arm: np.ndarray) -> None:
         """Set one arm's ``(n_arm,)`` coordinates, rad; the other DoFs keep theirs."""

@@ -22,8 +22,8 @@ null-space noise from step to step, and the simulated body follows it with compu
     tau = M(q) (qdd_d + Kd (qd_d - qd) + Kp (q_d - q) + Ki int (q_d - q)) + h(q, qd)
 
 within the torque limits (a saturated joint's coupling accounted for, :func:`saturated_torques`), where M and h
-are DART's mass matrix (refreshed at the kinematic rate)
-and Coriolis and gravity forces (the arm block: the fingers are passive springs): the feed-forward a
+are DART's mass matrix and Coriolis and gravity forces, in one recursive Newton-Euler pass per step
+(the fingers' accelerations zero: they are passive springs): the feed-forward a
 motor system gets from its internal model of the body. The gains put a triple pole at ``2 pi track.tracking.bandwidth_hz``
 (the PID's law per unit inertia, :func:`pipeline.sim.control.triple_pole_gains`).
 
@@ -104,6 +104,41 @@ class JointPath:
         held = np.clip(t, self.times[0], self.times[-1])
         inside = ((t >= self.times[0]) & (t <= self.times[-1]))[:, None]
         return sp(held), np.where(inside, sp(held, 1), 0.0), np.where(inside, sp(held, 2), 0.0)
+
+
+SENSED_SCALE_RANGE = (0.3, 3.0)
+"""The sensed rescaling of a step (:func:`_sensed_rescale`) lengthens or shortens it at most this much."""
+SENSED_SCALE_DEADBAND = 0.2
+"""... and only where the sensed scale differs from 1 by more than this (a near-right step stays as it was)."""
+
+
+def _sensed_rescale(fast, arm, e: np.ndarray, moved: np.ndarray, q_from: np.ndarray, step: np.ndarray,
+                    target: np.ndarray, s_new: np.ndarray, read):
+    """The step law's gain, measured on the step just taken and used at once (dsmc.md 2.2 step 5's online
+    estimate, for this one step): where the end point moved ``moved`` ``(3,)`` m for the error ``e`` ``(3,)`` m
+    it was asked to correct, the length along it that fits best is ``a = e . moved / |moved|^2`` times
+    the step's. The posture ``q_from + a step`` ``(n_arm,)`` rad is sensed (``read()`` returns what the arm
+    senses where it is, the end point first) and kept if it is closer to ``target`` than ``s_new``, the end
+    point after the step: then ``(q, read())``, else None, and the arm is put back at ``q_from + step``.
+
+    The map's gain (or the online estimate) is that of a neighbourhood of explored postures and is often
+    off by half or twice for this posture and direction: the correction takes a sensing instead of the
+    one or two map queries that would otherwise take back an over- or undershoot.
+    """
+    dd = float(moved @ moved)
+    if dd < 1e-18:
+        return None
+    a = float(e @ moved) / dd
+    if a <= 0.0 or abs(a - 1.0) < SENSED_SCALE_DEADBAND:
+        return None
+    q_c = np.clip(q_from + min(max(a, SENSED_SCALE_RANGE[0]), SENSED_SCALE_RANGE[1]) * step, arm.lower, arm.upper)
+    fast.set_arm_positions(arm.side, q_c)
+    sensed = read()
+    d = target - sensed[0]
+    if float(d @ d) < float((target - s_new) @ (target - s_new)):
+        return q_c, sensed
+    fast.set_arm_positions(arm.side, np.clip(q_from + step, arm.lower, arm.upper))
+    return None
 
 
 def plan_arm(
@@ -189,6 +224,15 @@ def plan_arm(
                 grad = -2.0 * (q - mid) * inv_half2
                 q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), arm.lower, arm.upper)
             s = end_point(q)
+            if plan.warm_start > 0.0 and i >= 2:
+                # The last sample's step, once more (a share of it): the path's motion goes on from sample to
+                # sample, and the first map query then starts from a few millimetres instead of the step.
+                q_ws = np.clip(q + plan.warm_start * (Q[i - 1] - Q[i - 2]), arm.lower, arm.upper)
+                s_ws = end_point(q_ws)
+                if float((ref[i] - s_ws) @ (ref[i] - s_ws)) < float((ref[i] - s) @ (ref[i] - s)):
+                    q, s = q_ws, s_ws
+                else:
+                    fast.set_arm_positions(side, q)
             if R_t is not None or sw_t is not None:
                 # The start posture (inverse kinematics of the first target) ignores the lower tasks: the first
                 # sample may take longer to meet them, so that the path does not begin with a swing.
@@ -211,6 +255,10 @@ def plan_arm(
                 eta = min(loop.eta_max, r / max(g if g is not None else gain, g_floor))
                 q_new = np.clip(q + (eta / nu) * u, arm.lower, arm.upper)
                 s_new = end_point(q_new)
+                better = _sensed_rescale(fast, arm, e, s_new - s, q, q_new - q, ref[i], s_new,
+                                         lambda: (fast.end_point(side),))
+                if better is not None:
+                    q_new, s_new = better[0], better[1][0]
                 dq = math.sqrt(float((q_new - q) @ (q_new - q)))
                 if g is None and dq > 1e-9:
                     # The step law's online gain estimate (dsmc.md 2.2 step 5), from the motion just sensed.
@@ -294,6 +342,10 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
         q_new = np.clip(q + dq1 + dq2, arm.lower, arm.upper)
         fast.set_arm_positions(arm.side, q_new)
         s_new, R, sw = sensors.sense()  # the end point with the hand frame and swivel, in one reading
+        if r > tol:
+            better = _sensed_rescale(fast, arm, e, s_new - s, q + dq2, dq1, target, s_new, sensors.sense)
+            if better is not None:
+                q_new, (s_new, R, sw) = better
         n1 = math.sqrt(float(dq1 @ dq1))
         if g is None and n1 > 1e-9:
             # The online gain from the primary's share of the step: the lower tasks' moves lie in its null space.
@@ -384,7 +436,7 @@ class PathFollower:
 
     def __init__(
         self, character: Character, paths: Mapping[str, JointPath], t0: float, n_steps: int, *,
-        bandwidth_hz: float, kin_every: int, max_joint_velocity: float,
+        bandwidth_hz: float, max_joint_velocity: float,
         body: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
     ):
         self.ch = character
@@ -414,12 +466,11 @@ class PathFollower:
         self._tau_max = np.concatenate(tau_max)
         w = 2.0 * math.pi * bandwidth_hz
         self._kp, self._kd, self._ki = triple_pole_gains(1.0, bandwidth_hz)  # per unit inertia: M(q) scales them
-        # Anti-windup: the integral may ask for at most this much acceleration (rad/s^2).
-        self._i_max = w * w
+        # Anti-windup: the integral (rad·s) may ask for at most w^2 rad/s^2 of acceleration.
+        self._i_bound = w * w / self._ki
         self._integral = np.zeros(len(self.dofs))
         self._ix = np.ix_(self.dofs, self.dofs)
-        self._m_every = max(1, int(kin_every))
-        self._m = np.zeros((len(self.dofs), len(self.dofs)))
+        self._acc = np.zeros(character.n_dofs)
         self.tau = np.zeros(character.n_dofs)
         self.k = 0
 
@@ -433,13 +484,16 @@ class PathFollower:
         e = self._q_d[k] - q_all[dofs]
         ed = self._qd_d[k] - qd_all[dofs]
         self._integral += e * ch.dt
-        np.clip(self._integral, -self._i_max / self._ki, self._i_max / self._ki, out=self._integral)
+        np.minimum(self._integral, self._i_bound, out=self._integral)
+        np.maximum(self._integral, -self._i_bound, out=self._integral)
         acc = self._qdd_d[k] + self._kd * ed + self._kp * e + self._ki * self._integral
-        if k % self._m_every == 0:
-            # DART rebuilds the whole body's mass matrix after every step (0.13 ms at 54 DoF, three times
-            # the step itself); the arm block changes little in one kinematic tick, so it is refreshed per tick.
-            self._m = fast.mass_matrix()[self._ix]
-        tau_a = saturated_torques(self._m, acc, fast.coriolis_gravity()[dofs], self._tau_max)
+        # One recursive Newton-Euler pass gives M acc + h for the driven joints (the others' accelerations
+        # zero: the fingers are passive springs); the mass matrix is built only where a joint saturates.
+        self._acc[dofs] = acc
+        tau_a = fast.inverse_dynamics(self._acc)[dofs]
+        if (np.abs(tau_a) > self._tau_max).any():
+            m = fast.mass_matrix()[self._ix]
+            tau_a = saturated_torques(m, acc, tau_a - m @ acc, self._tau_max)
         tau = np.zeros(ch.n_dofs)
         tau[dofs] = tau_a
         self.tau = tau
