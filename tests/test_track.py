@@ -143,6 +143,39 @@ def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper):
 
 
 @pytest.mark.parametrize("method", ["dsmc", "jacobian"])
+def test_warm_start_and_sensed_rescaling_save_steps_not_accuracy(paper, small_map, method):
+    """The planner's warm start (``track.plan.warm_start``) and its sensed rescaling of each step take fewer
+    provider steps for the same path: without the warm start more, and every sample still within the
+    tolerance where it was reachable."""
+    from pipeline.sim.plan import plan_arm
+
+    tc = Config().track
+    t, p = _fast_circle(paper, "right", duration=1.0)
+    q0 = paper.ik("right", p[0])
+    L = paper.arms["right"].length
+    paths = {}
+    for warm in (0.0, tc.plan.warm_start):
+        plan = dataclasses.replace(tc.plan, warm_start=warm, cutoff_hz=0.0)
+        paths[warm] = plan_arm(paper.clone(), make_provider(method, model=small_map), "right", t[::6], p[::6], q0,
+                               plan, tc.tracking, tc.kin_every)
+    cold, warm = paths[0.0], paths[tc.plan.warm_start]
+    assert tc.plan.warm_start == 0.8 and warm.iterations < 0.95 * cold.iterations, (warm.iterations, cold.iterations)
+    for path in (cold, warm):
+        assert np.median(path.error_m) <= tc.plan.tol_rel * L + 1e-12 and path.error_m.max() < 0.01 * L
+
+
+def test_inverse_dynamics_is_the_mass_matrix_and_coriolis_terms(default):
+    """``fast.inverse_dynamics(acc)`` (one recursive Newton-Euler pass) is ``M acc + c + g`` at a moving state."""
+    ch = default.clone()
+    rng = np.random.default_rng(5)
+    ch.set_positions(ch.positions() + rng.normal(0.0, 0.2, ch.n_dofs) * (ch.speed_watched > 0))
+    ch.set_velocities(rng.normal(0.0, 1.0, ch.n_dofs))
+    acc = rng.normal(0.0, 3.0, ch.n_dofs)
+    want = ch.mass_matrix() @ acc + ch.coriolis_gravity()
+    np.testing.assert_allclose(ch.fast.inverse_dynamics(acc), want, rtol=0, atol=1e-9 * np.abs(want).max())
+
+
+@pytest.mark.parametrize("method", ["dsmc", "jacobian"])
 def test_planned_loop_tracks_a_fast_circle_the_sensory_loop_lags_behind(paper, small_map, method):
     cfg = Config()
     tc = cfg.track
