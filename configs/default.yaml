@@ -17,6 +17,7 @@ ingest:  # How capture files are read into canonical captures.
 landmarks:  # How capture point names map to the shoulder/elbow/wrist/hand landmarks that later stages use.
   preset: auto  # Landmark preset name (see ``dsmc landmarks``), or auto: the first preset that matches.
   mapping: {}  # User mapping, landmark -> point name or 'A+B' (mean of points); it overrides the preset.
+  subject: null  # A file with several performers, told apart by name prefixes (Derrick:RSHO, Viktor:RSHO), gives one capture per performer, <stem>@<subject>; a subject's name here keeps only that one (a file that lacks it fails). null: every performer.
   spike_speed_mps: 10.0  # A one-frame spike (teleporting marker): a sample that leaves both neighbours faster than this, m/s, while they stay close to each other, is made a gap (counted, with a warning).
   freeze_s: 1.0  # A landmark point that stays exactly still for longer than this, s, while the others move, is reported as frozen (a warning; the data are kept).
 

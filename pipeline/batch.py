@@ -4,8 +4,9 @@ The only module that imports dask. Every capture runs in a child process (``pipe
 carries paths and the frozen config, and loads the learned map from the cache the parent filled
 before the fan-out. A child that crashes, or runs past its time limit (``run.time_limit_factor`` x
 the capture's duration + ``run.time_limit_base_s``), is killed and its capture recorded as failed;
-the others go on. Each capture's ``metrics.json`` is written last and records the input's sha256,
-the resolved config's sha256 and the code version, so a rerun skips the captures whose outputs are
+the others go on. A file with several performers is one job per performer. Each capture's
+``metrics.json`` is written last and records the input's sha256 (and subject), the resolved config's
+sha256 and the code version, so a rerun skips the captures whose outputs are
 up to date (``--force`` redoes them) and redoes the rest; every file is written atomically, so a run
 killed at any moment leaves no damaged output. The children run single-threaded numerics, so the
 results do not depend on the executor.
@@ -46,6 +47,7 @@ class Job:
     time_limit_factor: float
     time_limit_base_s: float
     workdir: str
+    subject: str | None = None  # the file's subject this capture is of, where it holds several
 
     def files(self) -> tuple[Path, Path]:
         base = Path(self.workdir) / self.name
@@ -59,7 +61,7 @@ def run_job(job: Job) -> dict[str, Any]:
     progress.unlink(missing_ok=True)
     job_file.write_text(json.dumps({
         "input": job.input, "name": job.name, "out_dir": job.out_dir, "config": job.config, "models": job.models,
-        "debug": job.debug, "progress": str(progress),
+        "debug": job.debug, "progress": str(progress), "subject": job.subject,
     }))
     env = dict(os.environ)
     for k in _THREAD_ENV:
@@ -110,8 +112,8 @@ def run_job(job: Job) -> dict[str, Any]:
     from pipeline.provenance import readable_sha256
     from pipeline.run import write_metrics
 
-    m = {"capture": job.name, "file": job.input, "status": "failed", "error": f"{job.input}: {reason}",
-         "seconds": seconds, "sha256": readable_sha256(job.input)}
+    m = {"capture": job.name, "file": job.input, **({} if job.subject is None else {"subject": job.subject}),
+         "status": "failed", "error": f"{job.input}: {reason}", "seconds": seconds, "sha256": readable_sha256(job.input)}
     write_metrics(Path(job.out_dir) / job.name, m)
     return m
 
@@ -142,9 +144,10 @@ def _kill(proc: subprocess.Popen) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-def up_to_date(folder: Path, input_path: Path, cfg: Config) -> dict[str, Any] | None:
+def up_to_date(folder: Path, input_path: Path, cfg: Config, subject: str | None = None) -> dict[str, Any] | None:
     """The capture's stored ``metrics.json`` when its outputs are complete and were made from these
-    input bytes, this config and this code version; else None."""
+    input bytes, for this subject of the file (``subject``, else ``landmarks.subject``), with this config
+    and this code version; else None."""
     from pipeline import provenance
 
     try:
@@ -153,7 +156,7 @@ def up_to_date(folder: Path, input_path: Path, cfg: Config) -> dict[str, Any] | 
         return None
     if not isinstance(m, dict) or m.get("status") != "ok" or "provenance" not in m:
         return None
-    if m["provenance"] != provenance.record(input_path, cfg):
+    if m["provenance"] != provenance.record(input_path, cfg, subject=subject or cfg.landmarks.subject):
         return None
     needed = ["track.npz", "track.mcap", "targets.json", "plots/thumbnail.png"]
     if cfg.video.enabled:
@@ -193,7 +196,7 @@ def run_batch(
     log_json: str | Path | None = None,
 ) -> BatchResult:
     """Run every input (see the module docstring); returns the per-capture rows in input order."""
-    from pipeline.ingest import expand_inputs
+    from pipeline.ingest import expand_inputs, expand_subjects
     from pipeline.run import (
         _folder_names,
         _Stages,
@@ -211,8 +214,9 @@ def run_batch(
         raise UsageError("--jobs", f"must be at least 1, got {n_jobs}")
     if Path(out_dir).exists() and not Path(out_dir).is_dir():
         raise UsageError("--out", f"{out_dir} exists and is not a folder")
-    files = expand_inputs(inputs)
-    names = _folder_names(files)
+    # A file with several performers is one capture per performer (read here to find them).
+    files = expand_subjects(expand_inputs(inputs), cfg)
+    names = _folder_names([(f, r) for f, r, _ in files], [s for _, _, s in files])
     out = check_out_dir(Path(out_dir).resolve())
     t_all = time.perf_counter()
     log = _Log(log_json)
@@ -232,15 +236,15 @@ def run_batch(
 
     rows: dict[int, dict[str, Any]] = {}
     todo: list[tuple[int, Job]] = []
-    for i, ((path, _), name) in enumerate(zip(files, names, strict=True)):
-        done = None if force else up_to_date(out / name, path, cfg)
+    for i, ((path, _, subject), name) in enumerate(zip(files, names, strict=True)):
+        done = None if force else up_to_date(out / name, path, cfg, subject)
         if done is not None:
             done["skipped"] = True
             rows[i] = done
             log.event("skipped", done)
             continue
         todo.append((i, Job(str(path.resolve()), name, str(out), str(cfg_file), models_dir, debug,
-                            cfg.run.time_limit_factor, cfg.run.time_limit_base_s, str(work))))
+                            cfg.run.time_limit_factor, cfg.run.time_limit_base_s, str(work), subject)))
 
     bar = _Bar(len(files), len(rows), progress)
 

@@ -186,13 +186,10 @@ def _progress(enabled: bool, desc: str):
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from pipeline import ingest, landmarks
-    from pipeline.formats import read_capture
+    from pipeline import ingest
 
     cfg = _config(args)
-    capture = read_capture(Path(args.file), cfg.ingest)
-    lm = landmarks.resolve(capture, cfg.landmarks.preset, cfg.landmarks.mapping, require=False)
-    d = ingest.describe(capture, lm)
+    d = ingest.inspect_file(Path(args.file), cfg)
     if args.json:
         print(json.dumps(d))
     else:

@@ -190,6 +190,10 @@ class LandmarksConfig(Section):
     mapping: Mapping[str, str] = key(
         {}, "User mapping, landmark -> point name or 'A+B' (mean of points); it overrides the preset.",
         Rule(lambda m: all(k in LANDMARKS for k in m), f"has an unknown landmark; valid: {', '.join(LANDMARKS)}"))
+    subject: str | None = key(
+        None, "A file with several performers, told apart by name prefixes (Derrick:RSHO, Viktor:RSHO), gives one "
+              "capture per performer, <stem>@<subject>; a subject's name here keeps only that one (a file that lacks "
+              "it fails). null: every performer.", optional(Rule(lambda v: bool(v.strip()), "must not be empty")))
     spike_speed_mps: float = key(10.0, "A one-frame spike (teleporting marker): a sample that leaves both neighbours "
                                        "faster than this, m/s, while they stay close to each other, is made a gap "
                                        "(counted, with a warning).", above(0.0, "m/s"))

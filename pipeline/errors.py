@@ -37,6 +37,10 @@ class LandmarkError(InputError):
     """A capture lacks the shoulder/elbow/wrist/hand points that later stages need."""
 
 
+class SubjectError(InputError):
+    """A file whose subjects (``Subject:`` name prefixes) cannot be told apart, or that lacks the one asked for."""
+
+
 class SchemaError(InputError):
     """A saved artefact (capture, model) with a missing or unsupported schema version."""
 

@@ -14,7 +14,7 @@ from typing import Any
 from pipeline import landmarks, provenance
 from pipeline.canonical import Capture, write_bytes_atomic
 from pipeline.config import Config
-from pipeline.errors import PipelineError, UsageError
+from pipeline.errors import InputError, PipelineError, SubjectError, UsageError
 from pipeline.formats import READERS, read_capture
 
 
@@ -55,17 +55,71 @@ def expand_inputs(inputs: Sequence[str]) -> list[tuple[Path, Path]]:
     return out
 
 
-def ingest_one(path: Path, cfg: Config) -> tuple[Capture, landmarks.LandmarkMap | None]:
-    """Read one file and check its landmarks (an error when ``ingest.require_landmarks``)."""
+def expand_subjects(files: Iterable[tuple[Path, Path]], cfg: Config) -> list[tuple[Path, Path, str | None]]:
+    """Each input once per capture it gives: ``(file, relative name, subject)``, the subject set for each
+    performer of a file that holds several (``landmarks.subject``: that one alone), else None (the file's
+    own capture). The files are read here to find their subjects; one that fails to read, or whose
+    subjects cannot be told apart, is listed once with None, so that its own job reports the error."""
+    out: list[tuple[Path, Path, str | None]] = []
+    for path, rel in files:
+        try:
+            found = landmarks.subjects(read_capture(path, cfg.ingest), cfg.landmarks)
+            wanted = found.wanted(cfg.landmarks.subject) if found.several else (None,)
+        except Exception:  # whatever it is, the file's own job meets it again and reports it
+            wanted = (None,)
+        out += [(path, rel, s) for s in wanted]
+    return out
+
+
+def ingest_one(path: Path, cfg: Config, subject: str | None = None) -> tuple[Capture, landmarks.LandmarkMap | None]:
+    """Read one file, cut it to ``subject`` (default ``landmarks.subject``; :func:`pipeline.landmarks.pick`)
+    and check its landmarks (an error when ``ingest.require_landmarks``)."""
     capture = read_capture(path, cfg.ingest)
-    lm = landmarks.resolve(
-        capture, cfg.landmarks.preset, cfg.landmarks.mapping, require=cfg.ingest.require_landmarks
-    )
-    return capture, lm
+    found = landmarks.subjects(capture, cfg.landmarks)
+    capture = landmarks.pick(capture, found, subject or cfg.landmarks.subject)
+    return capture, _landmarks(capture, cfg)
 
 
-def describe(capture: Capture, lm: landmarks.LandmarkMap | None) -> dict[str, Any]:
-    """What ``dsmc inspect --json`` prints: the facts a user checks before running the pipeline."""
+def _landmarks(capture: Capture, cfg: Config) -> landmarks.LandmarkMap | None:
+    return landmarks.resolve(capture, cfg.landmarks.preset, cfg.landmarks.mapping,
+                             require=cfg.ingest.require_landmarks)
+
+
+def inspect_file(path: Path, cfg: Config) -> dict[str, Any]:
+    """:func:`describe` of one file for ``dsmc inspect``: the file's own capture (or ``landmarks.subject``'s),
+    and its subjects, each performer with the landmarks it resolves; a file whose subjects cannot be told
+    apart is described all the same, with that problem."""
+    capture = read_capture(path, cfg.ingest)
+    subject = cfg.landmarks.subject
+    lm, listed, problem = None, [], None
+    try:
+        found = landmarks.subjects(capture, cfg.landmarks)
+    except SubjectError as exc:
+        found, problem = None, exc.reason
+    if found is not None:
+        for s in found.names:
+            entry: dict[str, Any] = {"name": s, "points": found.owners.count(s), "performer": s in found.performers}
+            if found.several and s in found.performers:
+                try:
+                    m = landmarks.resolve(landmarks.pick(capture, found, s), cfg.landmarks.preset,
+                                          cfg.landmarks.mapping, require=False)
+                    entry.update(landmark_preset=m and m.preset, landmark_sides=list(m.sides) if m else [])
+                except PipelineError as exc:
+                    entry["error"] = exc.reason if isinstance(exc, InputError) else str(exc)
+            listed.append(entry)
+        if subject is not None or not found.several:
+            capture = landmarks.pick(capture, found, subject)
+            try:
+                lm = landmarks.resolve(capture, cfg.landmarks.preset, cfg.landmarks.mapping, require=False)
+            except SubjectError as exc:
+                problem = exc.reason
+    return describe(capture, lm, listed, problem)
+
+
+def describe(capture: Capture, lm: landmarks.LandmarkMap | None, subjects: Sequence[dict[str, Any]] = (),
+             subjects_problem: str | None = None) -> dict[str, Any]:
+    """What ``dsmc inspect --json`` prints: the facts a user checks before running the pipeline, with the
+    file's subjects (:func:`inspect_file`) and why they cannot be told apart, where they cannot."""
     box = capture.bbox()
     src = capture.source
     return {
@@ -88,6 +142,9 @@ def describe(capture: Capture, lm: landmarks.LandmarkMap | None) -> dict[str, An
         "sha256": src.sha256,
         "warnings": list(capture.warnings),
         "extra": dict(src.extra),
+        "subject": src.subject,
+        "subjects": [dict(e) for e in subjects],
+        "subjects_problem": subjects_problem,
     }
 
 
@@ -114,7 +171,23 @@ def format_description(d: dict[str, Any]) -> str:
     names = d["points"]
     shown = ", ".join(names[:12]) + (f", ... ({len(names)} in all)" if len(names) > 12 else "")
     lines.append(f"points        {len(names)}: {shown}")
-    if d["landmark_preset"]:
+    several = sum(e["performer"] for e in d["subjects"]) > 1
+    if d["subjects"]:
+        lines.append("subjects      " + ", ".join(
+            f"{e['name']} ({e['points']} points" + ("" if e["performer"] else ", no arm") + ")" for e in d["subjects"])
+            + ("; each performer is its own capture, <file>@<subject>" if several else ""))
+        if d["subject"]:
+            lines.append(f"subject       {d['subject']} (landmarks.subject)")
+    if d["subjects_problem"]:
+        lines.append(f"subjects      {d['subjects_problem']}")
+    if several and not d["subject"]:
+        for e in d["subjects"]:
+            if "error" in e:
+                lines.append(f"  {e['name']:<15} {e['error']}")
+            elif e["performer"]:
+                lines.append(f"  {e['name']:<15} preset {e['landmark_preset']}, arms: {', '.join(e['landmark_sides'])}")
+        lines.append("landmarks     per subject (landmarks.subject shows one)")
+    elif d["landmark_preset"]:
         lines.append(f"landmarks     preset {d['landmark_preset']}, arms: {', '.join(d['landmark_sides'])}")
         for key, pts in d["landmarks"].items():
             lines.append(f"  {key:<15} {' + '.join(pts)}")
@@ -137,6 +210,7 @@ class IngestResult:
     preset: str | None
     seconds: float
     arms: tuple[str, ...] = ()
+    subject: str | None = None  # the subject it was cut to (:func:`pipeline.landmarks.pick`); None: the file's own
 
 
 SUMMARY_FIELDS = (
@@ -155,8 +229,10 @@ def ingest_batch(
 ) -> list[IngestResult]:
     """Ingest every file into ``out_dir/<relative name>.npz`` (or ``.mcap``); one bad file never stops the others.
 
-    Each capture is written atomically (temporary file, then rename), and ``out_dir/summary.csv``
-    is rewritten atomically at the end, so nothing already written is lost or half-written.
+    A file with several performers gives one capture per performer (:func:`pipeline.landmarks.subjects`),
+    ``<stem>@<subject><ext>.npz``, each ingested on its own. Each capture is written atomically (temporary
+    file, then rename), and ``out_dir/summary.csv`` is rewritten atomically at the end, so nothing already
+    written is lost or half-written.
     """
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
@@ -164,47 +240,75 @@ def ingest_batch(
     items = list(files)
     results: list[IngestResult] = []
     taken: set[Path] = set()
+
+    def target_of(rel: Path, label: str) -> Path:
+        target = out_dir / rel.parent / f"{label}.{save_as}"
+        k = 2
+        while target in taken:
+            target = out_dir / rel.parent / f"{label}-{k}.{save_as}"
+            k += 1
+        taken.add(target)
+        return target
+
+    def failed(path: Path, exc: Exception, t0: float, subject: str | None) -> IngestResult:
+        if isinstance(exc, PipelineError):
+            return IngestResult(path, None, "failed", str(exc), None, None, time.perf_counter() - t0, subject=subject)
+        # Not the file's fault (or not provably so): reported as an internal error, batch goes on.
+        msg = f"{path}: internal error: {type(exc).__name__}: {exc}"
+        return IngestResult(path, None, "internal-error", msg, None, None, time.perf_counter() - t0, subject=subject)
+
     iterator: Iterable = progress(items) if progress else items
     for path, rel in iterator:
         t0 = time.perf_counter()
-        target = out_dir / rel.parent / f"{rel.name}.{save_as}"
-        k = 2
-        while target in taken:
-            target = out_dir / rel.parent / f"{rel.name}-{k}.{save_as}"
-            k += 1
-        taken.add(target)
         try:
-            capture, lm = ingest_one(path, cfg)
-            if save_as == "mcap":
-                # Imported here: only this output form needs the MCAP writer and its compressors.
-                from pipeline.formats.mcapfile import write_capture_mcap
+            whole = read_capture(path, cfg.ingest)
+            found = landmarks.subjects(whole, cfg.landmarks)
+            wanted = found.wanted(cfg.landmarks.subject)
+        except (PipelineError, MemoryError, RuntimeError, OSError) as exc:
+            target_of(rel, rel.name)
+            results.append(failed(path, exc, t0, None))
+            continue
+        for subject in wanted:
+            target = target_of(rel, f"{rel.stem}@{subject}{rel.suffix}" if found.several else rel.name)
+            try:
+                capture = landmarks.pick(whole, found, subject)
+                lm = _landmarks(capture, cfg)
+                if save_as == "mcap":
+                    # Imported here: only this output form needs the MCAP writer and its compressors.
+                    from pipeline.formats.mcapfile import write_capture_mcap
 
-                write_capture_mcap(capture, target)
-            else:
-                capture.save(target)
-            results.append(
-                IngestResult(
-                    path, target, "ok", "", capture, lm.preset if lm else None,
-                    time.perf_counter() - t0, lm.sides if lm else (),
+                    write_capture_mcap(capture, target)
+                else:
+                    capture.save(target)
+                results.append(
+                    IngestResult(
+                        path, target, "ok", "", capture, lm.preset if lm else None,
+                        time.perf_counter() - t0, lm.sides if lm else (), subject,
+                    )
                 )
-            )
-        except PipelineError as exc:
-            results.append(IngestResult(path, None, "failed", str(exc), None, None, time.perf_counter() - t0))
-        except (MemoryError, RuntimeError, OSError) as exc:
-            # Not the file's fault (or not provably so): reported as an internal error, batch goes on.
-            msg = f"{path}: internal error: {type(exc).__name__}: {exc}"
-            results.append(IngestResult(path, None, "internal-error", msg, None, None, time.perf_counter() - t0))
+            except (PipelineError, MemoryError, RuntimeError, OSError) as exc:
+                results.append(failed(path, exc, t0, subject))
     write_summary(out_dir / "summary.csv", results, cfg)
     return results
 
 
+def summary_fields(results: Sequence[IngestResult]) -> tuple[str, ...]:
+    """:data:`SUMMARY_FIELDS`, with ``subject`` after ``file`` where a capture was cut to a subject."""
+    if not any(r.subject is not None for r in results):
+        return SUMMARY_FIELDS
+    return SUMMARY_FIELDS[:1] + ("subject",) + SUMMARY_FIELDS[1:]
+
+
 def summary_rows(results: Sequence[IngestResult], cfg: Config) -> list[dict[str, Any]]:
-    """One row per input; ``sha256``, ``config_sha256`` and ``code_version`` say what its output was made from."""
+    """One row per capture; ``sha256``, ``config_sha256`` and ``code_version`` say what its output was made from."""
     rows = []
+    fields = summary_fields(results)
     for r in results:
         c = r.capture
-        row: dict[str, Any] = {k: "" for k in SUMMARY_FIELDS}
-        rec = provenance.record(r.file, cfg, c.source.sha256 if c is not None else None)
+        row: dict[str, Any] = {k: "" for k in fields}
+        rec = provenance.record(r.file, cfg, c.source.sha256 if c is not None else None, subject=r.subject)
+        if r.subject is not None:
+            row["subject"] = r.subject
         row.update(file=str(r.file), status=r.status, error=r.error, output="" if r.output is None else str(r.output),
                    sha256=rec["input_sha256"] or "", config_sha256=rec["config_sha256"], code_version=rec["code_version"])
         if c is not None:
@@ -227,7 +331,7 @@ def summary_rows(results: Sequence[IngestResult], cfg: Config) -> list[dict[str,
 
 def write_summary(path: Path, results: Sequence[IngestResult], cfg: Config) -> Path:
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=SUMMARY_FIELDS, lineterminator="\n")
+    w = csv.DictWriter(buf, fieldnames=summary_fields(results), lineterminator="\n")
     w.writeheader()
     for row in summary_rows(results, cfg):
         w.writerow(row)
@@ -240,11 +344,12 @@ def format_table(results: Sequence[IngestResult]) -> str:
     rows = []
     for r in results:
         c = r.capture
+        file = r.file.name if r.subject is None else f"{r.file.name}@{r.subject}"
         if c is None:
-            rows.append((r.file.name, r.status, "", "", "", "", "", ""))
+            rows.append((file, r.status, "", "", "", "", "", ""))
         else:
             rows.append(
-                (r.file.name, r.status, c.source.format, str(c.n_frames), f"{c.rate_hz:g}", str(c.n_points),
+                (file, r.status, c.source.format, str(c.n_frames), f"{c.rate_hz:g}", str(c.n_points),
                  f"{100 * c.gap_fraction:.1f}%", r.preset or "-")
             )
     widths = [max(len(h), *(len(row[i]) for row in rows)) if rows else len(h) for i, h in enumerate(header)]

@@ -6,10 +6,16 @@ wrist between its radial and ulnar markers). Names match exactly first, then wit
 prefix (``Derrick:RWRA`` answers ``RWRA``) and case-insensitively. Each preset lists, per landmark,
 alternatives tried in order; templates use ``{L}`` (L/R), ``{Left}`` (Left/Right), ``{l}`` (l/r),
 ``{left}`` (left/right) and ``{_L}`` (_L/_R) so one line serves both sides.
+
+Subjects live here too (:func:`subjects`, :func:`pick`): a file with several performers, told apart by
+their name prefixes, gives one capture per performer; a name that two subjects answer is never taken
+for one of them silently (a one-line SubjectError says the subjects cannot be told apart).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import re
 import warnings as _pywarnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -18,7 +24,7 @@ import numpy as np
 
 from pipeline.canonical import CORE_LANDMARKS, LANDMARKS, SIDES, Capture, CaptureFigure, LandmarkTable
 from pipeline.config import LandmarksConfig
-from pipeline.errors import ConfigError, LandmarkError
+from pipeline.errors import ConfigError, LandmarkError, SubjectError, listing
 
 REQUIRED_ARM = ("shoulder", "elbow", "wrist")
 
@@ -275,23 +281,37 @@ def _bare(name: str) -> str:
 
 
 class _Lookup:
-    """Point-name lookup: exact, then without subject prefix and case-insensitively."""
+    """Point-name lookup: exact, then without subject prefix and case-insensitively.
+
+    A name that several points answer (``RSHO`` beside ``Derrick:RSHO`` and ``Viktor:RSHO``, or beside both
+    ``RSHO`` and ``Derrick:RSHO``) is not found: it goes to :attr:`ambiguous` with the points it could be, so
+    that no subject is ever taken for another silently. A name with its prefix (``Derrick:RSHO``) answers
+    only that subject's points.
+    """
 
     def __init__(self, names: Sequence[str]):
         self.exact = set(names)
-        self.bare: dict[str, str] = {}
+        self.bare: dict[str, list[str]] = {}
         for n in names:
-            self.bare.setdefault(_bare(n), n)
+            self.bare.setdefault(_bare(n), []).append(n)
+        self.ambiguous: dict[str, list[str]] = {}
 
     def find(self, expr: str) -> tuple[str, ...] | None:
         out = []
         for part in expr.split("+"):
             part = part.strip()
-            if part in self.exact:
+            key = _bare(part)
+            same = self.bare.get(key, [])
+            if part in self.exact and (len(same) == 1 or key != part.lower()):
                 out.append(part)
-            elif _bare(part) in self.bare:
-                out.append(self.bare[_bare(part)])
+                continue
+            if own := subject_of(part).lower():  # ``Derrick:RFIN`` is never Viktor's RFIN
+                same = [n for n in same if subject_of(n).lower() == own]
+            if len(same) == 1:
+                out.append(same[0])
             else:
+                if same:
+                    self.ambiguous.setdefault(part, same)
                 return None
         return tuple(out)
 
@@ -365,10 +385,13 @@ def resolve(
         if preset not in by_name:
             raise LandmarkError("landmarks.preset", f"unknown preset {preset!r}; valid: auto, {', '.join(PRESET_NAMES)}")
         candidates = [by_name[preset]]
+    look.ambiguous = {}  # a signature name that several points answer only rules its preset out
 
     user: dict[str, tuple[str, ...]] = {}
     for key, expr in mapping.items():
         hit = look.find(expr)
+        if look.ambiguous:
+            raise _apart(capture, look.ambiguous, f"landmarks.mapping {key}")
         if hit is None:
             raise LandmarkError(
                 capture.source.file, f"landmarks.mapping {key}={expr!r}: no such point; the file has {_names(capture)}"
@@ -380,8 +403,11 @@ def resolve(
     # Only the hand path's landmarks count (CORE_LANDMARKS): the radial cues, head and pelvis points a preset
     # also names must not change which preset a capture resolves to.
     best: tuple[tuple[int, int], str, dict[str, tuple[str, ...]]] = ((len(_complete_sides(user)), 0), "config", user)
+    ambiguous: dict[str, dict[str, list[str]]] = {}  # preset -> the names it asked for that several points answer
     for p in candidates:
+        look.ambiguous = {}
         own = _resolve_preset(p, look, capture)
+        ambiguous[p.name] = look.ambiguous
         if not own:
             continue
         pts = {**own, **user}
@@ -390,7 +416,15 @@ def resolve(
             best = (score, p.name, pts)
     _, name, pts = best
     sides = _complete_sides(pts)
+    # The chosen preset's preference order must not have skipped a name only because two subjects answer it.
+    if ambiguous.get(name):
+        raise _apart(capture, ambiguous[name], f"preset {name}")
+    if sides:
+        _check_doubled(capture, pts, sides)
     if not sides:
+        if require and any(ambiguous.values()):
+            preset_name, found = next((k, v) for k, v in ambiguous.items() if v)
+            raise _apart(capture, found, f"preset {preset_name}")
         if require:
             raise LandmarkError(
                 capture.source.file,
@@ -401,10 +435,141 @@ def resolve(
     return LandmarkMap(preset=name, points=pts, sides=sides)
 
 
+def _apart(capture: Capture, ambiguous: Mapping[str, list[str]], what: str) -> SubjectError:
+    """The one-line error of names that several points answer: the file's subjects cannot be told apart."""
+    name, same = next(iter(ambiguous.items()))
+    return SubjectError(capture.source.file, f"cannot tell its subjects apart: {what} asks for {name!r}, which could be "
+                        f"{' or '.join(same[:4])}{' ...' if len(same) > 4 else ''}; set landmarks.subject or name the "
+                        "points in landmarks.mapping")
+
+
+_COPY = re.compile(r"^(.*)_(\d+)$")
+
+
+def _check_doubled(capture: Capture, points: Mapping[str, tuple[str, ...]], sides: Sequence[str]) -> None:
+    """SubjectError where every shoulder, elbow and wrist point of an arm appears twice under one name: two
+    bodies without subject prefixes (the reader renamed the second copies ``<name>_2``, see
+    :func:`pipeline.canonical.unique_names`). A single doubled label is a labelling slip the reader reports."""
+    copied = {m.group(1) for n in capture.point_names if (m := _COPY.match(n)) and int(m.group(2)) >= 2}
+    for side in sides:
+        arm = [p for part in REQUIRED_ARM for p in points[f"{side}_{part}"]]
+        if all(p in copied for p in arm):
+            raise SubjectError(capture.source.file, f"cannot tell its subjects apart: the {side} arm's points "
+                               f"({', '.join(arm)}) each appear twice under one name, with no subject prefix")
+
+
 def _names(capture: Capture, limit: int = 60) -> str:
     names = list(capture.point_names)
     shown = ", ".join(names[:limit])
     return f"{len(names)} points: {shown}" + (", ..." if len(names) > limit else "")
+
+
+# ---------------------------------------------------------------------------------------------
+# Subjects: several performers in one file
+# ---------------------------------------------------------------------------------------------
+
+
+def subject_of(name: str) -> str:
+    """The subject a point belongs to, "" for none: the prefix before ``:`` (Vicon's ``Derrick:RSHO``, also
+    in an MCAP topic ``/mocap/Derrick:RSHO/pose``), else the path segment above the point's own (a ROS
+    frame or topic ``vicon/Derrick/RSHO``; message-kind segments such as ``pose`` do not count)."""
+    segments = [s for s in name.strip().split("/") if s and s.lower() not in _GENERIC_SEGMENTS]
+    last = segments[-1] if segments else name.strip()
+    if ":" in last:
+        return last.rsplit(":", 1)[0].strip()
+    return segments[-2].strip() if len(segments) > 1 else ""
+
+
+@dataclass(frozen=True)
+class Subjects:
+    """A capture's subjects, told by its point names (:func:`subject_of`).
+
+    Attributes:
+        file: the capture's file name, for errors.
+        owners: per point, its subject ("" for a point without a prefix).
+        names: the subjects, in the order of their first points.
+        performers: the subjects whose own points make an arm (shoulder, elbow and wrist) under
+            ``landmarks.preset``. Where there are two or more, each is its own capture; the other points
+            (a prop's, such as a box or a tool, and those without a prefix) belong to no performer and go
+            with each. A skeletal capture (BVH) is one body whatever its joints' prefixes: it has none.
+    """
+
+    file: str
+    owners: tuple[str, ...]
+    names: tuple[str, ...]
+    performers: tuple[str, ...]
+
+    @property
+    def several(self) -> bool:
+        """Whether the file holds two or more performers (each then its own capture, ``<stem>@<subject>``)."""
+        return len(self.performers) > 1
+
+    def wanted(self, subject: str | None) -> tuple[str | None, ...]:
+        """The subjects the file gives captures of: ``subject`` alone where one is asked for (SubjectError
+        where the file lacks it), else each performer where there are several, else ``(None,)``: the file's
+        own capture."""
+        if subject is not None:
+            if subject not in self.names:
+                has = f"its subjects are {listing(list(self.names))}" if self.names else "it names no subjects"
+                raise SubjectError(self.file, f"no subject {subject!r} (landmarks.subject); {has}")
+            return (subject,)
+        return self.performers if self.several else (None,)
+
+
+def subjects(capture: Capture, cfg: LandmarksConfig) -> Subjects:
+    """The capture's subjects and which of them are performers (see :class:`Subjects`).
+
+    SubjectError where they cannot be told apart: points without a prefix that make an arm of their own
+    beside a prefixed performer; and, from :func:`resolve` on each subject's points, a name two points
+    answer or an arm whose every point appears twice under one name.
+    """
+    owners = tuple(subject_of(n) for n in capture.point_names)
+    names = tuple(dict.fromkeys(o for o in owners if o))
+    if not names or capture.skeleton is not None:
+        return Subjects(capture.source.file, owners, names, ())
+    performers = []
+    for s in (*names, "") if "" in owners else names:
+        part = _cut(capture, [i for i, o in enumerate(owners) if o == s])
+        lm = resolve(part, cfg.preset, None, require=False)
+        if lm is None:
+            continue
+        if s:
+            performers.append(s)
+        elif performers:
+            arm = [p for side in lm.sides for a in REQUIRED_ARM for p in lm.points[f"{side}_{a}"]]
+            raise SubjectError(capture.source.file, f"cannot tell its subjects apart: points without a subject prefix "
+                               f"({listing(arm)}) make an arm of their own beside {listing(performers)}")
+    return Subjects(capture.source.file, owners, names, tuple(performers))
+
+
+def pick(capture: Capture, found: Subjects, subject: str | None) -> Capture:
+    """The capture of one subject (None: the file's own capture, SubjectError where it holds several
+    performers): its own points and those of no performer, in the file's order and under the file's names
+    (prefixes kept), with ``source.subject`` set; named ``<name>@<subject>`` where the file holds several
+    performers. A file with one performer gives all its points, as its own capture does."""
+    if subject is None:
+        if found.several:
+            raise SubjectError(found.file, f"holds {len(found.performers)} subjects ({listing(list(found.performers))}); "
+                               "each is its own capture in dsmc run and dsmc ingest, or set landmarks.subject")
+        return capture
+    found.wanted(subject)
+    keep = [i for i, o in enumerate(found.owners) if o == subject or o not in found.performers]
+    name = f"{capture.name}@{subject}" if found.several else capture.name
+    return _cut(capture, keep, name=name, source=dataclasses.replace(capture.source, subject=subject))
+
+
+def _cut(capture: Capture, keep: Sequence[int], name: str | None = None, source=None) -> Capture:
+    """``capture`` with only the points ``keep`` (indices, in order); a skeletal one keeps every point."""
+    idx = np.asarray(keep, dtype=np.int64)
+    whole = capture.skeleton is not None or np.array_equal(idx, np.arange(capture.n_points))
+    return Capture(
+        name=capture.name if name is None else name,
+        point_names=capture.point_names if whole else tuple(capture.point_names[i] for i in idx),
+        points=capture.points if whole else capture.points[:, idx],
+        valid=capture.valid if whole else capture.valid[:, idx],
+        time=capture.time, rate_hz=capture.rate_hz, source=capture.source if source is None else source,
+        skeleton=capture.skeleton, warnings=capture.warnings,
+    )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -60,12 +60,14 @@ def versions() -> dict[str, str]:
     return {"release": pipeline.__version__, "code": code_version()}
 
 
-def record(path: str | Path, cfg, sha256: str | None = None) -> dict[str, str | None]:
-    """What a result made from one input depends on: the input's bytes (``sha256`` if known), the resolved
-    config (``cfg.digest()``) and the code (:func:`versions`). A rerun reuses a result only where this is equal."""
+def record(path: str | Path, cfg, sha256: str | None = None, subject: str | None = None) -> dict[str, str | None]:
+    """What a result made from one input depends on: the input's bytes (``sha256`` if known), the subject
+    it was cut to (where it was: a file of several performers), the resolved config (``cfg.digest()``) and
+    the code (:func:`versions`). A rerun reuses a result only where this is equal."""
     v = versions()
-    return {"input_sha256": sha256 or readable_sha256(path), "config_sha256": cfg.digest(), "code_version": v["code"],
-            "release": v["release"]}
+    cut = {} if subject is None else {"subject": subject}
+    return {"input_sha256": sha256 or readable_sha256(path), **cut, "config_sha256": cfg.digest(),
+            "code_version": v["code"], "release": v["release"]}
 
 
 def file_sha256(path: str | Path) -> str:

@@ -3,7 +3,8 @@
 The orchestrator is the only module that calls every stage; the stages never import each other.
 Per capture, in ``OUT/<capture>/``:
 
-* ``metrics.json``: ``capture``, ``file``, ``status`` (``ok`` | ``failed``), ``error``, ``frames``,
+* ``metrics.json``: ``capture``, ``file``, ``subject`` (only for a capture cut to one subject of its
+  file, :func:`pipeline.landmarks.pick`), ``status`` (``ok`` | ``failed``), ``error``, ``frames``,
   ``duration_s``, and ``results.<method>.<arm>`` with the path and via-point metrics
   (:func:`pipeline.metrics.arm_metrics`) and the arm's posture (:func:`pipeline.metrics.arm_posture_metrics`),
   ``results.<method>.body`` with the whole body's (:func:`pipeline.metrics.body_metrics`), plus what
@@ -12,7 +13,8 @@ Per capture, in ``OUT/<capture>/``:
 * ``track.npz``: the recorded arrays (schema ``dsmc.track``), from which the report is drawn;
 * ``targets.json``: the retargeted, sub-sampled targets per arm and segment.
 
-In ``OUT``: ``summary.csv`` (one row per input), ``run.json`` (code version, resolved config and
+A file with several performers gives one capture per performer, ``OUT/<stem>@<subject>/``.
+In ``OUT``: ``summary.csv`` (one row per capture), ``run.json`` (code version, resolved config and
 its hash, input hashes, per-capture status, error and timings) and ``report.html``; per capture also
 ``plots/*.png``, ``video.webm`` and ``video.mp4`` and ``index.html``. Every file is written atomically,
 and one bad capture never stops the others.
@@ -51,7 +53,7 @@ from pipeline.config import Config
 from pipeline.errors import InputError, PipelineError, UsageError
 from pipeline.export.foxglove import write_track_mcap
 from pipeline.export.motion import export_capture
-from pipeline.ingest import expand_inputs, ingest_one
+from pipeline.ingest import expand_inputs, expand_subjects, ingest_one
 from pipeline.provenance import readable_sha256, versions
 from pipeline.sim.bodies import body_tree, posed
 from pipeline.sim.figure import FigureSpec, figure_at, figure_spec, sensed_from_cue
@@ -85,11 +87,15 @@ def safe_name(stem: str) -> str:
     return name + "_" if name.lower() in _RESERVED else name
 
 
-def _folder_names(files: Sequence[tuple[Path, Path]]) -> list[str]:
-    """One output folder per input: the file's stem, or stem_ext where two inputs share a stem; made safe
-    (:func:`safe_name`) and unique (``_2``, ``_3`` ... where two still clash, case-insensitively)."""
-    stems = [f.stem for f, _ in files]
-    raw = [f"{f.stem}_{f.suffix.lstrip('.').lower()}" if stems.count(f.stem) > 1 else f.stem for f, _ in files]
+def _folder_names(files: Sequence[tuple[Path, Path]], subjects: Sequence[str | None] | None = None) -> list[str]:
+    """One output folder per capture: the file's stem, or stem_ext where two inputs share a stem, with
+    ``@<subject>`` for each performer of a file that holds several (``subjects``, None for a file's own
+    capture; a file is listed once per subject); made safe (:func:`safe_name`) and unique (``_2``, ``_3`` ...
+    where two still clash, case-insensitively)."""
+    subjects = list(subjects) if subjects is not None else [None] * len(files)
+    stems = [f.stem for f in dict.fromkeys(f for f, _ in files)]
+    raw = [(f"{f.stem}_{f.suffix.lstrip('.').lower()}" if stems.count(f.stem) > 1 else f.stem)
+           + ("" if s is None else f"@{s}") for (f, _), s in zip(files, subjects, strict=True)]
     names: list[str] = []
     taken: set[str] = set()
     for r in raw:
@@ -179,15 +185,16 @@ class Prepared:
     body: BodyChannels | None = None
 
 
-def prepare(path: Path, cfg: Config, ch) -> Prepared:
-    """Ingest, retarget onto ``ch`` and sub-sample one capture file."""
+def prepare(path: Path, cfg: Config, ch, subject: str | None = None) -> Prepared:
+    """Ingest (``subject``: that subject's capture, :func:`pipeline.ingest.ingest_one`), retarget onto ``ch``
+    and sub-sample one capture file."""
     from pipeline.retarget import retarget
     from pipeline.subsample import sample_angle, sample_rotations, subsample
     from pipeline.track import Plan
 
     timings: dict[str, float] = {}
     t = time.perf_counter()
-    capture, lm = ingest_one(path, cfg)
+    capture, lm = ingest_one(path, cfg, subject)
     timings["ingest_s"] = time.perf_counter() - t
     if lm is None:
         lm = landmarks.resolve(capture, cfg.landmarks.preset, cfg.landmarks.mapping, require=True)
@@ -260,13 +267,14 @@ def followed_body(body: BodyChannels | None, follow: Sequence[str]) -> BodyChann
         head_valid=body.head_valid if "head" in follow else np.zeros_like(body.head_valid))
 
 
-def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]:
-    """The whole pipeline for one capture; returns its ``metrics.json`` dict (:func:`run_capture` writes it)."""
+def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | None = None) -> dict[str, Any]:
+    """The whole pipeline for one capture (``subject``: of that subject of the file); returns its
+    ``metrics.json`` dict (:func:`run_capture` writes it)."""
     from pipeline.track import track
 
     cfg, ch = st.cfg, st.character
     lengths = {s: ch.arms[s].length for s in ch.sides}
-    pr = prepare(path, cfg, ch)
+    pr = prepare(path, cfg, ch, subject)
     capture, table, rt, plans, captured, sub_stats, targets_json, timings = (
         pr.capture, pr.landmarks, pr.retargeted, pr.plans, pr.captured, pr.subsample, pr.targets_json, pr.timings)
     if st.progress_file:
@@ -317,7 +325,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         t = time.perf_counter()
         tree = st.body_tree()
         export_capture(folder, record, tree, lambda Q: posed(ch, tree, Q), cfg.export,
-                       provenance=provenance.record(path, cfg, capture.source.sha256))
+                       provenance=provenance.record(path, cfg, capture.source.sha256, capture.source.subject))
         timings["export_s"] = time.perf_counter() - t
     # Stage 6, drawn from the record: plots and (where enabled) the video.
     from pipeline.report import render_capture
@@ -326,6 +334,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
     out = {
         "capture": name,
         "file": str(path),
+        **({} if capture.source.subject is None else {"subject": capture.source.subject}),
         "status": "failed" if errors else "ok",
         "error": "; ".join(errors),
         "frames": capture.n_frames,
@@ -407,23 +416,27 @@ def _record(capture, table: LandmarkTable, tracks: dict, captured: dict, plans: 
     )
 
 
-def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool = False) -> dict[str, Any]:
-    """One capture, isolated from the rest of the batch: the ``metrics.json`` dict (written, also for a
-    failure: ``status: "failed"`` with its ``error``); an unexpected exception becomes an internal error."""
+def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool = False,
+                subject: str | None = None) -> dict[str, Any]:
+    """One capture (``subject``: of that subject of the file, else ``landmarks.subject``'s where set), isolated
+    from the rest of the batch: the ``metrics.json`` dict (written, also for a failure: ``status: "failed"``
+    with its ``error``); an unexpected exception becomes an internal error."""
     t = time.perf_counter()
+    subject = subject or st.cfg.landmarks.subject
+    cut = {} if subject is None else {"subject": subject}
     try:
-        m = run_one(path, name, out_dir, st)
+        m = run_one(path, name, out_dir, st, subject)
     except PipelineError as exc:
-        m = {"capture": name, "file": str(path), "status": "failed", "error": str(exc)}
+        m = {"capture": name, "file": str(path), **cut, "status": "failed", "error": str(exc)}
     except Exception as exc:  # one capture's bug must not cost the batch its other results
         if debug:
             raise
-        m = {"capture": name, "file": str(path), "status": "failed",
+        m = {"capture": name, "file": str(path), **cut, "status": "failed",
              "error": f"{path}: internal error: {type(exc).__name__}: {exc}",
              "internal": True, "traceback": traceback.format_exc()}
     m["seconds"] = time.perf_counter() - t
     m.setdefault("sha256", readable_sha256(path))
-    m["provenance"] = provenance.record(path, st.cfg, m["sha256"])
+    m["provenance"] = provenance.record(path, st.cfg, m["sha256"], subject)
     # Written last, with the provenance: its presence says the capture's outputs are complete.
     write_metrics(out_dir / name, m)
     return m
@@ -455,21 +468,22 @@ def subsample_batch(
 
     if Path(out_dir).exists() and not Path(out_dir).is_dir():
         raise UsageError("--out", f"{out_dir} exists and is not a folder")
-    files = expand_inputs(inputs)
-    names = _folder_names(files)
+    files = expand_subjects(expand_inputs(inputs), cfg)
+    names = _folder_names([(f, r) for f, r, _ in files], [s for _, _, s in files])
     out_dir = check_out_dir(out_dir)
     ch = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
     rows = []
     items = list(zip(files, names, strict=True))
-    for (path, _), name in progress(items) if progress else items:
+    for (path, _, subject), name in progress(items) if progress else items:
         try:
-            pr = prepare(path, cfg, ch)
+            pr = prepare(path, cfg, ch, subject)
         except PipelineError as exc:
             rows.append({"capture": name, "file": str(path), "status": "failed", "error": str(exc)})
             continue
         folder = out_dir / name
         folder.mkdir(parents=True, exist_ok=True)
-        doc = {"capture": name, "file": str(path), "provenance": provenance.record(path, cfg, pr.capture.source.sha256),
+        doc = {"capture": name, "file": str(path),
+               "provenance": provenance.record(path, cfg, pr.capture.source.sha256, pr.capture.source.subject),
                "character": ch.name, "arms": pr.targets_json,
                "retarget": pr.retargeted.to_json(),
                "warnings": list(pr.capture.warnings) + pr.retargeted.warnings}
@@ -525,7 +539,8 @@ def write_manifest(out_dir: Path, cfg: Config, rows: list[dict[str, Any]], st: _
         "model": {k: st.learn_info.get(k) for k in ("path", "key", "cached", "original_learn_seconds", "warnings")} if st.learn_info else None,
         "inputs": [{"file": r["file"], "sha256": r.get("sha256")} for r in rows],
         "captures": [
-            {k: r.get(k) for k in ("capture", "file", "status", "error", "seconds", "timings", "provenance", "skipped")}
+            {k: r.get(k) for k in ("capture", "file", "subject", "status", "error", "seconds", "timings", "provenance",
+                                   "skipped") if k != "subject" or "subject" in r}
             for r in rows
         ],
         "seconds": seconds,

@@ -4,7 +4,8 @@ The batch (``pipeline.batch``) runs every capture in a child process like this o
 (a segfault in a native library), a runaway simulation or a capture over its time limit takes down
 only that capture. The job file holds paths and the frozen config (as the resolved config file), never
 objects: ``input``, ``name``, ``out_dir``, ``config`` (a config file path), ``models`` (the folder the
-learned map was cached in before the fan-out), ``debug`` and ``progress`` (a file this process writes
+learned map was cached in before the fan-out), ``debug``, ``subject`` (the file's subject the capture is
+of, or null) and ``progress`` (a file this process writes
 its capture's duration into, once known, so that the batch can set its time limit).
 
 Exit status: 0 when the capture's ``metrics.json`` was written (whatever its status), 1 otherwise.
@@ -28,7 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     clean_temporaries(out_dir / job["name"])
     st = _Stages(cfg, job.get("models"))
     st.progress_file = job.get("progress")
-    m = run_capture(Path(job["input"]), job["name"], out_dir, st, debug=bool(job.get("debug")))
+    m = run_capture(Path(job["input"]), job["name"], out_dir, st, debug=bool(job.get("debug")),
+                    subject=job.get("subject"))
     print(json.dumps({"capture": m["capture"], "status": m["status"]}))
     return 0
 

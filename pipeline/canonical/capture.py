@@ -57,6 +57,8 @@ class Source:
             number of frames the file holds, before any T-pose frame is dropped).
         reader: the library or parser that read it, with its version (e.g. ``"ezc3d 1.7.2"``).
         extra: format-specific facts (JSON-serialisable), e.g. channel counts or MCAP topics.
+        subject: the subject (``Subject:`` prefix) the capture was cut to from a file holding several
+            (:func:`pipeline.landmarks.pick`); None for a file's own capture.
     """
 
     format: str
@@ -68,8 +70,11 @@ class Source:
     frames_in_file: int
     reader: str
     extra: Mapping[str, Any] = field(default_factory=dict)
+    subject: str | None = None
 
     def to_json(self) -> dict[str, Any]:
+        # A file's own capture stores no subject key, so its files stay as they were before subjects.
+        subject = {} if self.subject is None else {"subject": self.subject}
         return {
             "format": self.format,
             "file": self.file,
@@ -80,6 +85,7 @@ class Source:
             "frames_in_file": self.frames_in_file,
             "reader": self.reader,
             "extra": dict(self.extra),
+            **subject,
         }
 
     @classmethod
@@ -94,6 +100,7 @@ class Source:
             frames_in_file=int(d["frames_in_file"]),
             reader=str(d["reader"]),
             extra=dict(d.get("extra", {})),
+            subject=None if d.get("subject") is None else str(d["subject"]),
         )
 
 
