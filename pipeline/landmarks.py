@@ -491,7 +491,7 @@ class Subjects:
         performers: the subjects whose own points make an arm (shoulder, elbow and wrist) under
             ``landmarks.preset``. Where there are two or more, each is its own capture; the other points
             (a prop's, such as a box or a tool, and those without a prefix) belong to no performer and go
-            with each. A skeletal capture (BVH) is one body whatever its joints' prefixes: it has none.
+            with each. A skeletal capture (BVH) is one body whatever its joints' prefixes: it names no subjects.
     """
 
     file: str
@@ -523,9 +523,11 @@ def subjects(capture: Capture, cfg: LandmarksConfig) -> Subjects:
     beside a prefixed performer; and, from :func:`resolve` on each subject's points, a name two points
     answer or an arm whose every point appears twice under one name.
     """
+    if capture.skeleton is not None:  # one body, whatever its joints' prefixes (``mixamorig:Hips``)
+        return Subjects(capture.source.file, ("",) * capture.n_points, (), ())
     owners = tuple(subject_of(n) for n in capture.point_names)
     names = tuple(dict.fromkeys(o for o in owners if o))
-    if not names or capture.skeleton is not None:
+    if not names:
         return Subjects(capture.source.file, owners, names, ())
     performers = []
     for s in (*names, "") if "" in owners else names:

@@ -43,7 +43,8 @@ def _serve() -> tuple[list[str], np.ndarray]:
 
 
 def _bodies(subjects: list[tuple[str, float]], label) -> tuple[list[str], np.ndarray]:
-    """Every subject's markers side by side: names ``label(subject, marker)``, points shifted per subject."""
+    """Every subject's markers side by side: names ``label(subject, marker)`` and points ``(T, P, 3)`` float64
+    m, Z up, each subject's shifted along x by its own amount (m)."""
     names, pts = _serve()
     out_names, blocks = [], []
     for subject, dx in subjects:
@@ -228,6 +229,13 @@ def test_real_files_with_props_are_one_capture(rel, performer):
     found = landmarks.subjects(cap, LandmarksConfig())
     assert found.performers == (performer,) and len(found.names) > 1
     assert landmarks.pick(cap, found, None) is cap
+
+
+@pytest.mark.shared
+def test_a_skeleton_is_one_body_whatever_its_prefixes():
+    cap = read_capture(shared_file("bvh/misc/bvhpython_test_freebvh.bvh"))  # mixamorig:Hips ...
+    found = landmarks.subjects(cap, LandmarksConfig())
+    assert found.names == found.performers == () and landmarks.pick(cap, found, None) is cap
 
 
 # -- the batch --------------------------------------------------------------------------------------
