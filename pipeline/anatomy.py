@@ -11,6 +11,10 @@ The conventions (a body standing upright, facing +x, its left on +y, z up):
 * **hand frame**: ``x`` distal (wrist -> hand), ``y`` radial (the hand's thumb side, made orthogonal to
   ``x``), ``z = x × y``. The radial direction comes from a *cue* that the capture and the character
   take from the same anatomical points (:data:`RADIAL_CUES`), so that the two frames mean the same;
+* **fingers**: per finger its base joint's flexion and abduction and its two distal hinges
+  (:data:`pipeline.canonical.FINGER_JOINTS`), from its chain of points in the hand frame
+  (:func:`finger_angles`): 0 with the finger straight along the hand's ``x`` (the thumb
+  :data:`THUMB_SPREAD_DEG` radial of it, in the palm's plane), flexion towards the palm;
 * **swivel**: the elbow's angle about the shoulder -> wrist axis, from the plane through that axis and
   the reference direction :data:`SWIVEL_REFERENCE` (torso frame: back and down, where an arm seldom
   points), positive by the right-hand rule about the axis; undefined where the elbow is within
@@ -34,6 +38,10 @@ SWIVEL_REFERENCE = np.array([-1.0, 0.0, -1.0]) / np.sqrt(2.0)
 """The swivel angle's zero (torso frame): back and down."""
 
 SWIVEL_MIN_OFFSET_M = 0.01
+
+THUMB_SPREAD_DEG = 40.0
+"""The straight thumb's direction in the palm's plane, degrees radial of the hand's long axis: the thumb's
+zero posture (its CMC flexion is measured from it, towards the little finger)."""
 """The elbow must lie this far from the shoulder -> wrist axis for its swivel to be defined."""
 
 _TINY = 1e-9
@@ -150,3 +158,55 @@ def wrapped_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``|a - b|`` of two angles (rad) wrapped to [0, 180] degrees."""
     d = np.angle(np.exp(1j * (np.asarray(a) - np.asarray(b))))
     return np.degrees(np.abs(d))
+
+
+def finger_angles(hand: np.ndarray, chain: np.ndarray, side: str, finger: str) -> tuple[np.ndarray, np.ndarray]:
+    """A finger's four angles (:data:`pipeline.canonical.FINGER_JOINTS`) from its chain of points.
+
+    Args:
+        hand: ``(T, 3, 3)`` the hand frame (:func:`hand_frame`) in the points' frame.
+        chain: ``(T, 4, 3)`` m, the finger's base joint, next two joints and tip
+            (:data:`pipeline.canonical.FINGER_POINTS`); NaN where a point is missing.
+        side: ``"left"`` or ``"right"`` (the palm is ``-z`` of the right hand's frame, ``+z`` of the left's).
+        finger: one of :data:`pipeline.canonical.FINGERS`.
+
+    Returns:
+        ``(T, 4)`` rad and ``(T, 4)`` bool validity (NaN where invalid). A long finger's base bone ``b``
+        gives the MCP's abduction ``asin(b . away)`` (away from the middle finger; the middle's own is
+        radial) and flexion ``atan2(b . palmar, b . distal)``: the universal joint's two angles, abduction
+        then flexion. The thumb's metacarpal gives the CMC's palmar abduction ``asin(b . palmar)`` and its
+        flexion across the palm ``spread - atan2(b . radial, b . distal)``. A hinge is the signed angle
+        between two successive bones about the axis its flexion turns about.
+    """
+    R = np.asarray(hand, dtype=np.float64)
+    pts = np.asarray(chain, dtype=np.float64)
+    # The bones in the hand frame's coordinates: distal (x), radial (y), palmar.
+    bones = np.einsum("tji,tkj->tki", R, np.diff(pts, axis=1))
+    if side == "right":
+        bones[..., 2] *= -1.0
+    u, ok = unit(bones)
+    ok &= np.isfinite(bones).all(axis=-1)
+    out = np.full((len(pts), 4), np.nan)
+    b0 = u[:, 0]
+    if finger == "thumb":
+        out[:, 1] = np.arcsin(np.clip(b0[:, 2], -1.0, 1.0))
+        out[:, 0] = np.radians(THUMB_SPREAD_DEG) - np.arctan2(b0[:, 1], b0[:, 0])
+        # The hinges turn about the CMC-turned dorsal axis: cos(abduction) dorsal + sin(abduction) (in-plane b).
+        inplane, _ = unit(np.stack((b0[:, 0], b0[:, 1], np.zeros(len(b0))), axis=-1))
+        axis = np.cos(out[:, 1])[:, None] * np.array([0.0, 0.0, -1.0]) + np.sin(out[:, 1])[:, None] * inplane
+        axes = [axis, axis]
+    else:
+        away = 1.0 if finger in ("index", "middle") else -1.0
+        out[:, 1] = np.arcsin(np.clip(away * b0[:, 1], -1.0, 1.0))
+        out[:, 0] = np.arctan2(b0[:, 2], b0[:, 0])
+        # The two hinges turn about the MCP-turned transverse axis (-radial, abducted by beta, then flexed).
+        beta, flex = away * out[:, 1], out[:, 0]
+        axis = np.stack((np.sin(beta) * np.cos(flex), -np.cos(beta), np.sin(beta) * np.sin(flex)), axis=-1)
+        axes = [axis, axis]
+    for j, k in ((2, 0), (3, 1)):
+        a, b = u[:, k], u[:, k + 1]
+        sin = np.einsum("ti,ti->t", np.cross(a, b), axes[k])
+        out[:, j] = np.arctan2(sin, np.einsum("ti,ti->t", a, b))
+    valid = np.stack((ok[:, 0], ok[:, 0], ok[:, 0] & ok[:, 1], ok[:, 1] & ok[:, 2]), axis=1)
+    out[~valid] = np.nan
+    return out, valid

@@ -697,7 +697,8 @@ def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None
         for method in cfg.run.methods:
             provider = _provider(cfg, method, model)
             t0, c0 = time.perf_counter(), time.process_time()
-            res = track(ch, provider, pr.plans, cfg, method, body=body)
+            res = track(ch, provider, pr.plans, cfg, method, body=body,
+                        fingers=pr.retargeted.fingers if "fingers" in cfg.track.follow else None)
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             entry[method] = {
                 "status": res.status, "wall_s": wall, "cpu_s": cpu, "steps": res.steps, "loop": res.loop,

@@ -330,7 +330,7 @@ class DSMCConfig(Section):
                                    "(pipeline/sim/body_schema.py).", Rule(lambda v: 10 <= v <= 10_000, "must be in [10, 10000]"))
 
 
-FOLLOW_CHANNELS = ("hand_orientation", "swivel", "torso", "head")
+FOLLOW_CHANNELS = ("hand_orientation", "swivel", "torso", "head", "fingers")
 """The channels ``track.follow`` may name."""
 
 
@@ -353,13 +353,16 @@ class TrackConfig(Section):
     follow: tuple[str, ...] = key(
         FOLLOW_CHANNELS, "Retargeted channels the character follows besides the hand paths, where the capture has "
                          "them: hand_orientation, swivel (the arms' lower-priority tasks), torso, head (the waist and "
-                         "neck). Empty: the hand paths alone, the rest at its neutral posture; every channel found is "
+                         "neck), fingers (the finger joints, planned loop). Empty: the hand paths alone, the rest at its neutral posture; every channel found is "
                          "measured either way (README, The whole upper body's posture).",
         distinct(FOLLOW_CHANNELS, allow_empty=True))
     trunk_cutoff_hz: float = key(
         2.0, "Zero-phase low-pass cutoff of the torso and head targets, Hz (0 disables it): the waist carries the "
              "arms and the head, and a faster trunk asks for more than its torque limits (at 4 Hz a tennis "
              "serve's trunk saturates the waist and neck and the simulation diverges).",
+        at_least(0.0, "Hz", " (0 disables it)"))
+    finger_cutoff_hz: float = key(
+        6.0, "Zero-phase low-pass cutoff of the finger angle targets, Hz (0 disables it).",
         at_least(0.0, "Hz", " (0 disables it)"))
     pid: PIDConfig = section(PIDConfig)
     reach: ReachConfig = section(ReachConfig)

@@ -82,6 +82,7 @@ def describe(capture: Capture, lm: landmarks.LandmarkMap | None) -> dict[str, An
         "bbox_m": None if box is None else {"min": box[0].tolist(), "max": box[1].tolist()},
         "landmark_preset": None if lm is None else lm.preset,
         "landmark_sides": [] if lm is None else list(lm.sides),
+        "landmark_hands_only": [] if lm is None else list(lm.hand_only),
         "landmarks": None if lm is None else {k: list(v) for k, v in lm.points.items()},
         "skeleton_joints": None if capture.skeleton is None else len(capture.skeleton.joint_names),
         "reader": src.reader,
@@ -115,7 +116,9 @@ def format_description(d: dict[str, Any]) -> str:
     shown = ", ".join(names[:12]) + (f", ... ({len(names)} in all)" if len(names) > 12 else "")
     lines.append(f"points        {len(names)}: {shown}")
     if d["landmark_preset"]:
-        lines.append(f"landmarks     preset {d['landmark_preset']}, arms: {', '.join(d['landmark_sides'])}")
+        arms = f"arms: {', '.join(d['landmark_sides'])}" if d["landmark_sides"] else ""
+        hands = f"hands without arms: {', '.join(d['landmark_hands_only'])}" if d.get("landmark_hands_only") else ""
+        lines.append(f"landmarks     preset {d['landmark_preset']}, {arms or hands or 'arms: none'}")
         for key, pts in d["landmarks"].items():
             lines.append(f"  {key:<15} {' + '.join(pts)}")
     else:

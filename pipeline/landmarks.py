@@ -16,7 +16,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.canonical import CORE_LANDMARKS, LANDMARKS, SIDES, Capture, CaptureFigure, LandmarkTable
+from pipeline.canonical import (
+    CORE_LANDMARKS,
+    LANDMARKS,
+    SIDES,
+    Capture,
+    CaptureFigure,
+    FingerPoints,
+    LandmarkTable,
+)
 from pipeline.config import LandmarksConfig
 from pipeline.errors import ConfigError, LandmarkError
 
@@ -250,17 +258,20 @@ class LandmarkMap:
         preset: the preset used (``"config"`` where the user mapping alone resolved everything).
         points: landmark -> the point names whose mean is the landmark.
         sides: the sides whose shoulder, elbow and wrist all resolved.
+        hand_only: the hands of a capture without arms (preset ``hand_only``: their wrist and hand only).
     """
 
     preset: str
     points: Mapping[str, tuple[str, ...]]
     sides: tuple[str, ...]
+    hand_only: tuple[str, ...] = ()
 
     def missing(self) -> tuple[str, ...]:
         return tuple(lm for lm in LANDMARKS if lm not in self.points)
 
     def to_json(self) -> dict:
-        return {"preset": self.preset, "sides": list(self.sides), "points": {k: list(v) for k, v in self.points.items()}}
+        return {"preset": self.preset, "sides": list(self.sides), "hand_only": list(self.hand_only),
+                "points": {k: list(v) for k, v in self.points.items()}}
 
 
 #: Path segments that name a message kind rather than a point (``/mocap/RWRA/pose``).
@@ -391,6 +402,9 @@ def resolve(
     _, name, pts = best
     sides = _complete_sides(pts)
     if not sides:
+        hands = _hand_only(capture) if not user else None
+        if hands is not None:
+            return hands
         if require:
             raise LandmarkError(
                 capture.source.file,
@@ -399,6 +413,90 @@ def resolve(
             )
         return None
     return LandmarkMap(preset=name, points=pts, sides=sides)
+
+
+# ---------------------------------------------------------------------------------------------
+# Finger chains
+# ---------------------------------------------------------------------------------------------
+
+#: Per naming convention, the templates of a finger's chain (:data:`pipeline.canonical.FINGER_POINTS`:
+#: base joint, two joints, tip), ``{L}`` / ``{Left}`` / ``{l}`` the side's words (:data:`_SIDE_WORDS`) and
+#: ``{F}`` the convention's finger word; tried in order, a chain needs its base and one more point.
+FINGER_CONVENTIONS: tuple[tuple[str, dict[str, str], tuple[str, ...], str], ...] = (
+    # Mixamo, Xsens MVN, Perception Neuron, Rokoko (BVH joints; the tip an End Site or a 4th joint)
+    ("bvh_long", {"thumb": "Thumb", "index": "Index", "middle": "Middle", "ring": "Ring", "little": "Pinky"},
+     ("{Left}Hand{F}1", "{Left}Hand{F}2", "{Left}Hand{F}3", "{Left}Hand{F}4|{Left}Hand{F}3_End"), "{Left}Hand"),
+    # Leap Motion (jestRecord): rIndex1-3, rMid, rPinky; rHand at the wrist
+    ("leap", {"thumb": "Thumb", "index": "Index", "middle": "Mid", "ring": "Ring", "little": "Pinky"},
+     ("{l}{F}1", "{l}{F}2", "{l}{F}3", "{l}{F}3_End"), "{l}Hand"),
+    # ART-Human C3D: a point per joint, RIFI/RIFM/RIFO/RIFT (inner, middle, outer, tip); thumb RTIN/RTMI/RTOU/RTTI
+    ("art_human", {"thumb": "T", "index": "IF", "middle": "MF", "ring": "RF", "little": "P"},
+     ("{L}{F}I|{L}{F}IN", "{L}{F}M|{L}{F}MI", "{L}{F}O|{L}{F}OU", "{L}{F}T|{L}{F}TI"), "{L}LAR"),
+)
+"""The last template names the convention's wrist point (the hand frame's origin)."""
+
+
+def finger_chains(point_names: Sequence[str], side: str) -> tuple[str, dict[str, tuple[str | None, ...]], str | None]:
+    """The capture points of each finger's chain on ``side``: ``(convention, {finger: four names or None},
+    wrist point or None)``, the first convention (:data:`FINGER_CONVENTIONS`) that names at least one
+    finger's base and next point; ``("", {}, None)`` where none does. Names match as landmarks do (exactly,
+    then without a subject prefix, case-insensitively)."""
+    from pipeline.canonical import FINGERS
+
+    look = _Lookup(point_names)
+    words = _SIDE_WORDS[side]
+    for name, fingers, templates, wrist in FINGER_CONVENTIONS:
+        found: dict[str, tuple[str | None, ...]] = {}
+        for finger in FINGERS:
+            chain = []
+            for template in templates:
+                hit = None
+                for alt in template.split("|"):
+                    hit = look.find(alt.format(**words, F=fingers[finger]))
+                    if hit:
+                        break
+                chain.append(hit[0] if hit else None)
+            if chain[0] is not None and any(c is not None for c in chain[1:]):
+                found[finger] = tuple(chain)
+        if found:
+            w = look.find(wrist.format(**words))
+            return name, found, (w[0] if w else None)
+    return "", {}, None
+
+
+def finger_points(capture: Capture, side: str) -> FingerPoints | None:
+    """``side``'s finger chains in ``capture`` (:func:`finger_chains`): ``(source, names, points, wrist)``,
+    points ``(T, 5, 4, 3)`` m (fingers in :data:`pipeline.canonical.FINGERS` order, NaN where a point is
+    missing or not seen), wrist ``(T, 3)`` m (NaN likewise), source ``"joints"`` for a skeleton's joints,
+    else ``"points"``; None without any chain."""
+    from pipeline.canonical import FINGERS
+
+    _, names, wrist = finger_chains(capture.point_names, side)
+    if not names:
+        return None
+
+    def path(name: str | None) -> np.ndarray:
+        if name is None:
+            return np.full((capture.n_frames, 3), np.nan)
+        j = capture.index(name)
+        return np.where(capture.valid[:, j, None], capture.points[:, j], np.nan)
+
+    out = np.stack([np.stack([path(n) for n in names.get(f, (None,) * 4)], axis=1) for f in FINGERS], axis=1)
+    return ("joints" if capture.skeleton is not None else "points"), names, out, path(wrist)
+
+
+def _hand_only(capture: Capture) -> LandmarkMap | None:
+    """A capture of hands alone (no shoulder, elbow and wrist landmarks, a hand's finger chains and wrist
+    point: a Leap Motion recording): the hands' wrist and hand (the middle finger's base) landmarks."""
+    points: dict[str, tuple[str, ...]] = {}
+    sides = []
+    for side in SIDES:
+        _, names, wrist = finger_chains(capture.point_names, side)
+        if wrist is not None and "middle" in names:
+            points[f"{side}_wrist"] = (wrist,)
+            points[f"{side}_hand"] = (names["middle"][0],)
+            sides.append(side)
+    return LandmarkMap(preset="hand_only", points=points, sides=(), hand_only=tuple(sides)) if sides else None
 
 
 def _names(capture: Capture, limit: int = 60) -> str:
@@ -463,7 +561,7 @@ def table(capture: Capture, lm: LandmarkMap, cfg: LandmarksConfig) -> LandmarkTa
             pos[v, j] = points[v][:, idx, :].mean(axis=1)
         ok[:, j] = v
     return LandmarkTable(lm.preset, dict(lm.points), lm.sides, capture.time, tuple(names), pos, ok, spikes, frozen,
-                         tuple(warnings))
+                         tuple(warnings), lm.hand_only)
 
 
 def _landmark_columns(capture: Capture, lm: LandmarkMap) -> list[int]:

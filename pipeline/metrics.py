@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from pipeline import anatomy
-from pipeline.canonical.channels import ARM_LANDMARKS, ArmChannels, BodyChannels
+from pipeline.canonical.channels import ARM_LANDMARKS, ArmChannels, BodyChannels, FingerChannels
 from pipeline.signal_filters import zero_phase_lowpass
 
 DERIVATIVE_FILTER_ORDER = 4
@@ -508,6 +508,29 @@ def body_metrics(
             out[f"{key}_deg_median"] = _median(anatomy.geodesic_deg(getattr(sim_body, key)[ok], getattr(cap_body, key)[ok]))
     out.update(penetration_metrics(penetration_m))
     return out
+
+
+def finger_metrics(cap: FingerChannels | None, sim_t: np.ndarray, sim_q: np.ndarray) -> dict[str, Any]:
+    """``finger_deg_median``: per captured frame inside the simulated span, the mean absolute error (degrees)
+    over the finger angles the capture has on that frame, then the median over those frames; ``null``
+    (None) where the capture has no fingers.
+
+    Args:
+        cap: the captured finger angles (``(T, 5, 4)`` rad, :class:`FingerChannels`), or None.
+        sim_t: ``(S,)`` s, the simulation's recorded times (the capture's clock).
+        sim_q: ``(S, 20)`` rad, the hand's finger DoFs at those times, in the channels' order (per finger its
+            :data:`pipeline.canonical.FINGER_JOINTS`).
+    """
+    if cap is None or len(sim_t) < 2:
+        return {"finger_deg_median": None}
+    t = np.asarray(cap.time, dtype=np.float64)
+    inside = (t >= sim_t[0]) & (t <= sim_t[-1])
+    q = np.stack([np.interp(t[inside], sim_t, sim_q[:, j]) for j in range(sim_q.shape[1])], axis=1)
+    valid = cap.valid[inside].reshape(int(inside.sum()), -1)
+    err = np.abs(q - np.nan_to_num(cap.angles[inside].reshape(valid.shape)))
+    n = valid.sum(axis=1)
+    per_frame = np.where(n > 0, (err * valid).sum(axis=1) / np.maximum(n, 1), np.nan)
+    return {"finger_deg_median": _median(np.degrees(per_frame[n > 0]))}
 
 
 def penetration_metrics(penetration_m: np.ndarray | None) -> dict[str, float | None]:

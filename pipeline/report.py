@@ -45,14 +45,15 @@ VIDEOS = (("video.webm", "video/webm"), ("video.mp4", "video/mp4"))
 # The metrics shown per method and arm in the index and in the terminal comparison.
 MAIN_METRICS = ("rmse_lag_rel", "rmse_lag_m", "lag_s", "targets_reached")
 # The index's further columns: per method and arm the posture, per method the whole body (label, unit).
-INDEX_POSTURE = (("swivel_deg_median", "swivel", "° median"), ("hand_orientation_deg_median", "hand orient.", "° median"))
+INDEX_POSTURE = (("swivel_deg_median", "swivel", "° median"), ("hand_orientation_deg_median", "hand orient.", "° median"),
+                 ("finger_deg_median", "fingers", "° median"))
 INDEX_BODY = (("mpjpe_mm", "MPJPE", "mm"), ("torso_deg_median", "torso", "° median"),
               ("head_deg_median", "head", "° median"), ("penetration_max_mm", "penetration", "max mm"))
 BODY = "body"
 """``results.<method>.body``: the whole body's metrics beside the arms (pipeline.metrics.BODY)."""
 # Shown on a capture's page even where null everywhere (the capture lacks the channel: "—").
 _POSTURE_KEYS = {"swivel_deg_median", "swivel_deg_rms", "hand_orientation_deg_median", "hand_orientation_deg_rms",
-                 "landmark_error_mm", "landmark_error_capture_mm"}
+                 "landmark_error_mm", "landmark_error_capture_mm", "finger_deg_median"}
 # Which way is better, for colouring differences: -1 lower is better, +1 higher is better.
 _BETTER = {"rmse_m": -1, "rmse_lag_m": -1, "rmse_lag_rel": -1, "max_error_m": -1, "via_error_mean_m": -1,
            "via_error_max_m": -1, "dtw_m": -1, "frechet_m": -1, "torque_saturation_frac": -1,
@@ -60,7 +61,7 @@ _BETTER = {"rmse_m": -1, "rmse_lag_m": -1, "rmse_lag_rel": -1, "max_error_m": -1
            "swivel_deg_median": -1, "swivel_deg_rms": -1, "hand_orientation_deg_median": -1,
            "hand_orientation_deg_rms": -1, "landmark_error_mm": -1, "landmark_error_capture_mm": -1, "mpjpe_mm": -1,
            "mpjpe_capture_mm": -1, "torso_deg_median": -1,
-           "head_deg_median": -1, "penetration_frames_frac": -1, "penetration_max_mm": -1}
+           "head_deg_median": -1, "penetration_frames_frac": -1, "penetration_max_mm": -1, "finger_deg_median": -1}
 
 _env = None
 

@@ -35,7 +35,17 @@ from typing import Any
 import numpy as np
 
 from pipeline import anatomy
-from pipeline.canonical import ARM, ArmChannels, BodyChannels, LandmarkTable, Skeleton
+from pipeline.canonical import (
+    ARM,
+    FINGER_JOINTS,
+    FINGERS,
+    ArmChannels,
+    BodyChannels,
+    FingerChannels,
+    FingerPoints,
+    LandmarkTable,
+    Skeleton,
+)
 from pipeline.config import RetargetConfig
 from pipeline.errors import InputError
 
@@ -95,6 +105,7 @@ class Retargeted:
         body: the torso's and head's orientations, None where the capture has neither.
         found: JSON-ready, which channels were found and from what (:func:`channels_found`): the
             ``retarget.channels`` of ``metrics.json``.
+        fingers: side -> :class:`pipeline.canonical.FingerChannels`, the hands whose fingers the capture has.
     """
 
     arms: dict[str, ArmPath]
@@ -102,6 +113,7 @@ class Retargeted:
     channels: dict[str, ArmChannels] = field(default_factory=dict)
     body: BodyChannels | None = None
     found: dict[str, Any] = field(default_factory=dict)
+    fingers: dict[str, FingerChannels] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """``metrics.json``'s ``retarget`` block: per side the hand path's stats, and ``channels``."""
@@ -120,6 +132,8 @@ def retarget(
     *,
     bone_lengths: Mapping[str, tuple[float, float, float] | None] | None = None,
     skeleton: Skeleton | None = None,
+    fingers: Mapping[str, FingerPoints | None] | None = None,
+    held: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
     where: str = "capture",
 ) -> Retargeted:
     """Retarget every arm that both the capture (complete landmarks) and the character have.
@@ -132,6 +146,12 @@ def retarget(
         bone_lengths: side -> the character's :data:`BONES` lengths, m; without them (or None for a
             side) that arm has no chained landmarks and its hand path is scaled, with a warning.
         skeleton: the capture's skeleton (BVH), for orientations from its joint rotations.
+        fingers: side -> the capture's finger chains (:func:`pipeline.landmarks.finger_points`) or None; their
+            angles become :attr:`Retargeted.fingers`.
+        held: side -> the character's held reaching posture's hand point ``(3,)`` m and hand frame ``(3, 3)``
+            (``pair`` cue), torso-fixed frame, for the hands of a capture without arms (``lm.hand_only``):
+            such an arm's path holds that point and its hand frame turns as the captured hand turns about
+            its mean orientation (:func:`_held_arm`).
         where: what errors name (the capture's file).
 
     Raises:
@@ -141,8 +161,10 @@ def retarget(
     if n_frames < 2:
         raise InputError(where, f"the capture has {n_frames} frame(s); a path needs at least 2")
     sides = [s for s in lm.sides if s in shoulders]
-    if not sides:
-        raise InputError(where, f"no arm in common: the capture has {list(lm.sides)}, the character {list(shoulders)}")
+    hands = [s for s in lm.hand_only if s in (held or {}) and (fingers or {}).get(s) is not None]
+    if not sides and not hands:
+        have = list(lm.sides) or [f"{s} hand" for s in lm.hand_only]
+        raise InputError(where, f"no arm in common: the capture has {have}, the character {list(shoulders)}")
     warnings: list[str] = []
     arms, channels = {}, {}
     joints = _Joints(skeleton, lm) if skeleton is not None else None
@@ -158,15 +180,80 @@ def retarget(
         channels[side] = replace(channels[side], scale=float(arms[side].stats["scale"]))
         own = {n for lmk in ARM for n in lm.sources.get(f"{side}_{lmk}", ())}
         arms[side].stats["spikes"] = int(sum(lm.spikes.get(n, 0) for n in own))
+    for side in hands:
+        arms[side], channels[side] = _held_arm(lm, side, held[side], fingers[side], float(arm_lengths[side]))
     if not any(a.segments for a in arms.values()):
         raise InputError(
             where,
             f"no path segment of at least {cfg.min_segment_s:g} s on any arm (gaps longer than {cfg.max_gap_s:g} s split it)",
         )
     frame = next((torso[s] for s in sides if torso[s] is not None), None)
-    body = _body_channels(lm, frame, joints)
-    found = channels_found(arms, channels, body, warnings)
-    return Retargeted(arms, warnings, channels, body, found)
+    body = _body_channels(lm, frame, joints) if sides else None
+    finger_ch = {}
+    for side in arms:
+        fc = _finger_channels(lm, side, (fingers or {}).get(side))
+        if fc is not None:
+            finger_ch[side] = fc
+    found = channels_found(arms, channels, body, warnings, finger_ch)
+    if hands:
+        found["hand_only"] = hands
+    return Retargeted(arms, warnings, channels, body, found, finger_ch)
+
+
+def _held_arm(lm: LandmarkTable, side: str, held: tuple[np.ndarray, np.ndarray], chains: FingerPoints,
+              length_c: float) -> tuple[ArmPath, ArmChannels]:
+    """A hand without its arm (a hand-only capture): the path holds the character's reaching hand point on
+    every frame, and the hand frame target is the character's reaching hand frame turned as the captured hand
+    turns from its mean orientation, in the hand's own frame: ``R0 mean^T R(t)`` (the capture's world
+    axes, a tracker's own, never enter)."""
+    from scipy.spatial.transform import Rotation
+
+    point, R0 = (np.asarray(a, dtype=np.float64) for a in held)
+    t = lm.time
+    n = len(t)
+    R, ok = _hand_frame(chains[2], chains[3])
+    H = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    if ok.any():
+        mean = Rotation.from_matrix(R[ok]).mean().as_matrix()
+        H[ok] = R0 @ mean.T @ R[ok]
+    pts = np.broadcast_to(point, (n, 3)).copy()
+    seg = Segment(t.copy(), pts, np.arange(n, dtype=np.int64), np.zeros(n, dtype=bool))
+    for arr in (seg.times, seg.points, seg.frames, seg.interpolated):
+        arr.flags.writeable = False
+    stats = {"end": "hand", "hand_path": "held", "hand_carried": False, "scale": 1.0, "capture_arm_length_m": None,
+             "character_arm_length_m": length_c, "torso_frame": "none", "frames_used": n, "frames_interpolated": 0,
+             "clamped": 0, "segments": 1, "segments_dropped": 0, "spikes": 0}
+    nan = np.full((n, len(ARM), 3), np.nan)
+    chan = ArmChannels(side, *_frozen(t.copy(), nan, np.zeros((n, len(ARM)), bool), np.full(n, np.nan),
+                                      np.zeros(n, bool), H, ok.copy()), "pair", chains[0])
+    return ArmPath(side, "hand", [seg], stats), chan
+
+
+def _hand_frame(pts: np.ndarray, wrist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, 3, 3)`` hand frames and ``(T,)`` validity from the finger chains ``(T, 5, 4, 3)`` m and the wrist
+    ``(T, 3)`` m: the wrist, the middle finger's base (the hand's end point, as the character's) and the
+    index's base radial of the little finger's (the ``pair`` cue)."""
+    mid, index, little = (pts[:, FINGERS.index(f), 0] for f in ("middle", "index", "little"))
+    R, ok = anatomy.hand_frame(np.nan_to_num(wrist), np.nan_to_num(mid), np.nan_to_num(index - little))
+    return R, ok & np.isfinite(wrist).all(axis=1) & np.isfinite(mid).all(axis=1) & np.isfinite(index - little).all(axis=1)
+
+
+def _finger_channels(lm: LandmarkTable, side: str, chains) -> FingerChannels | None:
+    """The hand's finger angles from its chains (:data:`pipeline.landmarks.FingerPoints` or None) in the
+    hand frame (:func:`_hand_frame`); None without one."""
+    if chains is None:
+        return None
+    source, names, pts, wrist = chains
+    R, ok = _hand_frame(pts, wrist)
+    angles = np.full((len(lm.time), len(FINGERS), 4), np.nan)
+    valid = np.zeros((len(lm.time), len(FINGERS), 4), dtype=bool)
+    for i, finger in enumerate(FINGERS):
+        a, v = anatomy.finger_angles(R, pts[:, i], side, finger)
+        valid[:, i] = v & ok[:, None]
+        angles[:, i] = np.where(valid[:, i], a, np.nan)
+    if not valid.any():
+        return None
+    return FingerChannels(side, *_frozen(lm.time.copy(), angles, valid), source, dict(names))
 
 
 def _path(lm: LandmarkTable, name: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -705,8 +792,9 @@ def _head_frame(lm: LandmarkTable) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def channels_found(arms: Mapping[str, ArmPath], channels: Mapping[str, ArmChannels], body: BodyChannels | None,
-                   warnings: list[str]) -> dict[str, Any]:
-    """``retarget.channels``: per side ``hand_path``, ``swivel``, ``hand_orientation`` and ``landmarks``, then
+                   warnings: list[str], fingers: Mapping[str, FingerChannels] | None = None) -> dict[str, Any]:
+    """``retarget.channels``: per side ``hand_path``, ``swivel``, ``hand_orientation``, ``landmarks`` and
+    ``fingers`` (with the angles' names, ``<finger>_<joint>``, found on any frame), then
     ``torso`` and ``head``, each ``{"found": bool, "source": "points" | "joints" | None, "valid_frac": ...}``
     (the fraction of frames it is defined on); partial ones (seen on under 90% of frames) get a warning."""
 
@@ -722,14 +810,22 @@ def channels_found(arms: Mapping[str, ArmPath], channels: Mapping[str, ArmChanne
         a = arms[side]
         lm_found = [k for k, name in enumerate(ARM) if ch.landmarks_valid[:, k].any()]
         out[side] = {
-            "hand_path": {"found": bool(a.segments), "source": "points", "method": a.stats.get("hand_path"),
-                          "end": a.end},
+            "hand_path": {"found": bool(a.segments) and a.stats.get("hand_path") != "held",
+                          "source": None if a.stats.get("hand_path") == "held" else "points",
+                          "method": a.stats.get("hand_path"), "end": a.end},
             "swivel": entry(f"{side} arm's elbow swivel", ch.swivel_valid, "points"),
             "hand_orientation": entry(f"{side} hand's orientation", ch.hand_rotation_valid, ch.hand_rotation_source,
                                       radial_cue=ch.radial_cue),
             "landmarks": entry(f"{side} arm's chained landmarks", ch.landmarks_valid[:, 2],
                                "points" if lm_found else None, names=[ARM[k] for k in lm_found]),
         }
+        fc = (fingers or {}).get(side)
+        if fc is None:
+            out[side]["fingers"] = {"found": False, "source": None, "valid_frac": 0.0}
+        else:
+            seen = fc.valid.any(axis=0)
+            out[side]["fingers"] = entry(f"{side} hand's fingers", fc.valid.any(axis=(1, 2)), fc.source, joints=[
+                f"{f}_{j}" for i, f in enumerate(FINGERS) for k, j in enumerate(FINGER_JOINTS[f]) if seen[i, k]])
     for part in ("torso", "head"):
         if body is None or body.sources.get(part) is None:
             out[part] = {"found": False, "source": None, "valid_frac": 0.0}

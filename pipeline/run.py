@@ -54,14 +54,17 @@ from pipeline.export.motion import export_capture
 from pipeline.ingest import expand_inputs, ingest_one
 from pipeline.provenance import readable_sha256, versions
 from pipeline.sim.bodies import body_tree, posed
-from pipeline.sim.figure import FigureSpec, figure_at, figure_spec, sensed_from_cue
+from pipeline.sim.figure import FigureSpec, figure_at, figure_spec, held_hand, sensed_from_cue
+from pipeline.sim.hands import finger_dofs
 
 SUMMARY_METRICS = (
     "rmse_m", "rmse_lag_m", "rmse_lag_rel", "lag_s", "targets", "targets_reached", "dtw_m", "frechet_m",
     "speed_corr", "peak_speed_ratio", "sim_sparc", "sim_power_law_beta", "torque_rms_nm",
 )
 """``summary.csv``'s path metrics, per method and arm (``<method>_<arm>_<metric>``)."""
-SUMMARY_POSTURE = ("swivel_deg_median", "hand_orientation_deg_median")
+HELD_KEYFRAME_S = 0.05
+"""Longest time between two targets of a hand-only capture's held arm, s: its hand frame keyframes (20 Hz)."""
+SUMMARY_POSTURE = ("swivel_deg_median", "hand_orientation_deg_median", "finger_deg_median")
 """``summary.csv``'s posture metrics, per method and arm, after the path metrics."""
 SUMMARY_BODY = ("mpjpe_mm", "mpjpe_capture_mm", "torso_deg_median", "head_deg_median", "penetration_max_mm")
 """``summary.csv``'s whole-body metrics, per method (``<method>_body_<metric>``)."""
@@ -197,15 +200,17 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
     shoulders = {s: ch.shoulder_point(s) for s in ch.sides}
     lengths = {s: ch.arms[s].length for s in ch.sides}
     bones = {s: ch.bone_lengths(s) for s in ch.sides}
+    fingers = {s: landmarks.finger_points(capture, s) for s in ch.sides}
+    spec = figure_spec(ch)
+    held = {s: held_hand(ch, spec, s)[1:] for s in table.hand_only if s in ch.sides}
     rt = retarget(table, cfg.retarget, shoulders, lengths, bone_lengths=bones, skeleton=capture.skeleton,
-                  where=capture.source.file)
+                  fingers=fingers, held=held, where=capture.source.file)
     timings["retarget_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     limit = cfg.run.max_duration_s
     plans, targets_json, captured = {}, {}, {}
     sub_stats: dict[str, list[dict[str, Any]]] = {}
-    spec = figure_spec(ch) if rt.channels else None
     for side, arm_path in rt.arms.items():
         segs, caps, stats, tj = [], [], [], []
         chan = rt.channels.get(side)
@@ -221,7 +226,10 @@ def prepare(path: Path, cfg: Config, ch) -> Prepared:
                 if keep.sum() < 2:
                     continue
                 times, points = times[keep], points[keep]
-            tg = subsample(times, points, cfg.subsample, lengths[side])
+            # A held arm's path stands still: its keyframes come often enough for the hand's turning.
+            sub = (dataclasses.replace(cfg.subsample, max_segment_s=HELD_KEYFRAME_S) if arm_path.stats["hand_path"] == "held"
+                   else cfg.subsample)
+            tg = subsample(times, points, sub, lengths[side])
             segs.append((tg.times, tg.points))
             caps.append((times, points))
             stats.append(tg.stats)
@@ -286,7 +294,8 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         if method == "dsmc":
             timings["learn_s"] = time.perf_counter() - t
             t = time.perf_counter()
-        res = track(ch, provider, plans, cfg, method, body=followed_body(pr.body, cfg.track.follow))
+        res = track(ch, provider, plans, cfg, method, body=followed_body(pr.body, cfg.track.follow),
+                    fingers=rt.fingers if "fingers" in cfg.track.follow else None)
         timings[f"track_{method}_s"] = time.perf_counter() - t
         tracks[method] = res
         if res.status != "ok":
@@ -303,6 +312,10 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages) -> dict[str, Any]
         posture, body = _posture_metrics(res, pr, ch, st.figure_spec())
         for side in plans:
             results[method][side].update(posture[side])
+            idx = finger_dofs(ch, side)
+            results[method][side].update(metrics.finger_metrics(
+                rt.fingers.get(side) if idx is not None else None, res.times,
+                res.q[:, idx.reshape(-1)] if idx is not None else np.empty((len(res.times), 0))))
         results[method][metrics.BODY] = body
         timings[f"metrics_{method}_s"] = time.perf_counter() - t
     # The capture's own movement, to compare with the simulated paths' (smoothness, the power law).

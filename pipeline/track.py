@@ -34,11 +34,12 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.canonical import BodyChannels
+from pipeline.canonical import BodyChannels, FingerChannels
 from pipeline.config import Config
 from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Character
 from pipeline.sim.control import Controller, DirectionProvider
+from pipeline.sim.hands import finger_drive
 from pipeline.sim.plan import JointPath, PathFollower, plan_arm
 from pipeline.sim.tasks import ViaPoints
 from pipeline.sim.trunk import body_targets
@@ -132,6 +133,7 @@ def track(
     method: str,
     *,
     body: BodyChannels | None = None,
+    fingers: Mapping[str, FingerChannels] | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> TrackResult:
     """Simulate ``character`` (a fresh clone is used) following ``plans`` with ``provider``.
@@ -145,6 +147,9 @@ def track(
         body: the torso's and head's target orientations (torso in pelvis, head in torso) on the
             capture's clock; None or invalid rows: the waist and neck hold their neutral posture.
             Smoothed at ``track.trunk_cutoff_hz``. Ignored by a character without a waist or neck.
+        fingers: side -> the captured finger angles, followed by that hand's finger joints in the planned
+            loop (smoothed at ``track.finger_cutoff_hz``); the other hands' fingers (and every finger in the
+            sensory loop) stay passive springs.
         progress: optional callback with the fraction simulated, in [0, 1].
     """
     tc, rc = cfg.track, cfg.run
@@ -167,9 +172,12 @@ def track(
         # The trunk's targets at every step; it starts on the first, at rest, like the arms.
         trunk = body_targets(ch.trunk, body, t0 + np.arange(n_steps + 1) * dt, tc.trunk_cutoff_hz)
         q[ch.body_dofs] = trunk[0][0]
+    planned = tc.loop == "planned"
+    drive = finger_drive(ch, fingers, t0 + np.arange(n_steps + 1) * dt, tc.finger_cutoff_hz) if fingers and planned else None
+    if drive is not None:
+        q[drive.dofs] = drive.q[0]
     for side, task in tasks.items():
         q[ch.arms[side].dofs] = _start_posture(ch, q, side, task.vias[0].point)
-    planned = tc.loop == "planned"
     paths: dict[str, JointPath] = {}
     wall = time.perf_counter()
     if planned:
@@ -190,7 +198,7 @@ def track(
         ch.set_velocities(np.zeros(ch.n_dofs))
         ctl: Controller | PathFollower = PathFollower(
             ch, paths, t0, n_steps, bandwidth_hz=tk.bandwidth_hz,
-            max_joint_velocity=tc.max_joint_velocity, body=trunk)
+            max_joint_velocity=tc.max_joint_velocity, body=trunk, fingers=drive)
     else:
         ctl = Controller(ch, provider, tk, tc.pid, kin_every=tc.kin_every, max_joint_velocity=tc.max_joint_velocity)
         ctl.reset(q)

@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from pipeline.canonical import FINGERS
 from pipeline.errors import ConfigError, SimulationDiverged
-from pipeline.sim.anthropometry import DE_LEVA, FINGERS
+from pipeline.sim.anthropometry import DE_LEVA
 from pipeline.sim.character import Character, check_state
 from pipeline.sim.spec import available_characters
 

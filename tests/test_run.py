@@ -173,8 +173,8 @@ def test_prepare_keyframes_the_channels_at_the_hand_targets(name):
     plain = prepare(SAMPLES / name, load_config(overrides=["track.follow=[]"]), ch)
     assert all(not p.rotations and not p.swivel for p in plain.plans.values())
     assert followed_body(plain.body, ()) is None
-    cfg = Config()  # by default it follows all four channels
-    assert cfg.track.follow == ("hand_orientation", "swivel", "torso", "head")
+    cfg = Config()  # by default it follows every channel
+    assert cfg.track.follow == ("hand_orientation", "swivel", "torso", "head", "fingers")
     pr = prepare(SAMPLES / name, cfg, ch)
     assert set(pr.channels) == set(pr.plans)
     for side, plan in pr.plans.items():

@@ -354,6 +354,7 @@ class LandmarkTable:
         spikes: point name -> one-frame spikes (a teleporting marker) made gaps.
         frozen: point name -> seconds of its longest exactly-still stretch while the others moved.
         warnings: what was noticed while resolving them (spikes, frozen markers).
+        hand_only: the hands of a capture without arms (their wrist and hand landmarks only).
     """
 
     preset: str
@@ -366,6 +367,7 @@ class LandmarkTable:
     spikes: Mapping[str, int] = field(default_factory=dict)
     frozen: Mapping[str, float] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    hand_only: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "names", tuple(self.names))
@@ -386,7 +388,7 @@ class LandmarkTable:
         return self.positions[:, j], self.valid[:, j]
 
     def to_json(self) -> dict[str, Any]:
-        return {"preset": self.preset, "sides": list(self.sides),
+        return {"preset": self.preset, "sides": list(self.sides), "hand_only": list(self.hand_only),
                 "points": {k: list(v) for k, v in self.sources.items()}}
 
 

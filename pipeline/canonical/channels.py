@@ -1,4 +1,4 @@
-"""The upper body's channels beyond the hand path, retargeted from a capture (arms, torso, head)."""
+"""The upper body's channels beyond the hand path, retargeted from a capture (arms, torso, head, fingers)."""
 
 from __future__ import annotations
 
@@ -76,3 +76,47 @@ class BodyChannels:
     sources: Mapping[str, str | None] = field(default_factory=dict)
 
 
+
+
+# ---------------------------------------------------------------------------------------------
+# The fingers
+# ---------------------------------------------------------------------------------------------
+
+FINGERS = ("thumb", "index", "middle", "ring", "little")
+"""The fingers, in the order of every per-finger axis."""
+
+FINGER_JOINTS = {
+    "thumb": ("cmc_flexion", "cmc_abduction", "mcp", "ip"),
+    **{f: ("mcp_flexion", "mcp_abduction", "pip", "dip") for f in FINGERS[1:]},
+}
+"""Each finger's four angles, in order (the character's finger DoFs, ``<side>_<finger>_<joint>``): the base
+joint's flexion and abduction (the thumb's CMC, the others' MCP), then the two hinges distal to it."""
+
+FINGER_POINTS = ("base", "second", "third", "tip")
+"""The points of a finger's chain: its base joint (thumb CMC, finger MCP), the next two joints, the tip."""
+
+FingerPoints = tuple[str, dict[str, tuple[str | None, ...]], np.ndarray, np.ndarray]
+"""A hand's finger chains as a capture has them (:func:`pipeline.landmarks.finger_points`): ``(source, names,
+points, wrist)``: ``"joints"`` or ``"points"``, finger -> its four point names (None where absent), ``(T, 5, 4,
+3)`` m (NaN where missing or unseen) and the wrist ``(T, 3)`` m."""
+
+
+@dataclass(frozen=True, eq=False)
+class FingerChannels:
+    """One hand's captured finger angles, on the capture's clock (:func:`pipeline.anatomy.finger_angles`).
+
+    Attributes:
+        side: the arm.
+        time: ``(T,)`` s.
+        angles: ``(T, 5, 4)`` rad, per finger (:data:`FINGERS`) its :data:`FINGER_JOINTS`; NaN where not valid.
+        valid: ``(T, 5, 4)`` bool, where the capture gives that angle.
+        source: ``"joints"`` (a skeleton's finger joints, through their positions) or ``"points"`` (markers).
+        points: finger -> the four capture point names of its chain (:data:`FINGER_POINTS`; None where absent).
+    """
+
+    side: str
+    time: np.ndarray
+    angles: np.ndarray
+    valid: np.ndarray
+    source: str
+    points: Mapping[str, tuple[str | None, ...]] = field(default_factory=dict)

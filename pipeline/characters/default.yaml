@@ -72,6 +72,7 @@ hand:
   fingers: true         # five fingers of 4 DoF: MCP (or thumb CMC) 2, PIP 1, DIP 1
   stiffness: 1.0        # joint spring towards neutral on each finger DoF, N·m/rad (implicit in DART)
   damping: 0.05         # joint damping on each finger DoF, N·m·s/rad
+  torque_limit: 1.0     # N·m per finger DoF, where a capture's finger angles drive them
   limits_deg:
     thumb_cmc_flexion: [-20, 50]    # across the palm
     thumb_cmc_abduction: [0, 60]    # palmar abduction

@@ -570,6 +570,15 @@ def read(path: Path, cfg: IngestConfig) -> Capture:
         raw = _forward_kinematics(parents, trans, quats, h.end_parents, h.end_offsets)
         size, extent = _pose_extent(raw, body)
         is_tpose, why = _tpose_evidence(raw, body, data, rot_cols, size)
+        # An Euler channel that jumps by more than 180 degrees from one frame to the next wraps near +-180 (or
+        # turns to the other angle triple of the same rotation): each frame is read as the rotation it
+        # writes, so the joints' positions do not jump; it is said, as it would trip a naive consumer.
+        wraps = np.abs(np.diff(data[:, rot_cols], axis=0)) > 180.0 if rot_cols.size and len(data) > 1 else None
+    if wraps is not None:
+        n_wraps = int(wraps[1:].sum() if is_tpose and cfg.drop_tpose == "auto" else wraps.sum())
+        if n_wraps:
+            warn.append(f"{n_wraps} rotation channel value(s) jump by more than 180 degrees between frames (Euler "
+                        "angles wrapping near +-180): read as the rotations they are, so the joints do not jump")
     del data, trans  # a long take's arrays are what the reader's memory peaks on: keep only what is used
     units, scale, unit_warning = resolve_units(None, cfg, size)
     if unit_warning:

@@ -97,10 +97,6 @@ SEGMENT_FACTOR = (1.0, 0.9, 0.8)
 #: Soft-tissue density, kg/m^3 (Dempster 1955 gives 1.05-1.16 for limb segments): finger masses are
 #: solid cylinders of this density; the palm takes the rest of de Leva's hand mass.
 TISSUE_DENSITY = 1100.0
-#: Thumb direction in the palm plane, degrees radial of the hand's long axis, with the thumb straight.
-THUMB_SPREAD_DEG = 40.0
-
-FINGERS = ("thumb", "index", "middle", "ring", "little")
 
 # Arm DoFs (the built-in layouts): joint name, DART joint type, DoF names (without the side prefix).
 ARM_LAYOUTS: dict[str, tuple[tuple[str, str, tuple[str, ...]], ...]] = {

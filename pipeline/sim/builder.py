@@ -17,7 +17,8 @@ import dartpy as dart
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipeline.canonical import SIDES, readonly
+from pipeline.anatomy import THUMB_SPREAD_DEG
+from pipeline.canonical import FINGERS, SIDES, readonly
 from pipeline.errors import ConfigError
 from pipeline.sim.anthropometry import (
     ARM_LAYOUTS,
@@ -25,12 +26,10 @@ from pipeline.sim.anthropometry import (
     FINGER_FACTOR,
     FINGER_LENGTHS,
     FINGER_RADIUS,
-    FINGERS,
     HAND_BREADTH,
     MCP_ACROSS,
     METACARPAL_LENGTHS,
     SEGMENT_FACTOR,
-    THUMB_SPREAD_DEG,
     TISSUE_DENSITY,
     TRUNK_JOINTS,
     Segment,

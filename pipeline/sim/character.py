@@ -750,6 +750,28 @@ class Character:
                 pair = f"{a}|{b}" if self.body_names.index(a) <= self.body_names.index(b) else f"{b}|{a}"
         return best, pair
 
+    def finger_points(self, side: str) -> np.ndarray:
+        """``(5, 4, 3)`` m, world: each finger's chain (:data:`pipeline.canonical.FINGER_POINTS`, fingers in
+        :data:`pipeline.canonical.FINGERS` order) at the current posture: its three joint centres (the
+        phalanges' body origins) and its tip (the distal capsule's end); NaN for a hand without fingers."""
+        from pipeline.canonical import FINGERS
+
+        out = np.full((len(FINGERS), 4, 3), np.nan)
+        segs = {"thumb": ("metacarpal", "proximal", "distal")}
+        for i, finger in enumerate(FINGERS):
+            names = [f"{side}_{finger}_{seg}" for seg in segs.get(finger, ("proximal", "middle", "distal"))]
+            bodies = [self.skeleton.getBodyNode(n) for n in names]
+            if any(b is None for b in bodies):
+                continue
+            for k, b in enumerate(bodies):
+                out[i, k] = b.getWorldTransform().translation()
+            # The distal capsule runs from the joint along its z axis: the tip is its far end (cylinder + radius).
+            node = bodies[2].getShapeNode(0)
+            shape = node.getShape()
+            T = bodies[2].getWorldTransform().matrix() @ node.getRelativeTransform().matrix()
+            out[i, 3] = T[:3, 3] + T[:3, 2] * (0.5 * shape.getHeight() + 0.5 * shape.getRadius())
+        return out
+
     def body_transforms(self) -> np.ndarray:
         """``(B, 4, 4)`` float64 world poses of the bodies, in ``body_names`` order."""
         return np.stack([b.getWorldTransform().matrix() for b in self._bodies])

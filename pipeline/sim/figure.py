@@ -290,3 +290,22 @@ def sensed_from_cue(character, spec: FigureSpec, side: str, cue: str | None) -> 
     arms, _ = figure(spec, np.zeros(1), body_poses(character, spec, Q), {side: cue})
     _, R_sensed, _ = arm_sensors(character, side).sense_many(Q[:, arm.dofs])
     return arms[side].hand_rotation[0].T @ R_sensed[0]
+
+
+HELD_ELBOW_DEG = 90.0
+"""The held reaching posture of a hand-only capture's arm: its neutral posture with the elbow at this flexion."""
+
+
+def held_hand(character, spec: FigureSpec, side: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The arm's held reaching posture ``(n_arm,)`` rad (its neutral, the elbow DoF at :data:`HELD_ELBOW_DEG`
+    within its limits), and there the hand point ``(3,)`` m and the hand frame ``(3, 3)`` (``pair`` cue) in
+    the torso-fixed frame, with the rest of the body at its neutral posture."""
+    arm = character.arms[side]
+    q_arm = np.array(arm.neutral, dtype=np.float64)
+    for k, name in enumerate(arm.dof_names):
+        if "elbow" in name:
+            q_arm[k] = np.clip(np.radians(HELD_ELBOW_DEG), arm.lower[k], arm.upper[k])
+    Q = np.array(character.neutral, dtype=np.float64)[None, :]
+    Q[0, arm.dofs] = q_arm
+    arms, _ = figure(spec, np.zeros(1), body_poses(character, spec, Q), {side: "pair"})
+    return q_arm, arms[side].landmarks[0, 3].copy(), arms[side].hand_rotation[0].copy()

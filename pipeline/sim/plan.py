@@ -45,6 +45,7 @@ from pipeline.config import PlanConfig, TrackingConfig
 from pipeline.signal_filters import zero_phase_lowpass
 from pipeline.sim.character import Character, check_state
 from pipeline.sim.control import triple_pole_gains
+from pipeline.sim.hands import FingerDrive
 from pipeline.sim.kinematics import arm_sensors
 from pipeline.sim.priority import PriorityStep, rotation_error, wrap
 
@@ -427,10 +428,12 @@ class PathFollower:
     an arm without a path holds the posture it starts in. The trunk's joints (``character.body_dofs``:
     waist, neck) follow ``body``, their desired ``(q, qd, qdd)``, each ``(n_steps + 1, len(body_dofs))``
     rad (rad/s, rad/s^2) on the same steps (:func:`pipeline.sim.trunk.body_targets`), by the same law in
-    the same block of the mass matrix; with ``body`` None they hold the posture they start in.
+    the same block of the mass matrix; with ``body`` None they hold the posture they start in. The finger
+    DoFs of ``fingers`` (:func:`pipeline.sim.hands.finger_drive`, on the same steps) follow theirs by the same
+    law, their joint springs given back; the other fingers stay passive.
 
     Attributes:
-        tau: ``(n_dofs,)`` N·m, the generalized forces of the last step (zero outside the arms and the trunk).
+        tau: ``(n_dofs,)`` N·m, the generalized forces of the last step (zero outside the driven joints).
         k: steps taken.
     """
 
@@ -438,6 +441,7 @@ class PathFollower:
         self, character: Character, paths: Mapping[str, JointPath], t0: float, n_steps: int, *,
         bandwidth_hz: float, max_joint_velocity: float,
         body: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+        fingers: FingerDrive | None = None,
     ):
         self.ch = character
         self._fast = character.fast
@@ -462,6 +466,14 @@ class PathFollower:
             parts.append(body)
             self.dofs = np.concatenate([self.dofs, bd])
             tau_max += [j.torque_limits for j in character.trunk.values()]
+        self._springs = None
+        if fingers is not None:
+            parts.append((fingers.q, fingers.qd, fingers.qdd))
+            at = len(self.dofs) + np.arange(len(fingers.dofs))
+            self.dofs = np.concatenate([self.dofs, fingers.dofs])
+            tau_max.append(fingers.tau_max)
+            # DART's finger springs and dampers pull towards neutral: the servo gives back what they take.
+            self._springs = (at, fingers.dofs, fingers.stiffness, fingers.damping, fingers.rest)
         self._q_d, self._qd_d, self._qdd_d = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
         self._tau_max = np.concatenate(tau_max)
         w = 2.0 * math.pi * bandwidth_hz
@@ -491,6 +503,9 @@ class PathFollower:
         # zero: the fingers are passive springs); the mass matrix is built only where a joint saturates.
         self._acc[dofs] = acc
         tau_a = fast.inverse_dynamics(self._acc)[dofs]
+        if self._springs is not None:
+            at, fd, k_s, d_s, rest = self._springs
+            tau_a[at] += k_s * (q_all[fd] - rest) + d_s * qd_all[fd]
         if (np.abs(tau_a) > self._tau_max).any():
             m = fast.mass_matrix()[self._ix]
             tau_a = saturated_torques(m, acc, tau_a - m @ acc, self._tau_max)

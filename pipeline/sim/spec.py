@@ -65,6 +65,8 @@ class HandSpec:
     """Joint spring on every finger DoF, N·m/rad, towards its neutral angle (DART integrates it implicitly)."""
     damping: float = 0.05
     """Joint damping on every finger DoF, N·m·s/rad (implicit too, so large values are stable)."""
+    torque_limit: float = 1.0
+    """Largest torque on a finger DoF, N·m, where the tracking drives the fingers (a capture with finger angles)."""
     limits_deg: Mapping[str, tuple[float, ...]] = field(default_factory=lambda: dict(FINGER_LIMITS_DEG))
     """Per finger DoF [lower, upper], degrees; thumb_* keys for the thumb, the others for all four fingers."""
     neutral_deg: Mapping[str, float] = field(default_factory=lambda: dict(FINGER_NEUTRAL_DEG))
@@ -318,6 +320,8 @@ def _check_spec(spec: CharacterSpec, where: str) -> None:
     hand = spec.hand
     if hand.stiffness < 0 or hand.damping < 0:
         raise ConfigError(where, "hand.stiffness and hand.damping: must be >= 0")
+    if not hand.torque_limit > 0:
+        raise ConfigError(where, "hand.torque_limit: must be > 0 N·m")
     _check_table(where, "hand", hand.limits_deg, hand.neutral_deg, list(THUMB_DOFS + FINGER_DOFS))
     trunk = spec.trunk
     if trunk.damping < 0:

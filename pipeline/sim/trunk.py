@@ -95,14 +95,16 @@ def body_targets(joints: dict[str, TrunkJoint], body: BodyChannels | None, times
             qb, smoothed = zero_phase_lowpass(qb, rate, cutoff_hz, BODY_FILTER_ORDER)
             if smoothed:
                 qb = np.clip(qb, joint.lower, joint.upper)
-        parts.append(_sample(tb, qb, times))
+        parts.append(sample_held(tb, qb, times))
     if not parts:
         z = np.zeros((len(times), 0))
         return z, z, z
     return tuple(np.concatenate([p[j] for p in parts], axis=1) for j in range(3))  # type: ignore[return-value]
 
 
-def _sample(tb: np.ndarray, qb: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def sample_held(tb: np.ndarray, qb: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(q, qd, qdd)`` at ``t`` ``(S,)`` s of joint targets ``qb`` ``(T, k)`` rad at ``tb`` ``(T,)`` s: a clamped
+    cubic spline, held at rest (the end values, zero rates) outside ``[tb[0], tb[-1]]``."""
     if len(tb) < 2:
         q = np.broadcast_to(qb[0], (len(t), qb.shape[1])).copy()
         return q, np.zeros_like(q), np.zeros_like(q)
