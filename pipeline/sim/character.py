@@ -566,18 +566,6 @@ class Character:
         """Set all ``(n_dofs,)`` generalized velocities."""
         self.skeleton.setVelocities(self._vec(qd, self.n_dofs, "qd"))
 
-    def inverse_dynamics(self, acc: np.ndarray) -> np.ndarray:
-        """``(n_dofs,)`` N·m, ``M(q) acc + c(q, qd) + g(q)`` for accelerations ``acc`` ``(n_dofs,)`` rad/s^2 at the
-        current state: DART's recursive Newton-Euler pass (springs, damping and external forces left out).
-
-        Why not ``mass_matrix() @ acc + coriolis_gravity()``: after a step DART rebuilds the whole mass
-        matrix (about 0.25 ms at 60 DoF, three times the step) and the Coriolis terms (27 us), where one
-        recursive pass takes 10 us. It sets the skeleton's accelerations and joint forces (the next
-        ``set_forces`` and ``step`` replace both)."""
-        self._set_accelerations(acc)
-        self._inverse_dynamics(False, False, False)
-        return self._forces()
-
     def set_arm_positions(self, side: str, q_arm: np.ndarray) -> None:
         """Set one arm's ``(n_arm,)`` coordinates, rad; the other DoFs keep theirs."""
         arm = self.arm(side)
