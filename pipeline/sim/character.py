@@ -566,18 +566,6 @@ class Character:
         """Set all ``(n_dofs,)`` generalized velocities."""
         self.skeleton.setVelocities(self._vec(qd, self.n_dofs, "qd"))
 
-    def inverse_dynamics(self, acc: np.ndarray) -> np.ndarray:
-        """``(n_dofs,)`` N·m, ``M(q) acc + c(q, qd) + g(q)`` for accelerations ``acc`` ``(n_dofs,)`` rad/s^2 at the
-        current state: DART's recursive Newton-Euler pass (springs, damping and external forces left out).
-
-        Why not ``mass_matrix() @ acc + coriolis_gravity()``: after a step DART rebuilds the whole mass
-        matrix (about 0.25 ms at 60 DoF, three times the step) and the Coriolis terms (27 us), where one
-        recursive pass takes 10 us. It sets the skeleton's accelerations and joint forces (the next
-        ``set_forces`` and ``step`` replace both)."""
-        self._set_accelerations(acc)
-        self._inverse_dynamics(False, False, False)
-        return self._forces()
-
     def set_arm_positions(self, side: str, q_arm: np.ndarray) -> None:
         """Set one arm's ``(n_arm,)`` coordinates, rad; the other DoFs keep theirs."""
         arm = self.arm(side)
@@ -749,6 +737,28 @@ class Character:
                 b = ct.collisionObject2.getShapeFrame().getBodyNodePtr().getName()
                 pair = f"{a}|{b}" if self.body_names.index(a) <= self.body_names.index(b) else f"{b}|{a}"
         return best, pair
+
+    def finger_points(self, side: str) -> np.ndarray:
+        """``(5, 4, 3)`` m, world: each finger's chain (:data:`pipeline.canonical.FINGER_POINTS`, fingers in
+        :data:`pipeline.canonical.FINGERS` order) at the current posture: its three joint centres (the
+        phalanges' body origins) and its tip (the distal capsule's end); NaN for a hand without fingers."""
+        from pipeline.canonical import FINGERS
+
+        out = np.full((len(FINGERS), 4, 3), np.nan)
+        segs = {"thumb": ("metacarpal", "proximal", "distal")}
+        for i, finger in enumerate(FINGERS):
+            names = [f"{side}_{finger}_{seg}" for seg in segs.get(finger, ("proximal", "middle", "distal"))]
+            bodies = [self.skeleton.getBodyNode(n) for n in names]
+            if any(b is None for b in bodies):
+                continue
+            for k, b in enumerate(bodies):
+                out[i, k] = b.getWorldTransform().translation()
+            # The distal capsule runs from the joint along its z axis: the tip is its far end (cylinder + radius).
+            node = bodies[2].getShapeNode(0)
+            shape = node.getShape()
+            T = bodies[2].getWorldTransform().matrix() @ node.getRelativeTransform().matrix()
+            out[i, 3] = T[:3, 3] + T[:3, 2] * (0.5 * shape.getHeight() + 0.5 * shape.getRadius())
+        return out
 
     def body_transforms(self) -> np.ndarray:
         """``(B, 4, 4)`` float64 world poses of the bodies, in ``body_names`` order."""
