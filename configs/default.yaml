@@ -126,7 +126,7 @@ video:  # Stage 6: the rendered video of each capture (drawn from the recorded b
   elevation_deg: 12.0  # Camera elevation above the horizontal, degrees.
   fov_deg: 35.0  # Camera vertical field of view, degrees.
   method: dsmc  # Which simulated character is drawn (the other method's end-point path is drawn too).
-  formats: [webm, mp4]  # Containers written: webm (VP9, plays in browsers) and mp4 (mp4v).
+  formats: [webm, mp4]  # Containers written: webm (VP9) and mp4 (H.264); both play in browsers.
 
 export:  # Stage 6: the simulated motion as files for other tools, per capture and method in ``<capture>/export/``.
   enabled: true  # Export every method's motion in dsmc run (dsmc export RUN_DIR does it again later).

@@ -490,7 +490,7 @@ class VideoConfig(Section):
     fov_deg: float = key(35.0, "Camera vertical field of view, degrees.", between(5.0, 120.0))
     method: Literal["dsmc", "jacobian"] = key("dsmc", "Which simulated character is drawn (the other method's end-point "
                                                       "path is drawn too).")
-    formats: tuple[str, ...] = key(VIDEO_FORMATS, "Containers written: webm (VP9, plays in browsers) and mp4 (mp4v).",
+    formats: tuple[str, ...] = key(VIDEO_FORMATS, "Containers written: webm (VP9) and mp4 (H.264); both play in browsers.",
                                    distinct(VIDEO_FORMATS))
 
 

@@ -418,3 +418,49 @@ document.addEventListener("DOMContentLoaded", function () {
     assert "HIERARCHY is truncated" in dom and not _body(dom).get("data-errors")
     dom = _browse(exe, profile, (run_dir / ODD / "index.html").as_uri(), "--dump-dom").stdout
     assert "a&amp;b&lt;i&gt;" in dom and "<i>" not in dom
+
+
+_VIDEO_PROBE = """<script>
+var out = {};
+function note(id, v) {
+  out[id] = {ready: v.readyState, duration: v.duration, error: v.error ? v.error.code : null,
+             can: v.canPlayType(id === "mp4" ? 'video/mp4; codecs="avc1.640028"' : 'video/webm; codecs="vp9"')};
+  document.body.setAttribute("data-probe", JSON.stringify(out));
+}
+document.addEventListener("DOMContentLoaded", function () {
+  ["mp4", "webm"].forEach(function (id) {
+    var v = document.createElement("video");
+    v.muted = true; v.preload = "auto"; v.src = "video." + id;
+    v.addEventListener("loadeddata", function () { note(id, v); });
+    v.addEventListener("error", function () { note(id, v); });
+    document.body.appendChild(v);
+  });
+});
+</script></body>"""
+
+
+def test_both_videos_play_in_headless_chromium(tmp_path):
+    """A real capture's H.264 MP4 and VP9 WebM (PyAV), on its report page: the browser says it can play each,
+    loads its frames (readyState >= 2) and finds it as long as the capture, within one frame."""
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("headless Chromium not found (Debian package `chromium`: `make browser` installs it, as .ci/run does)")
+    out = tmp_path / "run"
+    proc = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(out), "--models", str(tmp_path / "models"),
+                "--set", "learn.samples=1500", "--set", "run.methods=[jacobian]", "--set", "video.method=jacobian",
+                "--set", "video.formats=[webm, mp4]",
+                "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    folder = out / "pyomeca_markers"
+    m = json.loads((folder / "metrics.json").read_text())
+    page = folder / "index.html"
+    probe = folder / "_video_probe.html"
+    probe.write_text(page.read_text(encoding="utf-8").replace("</body>", _VIDEO_PROBE), encoding="utf-8")
+    body = _body(_browse(exe, tmp_path / "profile", probe.as_uri(), "--dump-dom", "--autoplay-policy=no-user-gesture-required",
+                         "--virtual-time-budget=8000").stdout)
+    got = json.loads(body.get("data-probe") or "{}")
+    assert set(got) == {"mp4", "webm"}, got
+    fps = 30.0  # video.fps's default
+    for fmt, v in got.items():
+        assert v["can"] in ("probably", "maybe") and v["error"] is None and v["ready"] >= 2, (fmt, v)
+        assert abs(v["duration"] - m["duration_s"]) <= 1.0 / fps + 1e-6, (fmt, v["duration"], m["duration_s"])

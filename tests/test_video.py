@@ -31,8 +31,9 @@ def capture_folder(tmp_path_factory) -> Path:
 
 
 def _expected_frames(folder: Path, s: VideoConfig) -> int:
-    bt = load_npz_safe(folder / "track.npz")[f"{s.method}/body_times"]
-    return int(np.floor((bt[-1] - bt[0]) * s.fps + 1e-6)) + 1
+    """The capture's duration in frames: the video lasts as long as the capture."""
+    ct = load_npz_safe(folder / "track.npz")["capture/time"]
+    return max(1, int(round((ct[-1] - ct[0]) * s.fps)))
 
 
 def _read_all(path: Path) -> tuple[list[np.ndarray], cv2.VideoCapture]:

@@ -1,7 +1,8 @@
 """The per-capture video: the simulated character beside the captured figure, drawn from ``track.npz``.
 
 Everything is drawn from the stored arrays (no DART, no simulation), so ``dsmc report`` can draw it
-again later. This is the only module of the project that imports ``cv2``.
+again later. This is the only module of the project that imports ``cv2`` (for drawing; the frames are
+encoded by :mod:`pipeline.viz.encode`).
 
 A frame (``settings.width`` x ``settings.height``, BGR) holds:
 
@@ -34,7 +35,6 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Callable
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,10 +46,6 @@ from pipeline.canonical import TrackRecord
 from pipeline.config import VideoConfig
 from pipeline.errors import InputError
 
-# Container -> (fourcc, codec name for messages).
-_CODECS = {"webm": ("VP90", "VP9"), "mp4": ("mp4v", "MPEG-4 part 2 (mp4v)")}
-
-_VP9_CRF = 36
 _SHIFT = 4  # sub-pixel bits for cv2 drawing
 _ONE = 1 << _SHIFT
 _SIM_FRACTION = 0.6
@@ -108,10 +104,17 @@ class TrackData:
     _renderers: dict[VideoConfig, _Renderer] = field(default_factory=dict, repr=False)
 
     def frame_times(self, settings: VideoConfig) -> np.ndarray:
-        """The capture times of the video's frames: ``t0 + k / fps`` over the method's body times."""
-        bt = self._method(settings.method)["body_times"]
-        t0, t1 = float(bt[0]), float(bt[-1])
-        n = int(math.floor((t1 - t0) * settings.fps + 1e-6)) + 1
+        """The capture times of the video's frames: ``t0 + k / fps`` for k < round(duration * fps), over the
+        capture's own span ``[t0, t0 + duration]``, so that the video lasts as long as the capture (within
+        half a frame); before the simulation starts and after it ends the character holds its pose."""
+        self._method(settings.method)  # a clear error for a method the file lacks
+        ct = self.capture_time
+        if len(ct) == 0:
+            bt = self.methods[settings.method]["body_times"]
+            t0, t1 = float(bt[0]), float(bt[-1])
+        else:
+            t0, t1 = float(ct[0]), float(ct[-1])
+        n = max(1, int(round((t1 - t0) * settings.fps)))
         return t0 + np.arange(n) / settings.fps
 
     def _method(self, method: str) -> dict[str, Any]:
@@ -745,58 +748,6 @@ class _Renderer:
                            cv2.LINE_AA, _SHIFT)
 
 
-# OpenCV prints (with fprintf, past its log level) that WebM has no tag for fourcc VP90, then writes
-# VP9 untagged, as WebM wants: harmless, and noise beside a progress bar.
-_KNOWN_NOISE = ("is not supported with codec id", "fallback to use tag")
-
-
-@contextmanager
-def _stderr_without(noise: tuple[str, ...]):
-    """Run the body with file descriptor 2 captured; pass on every line but those naming ``noise``."""
-    import sys
-    import tempfile
-
-    try:
-        sys.stderr.flush()
-        saved = os.dup(2)
-    except (OSError, ValueError, AttributeError):
-        yield
-        return
-    with tempfile.TemporaryFile() as tmp:
-        os.dup2(tmp.fileno(), 2)
-        try:
-            yield
-        finally:
-            os.dup2(saved, 2)
-            os.close(saved)
-            tmp.seek(0)
-            lines = tmp.read().decode("utf-8", "replace").splitlines()
-            keep = [ln for ln in lines if not any(n in ln for n in noise)]
-            if keep:
-                sys.stderr.write("\n".join(keep) + "\n")
-
-
-def _open_writer(cv2, path: Path, fmt: str, fps: float, size: tuple[int, int], folder: Path):
-    """An open cv2.VideoWriter (FFmpeg backend) for ``fmt``, or RuntimeError naming the codec.
-
-    VP9 is asked for a constant quality (CRF :data:`_VP9_CRF`) where this OpenCV supports it: about
-    a quarter faster than OpenCV's default bit rate and less than half the size, with no visible
-    loss on these drawings."""
-    fourcc, codec = _CODECS[fmt]
-    tries: list[list[int]] = [[]]
-    crf = getattr(cv2, "VIDEOWRITER_PROP_CRF", None)
-    if fmt == "webm" and crf is not None:
-        tries.insert(0, [crf, _VP9_CRF])
-    for params in tries:
-        with _stderr_without(_KNOWN_NOISE):
-            w = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*fourcc), float(fps), size, params)
-        if w.isOpened():
-            return w
-        w.release()
-    raise RuntimeError(f"{folder}: OpenCV cannot open a {codec} encoder (fourcc {fourcc!r}) for video.{fmt}; "
-                       f"this cv2 build lacks it")
-
-
 def _renderer(data: TrackData, settings: VideoConfig) -> _Renderer:
     r = data._renderers.get(settings)
     if r is None:
@@ -812,49 +763,43 @@ def render_frame(data: TrackData, settings: VideoConfig, t: float) -> np.ndarray
 def render_video(folder: str | Path, settings: VideoConfig | None = None,
                  progress: Callable[[int, int], None] | None = None, *,
                  record: TrackRecord | None = None) -> dict[str, Path]:
-    """Render ``folder/video.<fmt>`` for each of ``settings.formats`` (webm: VP9, mp4: mp4v) from
+    """Render ``folder/video.<fmt>`` for each of ``settings.formats`` (webm: VP9, mp4: H.264; both play in
+    browsers; :mod:`pipeline.viz.encode`) from
     ``folder/track.npz`` (or ``record``, its content), atomically (a temporary name in the same folder,
     then a rename).
 
     Returns ``{fmt: path}``. Raises InputError(folder, reason) for a missing or bad ``track.npz``,
-    RuntimeError naming the codec where OpenCV cannot open its encoder. ``progress(done, total)``
+    RuntimeError naming the codec where FFmpeg cannot open its encoder. ``progress(done, total)``
     is called every few frames and at the end.
     """
     settings = VideoConfig() if settings is None else settings
-    import cv2
+    from pipeline.viz.encode import FORMATS, VideoWriters
 
     folder = Path(folder)
     data = load_track(folder, record)
     times = data.frame_times(settings)
     renderer = _renderer(data, settings)
-    size = (settings.width, settings.height)
     if not os.access(folder, os.W_OK):
         raise PermissionError(f"{folder}: cannot write the video here")
     tmps = {fmt: folder / f".video.{os.getpid()}.tmp.{fmt}" for fmt in settings.formats}
     finals = {fmt: folder / f"video.{fmt}" for fmt in settings.formats}
-    writers: dict[str, Any] = {}
     try:
-        for fmt in settings.formats:
-            writers[fmt] = _open_writer(cv2, tmps[fmt], fmt, settings.fps, size, folder)
-        total = len(times)
-        for k, t in enumerate(times):
-            frame = renderer.frame(float(t))
-            for w in writers.values():
-                w.write(frame)
-            if progress is not None and ((k + 1) % 10 == 0 or k + 1 == total):
-                progress(k + 1, total)
-        for w in writers.values():
-            w.release()
-        writers.clear()
+        try:
+            with VideoWriters(tmps, settings.fps, (settings.width, settings.height)) as writers:
+                total = len(times)
+                for k, t in enumerate(times):
+                    writers.write(renderer.frame(float(t)))
+                    if progress is not None and ((k + 1) % 10 == 0 or k + 1 == total):
+                        progress(k + 1, total)
+        except RuntimeError as exc:
+            raise RuntimeError(f"{folder}: {exc}") from exc
         for fmt in settings.formats:
             if not tmps[fmt].is_file() or tmps[fmt].stat().st_size == 0:
-                raise RuntimeError(f"{folder}: the {_CODECS[fmt][1]} encoder wrote nothing for video.{fmt}")
+                raise RuntimeError(f"{folder}: the {FORMATS[fmt][3]} encoder wrote nothing for video.{fmt}")
         for fmt in settings.formats:
             os.replace(tmps[fmt], finals[fmt])
         return dict(finals)
     finally:
-        for w in writers.values():
-            w.release()
         for p in tmps.values():
             try:
                 p.unlink()
