@@ -405,6 +405,29 @@ document.addEventListener("DOMContentLoaded", function () {
     assert [frames[n] for n in up[:len(known)]] == [frames[n] for n in known] and up[-1] == "broken"
     assert [frames[n] for n in down[:len(known)]] == [frames[n] for n in known][::-1] and down[-1] == "broken"
 
+    # at 1280x800 nothing of the index is cut: the page does not scroll sideways (the wide table scrolls in its
+    # own box), and scrolled to its far right the table keeps the capture names in view
+    probe.write_text(report.read_text(encoding="utf-8").replace("</body>", """<script>
+document.addEventListener("DOMContentLoaded", function () { setTimeout(function () {
+  var d = document.documentElement, wrap = document.querySelector(".table-wrap");
+  var name = document.querySelector("#captures tbody td.name");
+  var before = name.getBoundingClientRect().left;
+  wrap.scrollLeft = wrap.scrollWidth;
+  document.body.setAttribute("data-fit", JSON.stringify({page: d.scrollWidth, view: d.clientWidth,
+    table: wrap.scrollWidth, box: wrap.clientWidth, scrolled: wrap.scrollLeft, before: before,
+    after: name.getBoundingClientRect().left, wrapLeft: wrap.getBoundingClientRect().left}));
+}, 50); });
+</script></body>"""), encoding="utf-8")
+    try:
+        body = _body(_browse(exe, profile, probe.as_uri(), "--dump-dom", "--window-size=1280,800",
+                             "--virtual-time-budget=2000").stdout)
+    finally:
+        probe.unlink()
+    fit = json.loads(body["data-fit"])
+    assert fit["page"] <= fit["view"], fit  # no sideways scrolling of the page
+    assert fit["box"] <= fit["view"] and fit["table"] > fit["box"] and fit["scrolled"] > 0, fit  # the table scrolls in its box
+    assert abs(fit["after"] - fit["before"]) < 2 and fit["after"] >= fit["wrapLeft"] - 1, fit  # the names stay in view
+
     # a capture page: the video loads, no errors; the failed capture's page shows its error
     page = run_dir / "cmu_12_01_walk" / "index.html"
     body = _body(_browse(exe, profile, page.as_uri(), "--dump-dom", "--virtual-time-budget=5000").stdout)
