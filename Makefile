@@ -50,6 +50,7 @@ bench: $(STAMP)  ## Run the benchmarks (about 2 hours on 2 cores) and write JSON
 	$(DSMC) bench step --character paper6dof --json $(OUT)/bench/step_paper6dof.json
 	$(DSMC) bench track $(SAMPLES)/cmu_13_26_direct_traffic_wave.bvh --json $(OUT)/bench/track.json
 	$(DSMC) bench export $(SAMPLES) --json $(OUT)/bench/export.json
+	$(DSMC) bench video --json $(OUT)/bench/video.json
 	$(DSMC) bench batch $(SAMPLES) --workers 1,2 --set video.enabled=false --json $(OUT)/bench/batch.json
 	$(DSMC) bench reach --controller jacobian --protocol central --targets 1000 --json $(OUT)/bench/reach_jacobian_central.json
 	$(DSMC) bench reach --controller jacobian --protocol full --targets 1000 --json $(OUT)/bench/reach_jacobian_full.json

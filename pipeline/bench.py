@@ -660,6 +660,48 @@ def bench_export(cfg: Config, inputs: Sequence[str], *, models: str | None = Non
     return {"benchmark": "export", "character": st.character.name, "results": results, "machine": _machine()}
 
 
+def bench_video(cfg: Config, inputs: Sequence[str], *, models: str | None = None) -> dict[str, Any]:
+    """The video's cost per frame on one core: per input (tracked first, without video, in a temporary
+    folder), the process CPU time per frame of drawing every frame alone (``draw_ms``), and of drawing and
+    encoding every file of ``video.formats`` (``total_ms``; ``encode_ms`` the difference), both in CPU time
+    summed over every thread (so, one core's work), with the files' sizes (MB) and the capture's duration."""
+    import dataclasses
+    import tempfile
+
+    from pipeline.ingest import expand_inputs
+    from pipeline.run import _folder_names, _Stages, run_capture
+    from pipeline.viz.video import load_track, render_frame, render_video
+
+    st = _Stages(dataclasses.replace(cfg, video=dataclasses.replace(cfg.video, enabled=False)), models)
+    if "dsmc" in cfg.run.methods:
+        st.model()
+    files = expand_inputs(inputs)
+    results = []
+    with tempfile.TemporaryDirectory(prefix="dsmc-bench-video-") as tmp:
+        for (path, _), name in zip(files, _folder_names(files), strict=True):
+            m = run_capture(path, name, Path(tmp), st)
+            entry: dict[str, Any] = {"file": path.name, "status": m["status"], "duration_s": m.get("duration_s")}
+            folder = Path(tmp) / name
+            if m["status"] == "ok":
+                data = load_track(folder)
+                times = data.frame_times(cfg.video)
+                render_frame(data, cfg.video, float(times[0]))  # the renderer's set-up, outside the timing
+                c0 = time.process_time()
+                for t in times:
+                    render_frame(data, cfg.video, float(t))
+                draw = time.process_time() - c0
+                c0 = time.process_time()
+                out = render_video(folder, cfg.video)
+                total = time.process_time() - c0
+                n = len(times)
+                entry.update({"frames": n, "width": cfg.video.width, "height": cfg.video.height,
+                              "formats": list(cfg.video.formats), "draw_ms": 1000 * draw / n,
+                              "total_ms": 1000 * total / n, "encode_ms": 1000 * (total - draw) / n,
+                              "mb": {f: p.stat().st_size / 1e6 for f, p in out.items()}})
+            results.append(entry)
+    return {"benchmark": "video", "results": results, "machine": _machine()}
+
+
 def bench_track(cfg: Config, inputs: Sequence[str], *, models: str | None = None) -> dict[str, Any]:
     """Wall time of tracking whole captures, per method, on one core (one process, one thread).
 

@@ -140,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("inputs", nargs="+", metavar="INPUT")
     b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
     b.add_argument("--json", metavar="FILE", help="write the results here")
+    b = bsub.add_parser("video", parents=[common], help="drawing and encoding the video: CPU ms per frame")
+    b.add_argument("inputs", nargs="*", metavar="INPUT", help="files or folders (default: the bundled wave)")
+    b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
+    b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("export", parents=[common], help="what the motion export adds to each capture's processing")
     b.add_argument("inputs", nargs="*", metavar="INPUT", help="files or folders (default: data/samples)")
     b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
@@ -390,6 +394,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
             share = r["export_share"]
             print(f"{r['file']} ({r['duration_s']:.1f} s): export {r['export_s']:.2f} s against "
                   f"{r['other_stages_s']:.1f} s for the other stages" + (f" (+{100 * share:.1f}%)" if share else ""))
+    elif args.bench == "video":
+        result = bench.bench_video(cfg, args.inputs or [str(Path(samples_dir) / "cmu_13_26_direct_traffic_wave.bvh")],
+                                   models=args.models)
+        for r in result["results"]:
+            if "frames" not in r:
+                print(f"{r['file']}: {r['status']}")
+                continue
+            sizes = ", ".join(f"{f} {mb:.1f} MB" for f, mb in r["mb"].items())
+            print(f"{r['file']} ({r['frames']} frames {r['width']}x{r['height']}): {r['total_ms']:.1f} ms CPU a frame "
+                  f"(drawing {r['draw_ms']:.1f}, encoding {r['encode_ms']:.1f}); {sizes}")
     elif args.bench == "track":
         result = bench.bench_track(cfg, args.inputs, models=args.models)
         for r in result["results"]:

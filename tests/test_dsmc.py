@@ -168,3 +168,24 @@ def test_bench_track_times_bare_stepping_beside_tracking(tmp_path):
         assert m["bare_ratio"] == pytest.approx(m["steps"] * 0.001 / m["cpu_s"] / r["bare_real_time_factor"])
         assert 0 < m["cpu_s"] <= m["wall_s"] * 1.05
         assert 0.0 < m["bare_ratio"] < 1.5, m
+
+
+def test_bench_video_times_drawing_and_encoding_per_frame(tmp_path):
+    """``dsmc bench video`` on the short TRC sample: per frame the CPU time of drawing alone and of drawing
+    with both encoders, and the files' sizes."""
+    from dsmc_testutil import SAMPLES
+
+    out = tmp_path / "video.json"
+    proc = subprocess.run(
+        [sys.executable, "-m", "pipeline", "bench", "video", str(SAMPLES / "pyomeca_markers.trc"),
+         "--models", str(tmp_path / "models"), "--no-progress", "--set", "learn.samples=400",
+         "--set", "run.methods=[jacobian]", "--set", "video.method=jacobian", "--set", "video.width=320",
+         "--set", "video.height=240", "--json", str(out)],
+        capture_output=True, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)), timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    (r,) = json.loads(out.read_text())["results"]
+    assert r["status"] == "ok" and r["frames"] == round(r["duration_s"] * 30) and (r["width"], r["height"]) == (320, 240)
+    assert 0 < r["draw_ms"] < r["total_ms"] and r["encode_ms"] == pytest.approx(r["total_ms"] - r["draw_ms"])
+    assert set(r["mb"]) == {"webm", "mp4"} and all(v > 0 for v in r["mb"].values())
+    assert "ms CPU a frame" in proc.stdout
