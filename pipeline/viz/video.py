@@ -543,16 +543,24 @@ class _Renderer:
                 self._box(img, SR[i], St[i], np.asarray(sh.size) / 2, sh.bgr)
 
     def _stroke(self, img, u1, u2, r1, r2, colour) -> None:
-        """A filled stroke between two discs (radii in pixels): a projected capsule's silhouette."""
+        """A filled stroke between two discs (radii in pixels): a projected capsule's silhouette.
+
+        In Python floats: a frame draws about a hundred of these, where numpy's per-call cost on 2-vectors
+        was most of the drawing's time."""
         cv2 = self.cv2
-        cv2.circle(img, _pt(u1), int(r1 * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
-        d = np.asarray(u2, float) - np.asarray(u1, float)
-        n = float(np.hypot(*d))
+        x1, y1, x2, y2 = float(u1[0]), float(u1[1]), float(u2[0]), float(u2[1])
+        if not all(map(math.isfinite, (x1, y1, x2, y2))):
+            return
+        cv2.circle(img, (round(x1 * _ONE), round(y1 * _ONE)), int(r1 * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
+        dx, dy = x2 - x1, y2 - y1
+        n = math.hypot(dx, dy)
         if n > 1e-6:
-            cv2.circle(img, _pt(u2), int(r2 * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
-            perp = np.array([-d[1], d[0]]) / n
-            quad = np.array([u1 + perp * r1, u2 + perp * r2, u2 - perp * r2, u1 - perp * r1])
-            cv2.fillConvexPoly(img, _fix(quad), colour, cv2.LINE_AA, _SHIFT)
+            cv2.circle(img, (round(x2 * _ONE), round(y2 * _ONE)), int(r2 * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
+            px, py = -dy / n, dx / n
+            quad = ((x1 + px * r1, y1 + py * r1), (x2 + px * r2, y2 + py * r2),
+                    (x2 - px * r2, y2 - py * r2), (x1 - px * r1, y1 - py * r1))
+            fixed = [[round(max(-1e5, min(1e5, v)) * _ONE) for v in corner] for corner in quad]
+            cv2.fillConvexPoly(img, np.array(fixed, dtype=np.int32), colour, cv2.LINE_AA, _SHIFT)
 
     def _tube(self, img, p1: np.ndarray, p2: np.ndarray, r: float, bgr) -> None:
         """A capsule (or, with p1 == p2, a sphere) of radius ``r``, shaded across its width by a
