@@ -672,7 +672,9 @@ def bench_video(cfg: Config, inputs: Sequence[str], *, models: str | None = None
     from pipeline.run import _folder_names, _Stages, run_capture
     from pipeline.viz.video import load_track, render_frame, render_video
 
-    st = _Stages(dataclasses.replace(cfg, video=dataclasses.replace(cfg.video, enabled=False)), models)
+    # The capture is tracked first, with neither video nor export (the video needs only track.npz).
+    st = _Stages(dataclasses.replace(cfg, video=dataclasses.replace(cfg.video, enabled=False),
+                                     export=dataclasses.replace(cfg.export, enabled=False)), models)
     if "dsmc" in cfg.run.methods:
         st.model()
     files = expand_inputs(inputs)

@@ -510,7 +510,7 @@ def body_metrics(
     return out
 
 
-def finger_metrics(cap: FingerChannels | None, sim_t: np.ndarray, sim_q: np.ndarray) -> dict[str, Any]:
+def finger_metrics(cap: FingerChannels | None, sim_t: np.ndarray, sim_q: np.ndarray | None) -> dict[str, Any]:
     """``finger_deg_median``: per captured frame inside the simulated span, the mean absolute error (degrees)
     over the finger angles the capture has on that frame, then the median over those frames; ``null``
     (None) where the capture has no fingers.
@@ -519,9 +519,9 @@ def finger_metrics(cap: FingerChannels | None, sim_t: np.ndarray, sim_q: np.ndar
         cap: the captured finger angles (``(T, 5, 4)`` rad, :class:`FingerChannels`), or None.
         sim_t: ``(S,)`` s, the simulation's recorded times (the capture's clock).
         sim_q: ``(S, 20)`` rad, the hand's finger DoFs at those times, in the channels' order (per finger its
-            :data:`pipeline.canonical.FINGER_JOINTS`).
+            :data:`pipeline.canonical.FINGER_JOINTS`); None (a character without fingers) gives ``null``.
     """
-    if cap is None or len(sim_t) < 2:
+    if cap is None or sim_q is None or len(sim_t) < 2:
         return {"finger_deg_median": None}
     t = np.asarray(cap.time, dtype=np.float64)
     inside = (t >= sim_t[0]) & (t <= sim_t[-1])

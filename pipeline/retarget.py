@@ -180,8 +180,11 @@ def retarget(
         channels[side] = replace(channels[side], scale=float(arms[side].stats["scale"]))
         own = {n for lmk in ARM for n in lm.sources.get(f"{side}_{lmk}", ())}
         arms[side].stats["spikes"] = int(sum(lm.spikes.get(n, 0) for n in own))
+    # The hand frame of each hand with finger chains, once: the held arm's target and the fingers' frame.
+    hand_frames = {s: _hand_frame(c[2], c[3]) for s, c in (fingers or {}).items() if c is not None}
     for side in hands:
-        arms[side], channels[side] = _held_arm(lm, side, held[side], fingers[side], float(arm_lengths[side]))
+        arms[side], channels[side] = _held_arm(lm, side, held[side], hand_frames[side], fingers[side][0],
+                                               float(arm_lengths[side]))
     if not any(a.segments for a in arms.values()):
         raise InputError(
             where,
@@ -191,27 +194,29 @@ def retarget(
     body = _body_channels(lm, frame, joints) if sides else None
     finger_ch = {}
     for side in arms:
-        fc = _finger_channels(lm, side, (fingers or {}).get(side))
-        if fc is not None:
-            finger_ch[side] = fc
+        if side in hand_frames:
+            fc = _finger_channels(lm, side, fingers[side], hand_frames[side])
+            if fc is not None:
+                finger_ch[side] = fc
     found = channels_found(arms, channels, body, warnings, finger_ch)
     if hands:
         found["hand_only"] = hands
     return Retargeted(arms, warnings, channels, body, found, finger_ch)
 
 
-def _held_arm(lm: LandmarkTable, side: str, held: tuple[np.ndarray, np.ndarray], chains: FingerPoints,
-              length_c: float) -> tuple[ArmPath, ArmChannels]:
+def _held_arm(lm: LandmarkTable, side: str, held: tuple[np.ndarray, np.ndarray],
+              hand_frame: tuple[np.ndarray, np.ndarray], source: str, length_c: float) -> tuple[ArmPath, ArmChannels]:
     """A hand without its arm (a hand-only capture): the path holds the character's reaching hand point on
     every frame, and the hand frame target is the character's reaching hand frame turned as the captured hand
     turns from its mean orientation, in the hand's own frame: ``R0 mean^T R(t)`` (the capture's world
-    axes, a tracker's own, never enter)."""
+    axes, a tracker's own, never enter). ``hand_frame``: the captured hand's ``(T, 3, 3)`` frames and ``(T,)``
+    validity (:func:`_hand_frame`); ``source``: what gave them (``joints`` or ``points``)."""
     from scipy.spatial.transform import Rotation
 
     point, R0 = (np.asarray(a, dtype=np.float64) for a in held)
     t = lm.time
     n = len(t)
-    R, ok = _hand_frame(chains[2], chains[3])
+    R, ok = hand_frame
     H = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
     if ok.any():
         mean = Rotation.from_matrix(R[ok]).mean().as_matrix()
@@ -225,7 +230,7 @@ def _held_arm(lm: LandmarkTable, side: str, held: tuple[np.ndarray, np.ndarray],
              "clamped": 0, "segments": 1, "segments_dropped": 0, "spikes": 0}
     nan = np.full((n, len(ARM), 3), np.nan)
     chan = ArmChannels(side, *_frozen(t.copy(), nan, np.zeros((n, len(ARM)), bool), np.full(n, np.nan),
-                                      np.zeros(n, bool), H, ok.copy()), "pair", chains[0])
+                                      np.zeros(n, bool), H, ok.copy()), "pair", source)
     return ArmPath(side, "hand", [seg], stats), chan
 
 
@@ -238,13 +243,12 @@ def _hand_frame(pts: np.ndarray, wrist: np.ndarray) -> tuple[np.ndarray, np.ndar
     return R, ok & np.isfinite(wrist).all(axis=1) & np.isfinite(mid).all(axis=1) & np.isfinite(index - little).all(axis=1)
 
 
-def _finger_channels(lm: LandmarkTable, side: str, chains) -> FingerChannels | None:
-    """The hand's finger angles from its chains (:data:`pipeline.landmarks.FingerPoints` or None) in the
-    hand frame (:func:`_hand_frame`); None without one."""
-    if chains is None:
-        return None
-    source, names, pts, wrist = chains
-    R, ok = _hand_frame(pts, wrist)
+def _finger_channels(lm: LandmarkTable, side: str, chains: FingerPoints,
+                     hand_frame: tuple[np.ndarray, np.ndarray]) -> FingerChannels | None:
+    """The hand's finger angles from its chains (:data:`pipeline.canonical.FingerPoints`) in its hand frames
+    and their validity (:func:`_hand_frame`); None where no angle is valid."""
+    source, names, pts, _ = chains
+    R, ok = hand_frame
     angles = np.full((len(lm.time), len(FINGERS), 4), np.nan)
     valid = np.zeros((len(lm.time), len(FINGERS), 4), dtype=bool)
     for i, finger in enumerate(FINGERS):

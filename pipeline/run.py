@@ -320,10 +320,9 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
         posture, body = _posture_metrics(res, pr, ch, st.figure_spec())
         for side in plans:
             results[method][side].update(posture[side])
-            idx = finger_dofs(ch, side)
-            results[method][side].update(metrics.finger_metrics(
-                rt.fingers.get(side) if idx is not None else None, res.times,
-                res.q[:, idx.reshape(-1)] if idx is not None else np.empty((len(res.times), 0))))
+            fc, idx = rt.fingers.get(side), finger_dofs(ch, side)
+            sim_q = res.q[:, idx.reshape(-1)] if fc is not None and idx is not None else None
+            results[method][side].update(metrics.finger_metrics(fc if sim_q is not None else None, res.times, sim_q))
         results[method][metrics.BODY] = body
         timings[f"metrics_{method}_s"] = time.perf_counter() - t
     # The capture's own movement, to compare with the simulated paths' (smoothness, the power law).

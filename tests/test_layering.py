@@ -45,6 +45,7 @@ BASE_ALLOWED = {
 OWNERS = {
     "dartpy": "sim",
     "cv2": "viz",
+    "av": "viz",
     "matplotlib": "viz",
     "dask": "batch",
     "distributed": "batch",

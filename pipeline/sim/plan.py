@@ -114,13 +114,13 @@ SENSED_SCALE_DEADBAND = 0.2
 
 
 def _sensed_rescale(fast, arm, e: np.ndarray, moved: np.ndarray, q_from: np.ndarray, step: np.ndarray,
-                    target: np.ndarray, s_new: np.ndarray, read):
+                    q_new: np.ndarray, target: np.ndarray, s_new: np.ndarray, read):
     """The step law's gain, measured on the step just taken and used at once (dsmc.md 2.2 step 5's online
     estimate, for this one step): where the end point moved ``moved`` ``(3,)`` m for the error ``e`` ``(3,)`` m
     it was asked to correct, the length along it that fits best is ``a = e . moved / |moved|^2`` times
     the step's. The posture ``q_from + a step`` ``(n_arm,)`` rad is sensed (``read()`` returns what the arm
     senses where it is, the end point first) and kept if it is closer to ``target`` than ``s_new``, the end
-    point after the step: then ``(q, read())``, else None, and the arm is put back at ``q_from + step``.
+    point after the step to ``q_new``: then ``(q, read())``, else None, and the arm is put back at ``q_new``.
 
     The map's gain (or the online estimate) is that of a neighbourhood of explored postures and is often
     off by half or twice for this posture and direction: the correction takes a sensing instead of the
@@ -138,7 +138,7 @@ def _sensed_rescale(fast, arm, e: np.ndarray, moved: np.ndarray, q_from: np.ndar
     d = target - sensed[0]
     if float(d @ d) < float((target - s_new) @ (target - s_new)):
         return q_c, sensed
-    fast.set_arm_positions(arm.side, np.clip(q_from + step, arm.lower, arm.upper))
+    fast.set_arm_positions(arm.side, q_new)
     return None
 
 
@@ -256,7 +256,7 @@ def plan_arm(
                 eta = min(loop.eta_max, r / max(g if g is not None else gain, g_floor))
                 q_new = np.clip(q + (eta / nu) * u, arm.lower, arm.upper)
                 s_new = end_point(q_new)
-                better = _sensed_rescale(fast, arm, e, s_new - s, q, q_new - q, ref[i], s_new,
+                better = _sensed_rescale(fast, arm, e, s_new - s, q, q_new - q, q_new, ref[i], s_new,
                                          lambda: (fast.end_point(side),))
                 if better is not None:
                     q_new, s_new = better[0], better[1][0]
@@ -344,7 +344,7 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
         fast.set_arm_positions(arm.side, q_new)
         s_new, R, sw = sensors.sense()  # the end point with the hand frame and swivel, in one reading
         if r > tol:
-            better = _sensed_rescale(fast, arm, e, s_new - s, q + dq2, dq1, target, s_new, sensors.sense)
+            better = _sensed_rescale(fast, arm, e, s_new - s, q + dq2, dq1, q_new, target, s_new, sensors.sense)
             if better is not None:
                 q_new, (s_new, R, sw) = better
         n1 = math.sqrt(float(dq1 @ dq1))
