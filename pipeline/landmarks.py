@@ -24,6 +24,7 @@ import numpy as np
 
 from pipeline.canonical import (
     CORE_LANDMARKS,
+    GLOVE,
     LANDMARKS,
     SIDES,
     Capture,
@@ -489,46 +490,61 @@ FINGER_CONVENTIONS: tuple[tuple[str, dict[str, str], tuple[str, ...], str], ...]
     # ART-Human C3D: a point per joint, RIFI/RIFM/RIFO/RIFT (inner, middle, outer, tip); thumb RTIN/RTMI/RTOU/RTTI
     ("art_human", {"thumb": "T", "index": "IF", "middle": "MF", "ring": "RF", "little": "P"},
      ("{L}{F}I|{L}{F}IN", "{L}{F}M|{L}{F}MI", "{L}{F}O|{L}{F}OU", "{L}{F}T|{L}{F}TI"), "{L}LAR"),
+    # A marker glove (the DFKI glove of Qualisys recordings): no joint centres, a marker over the proximal
+    # phalanx and one on the tip per finger (``index_middle``, ``index_tip``), the hand frame from the arm's
+    # landmarks (its wrist, hand and radial/ulnar pair).
+    (GLOVE, {"thumb": "thumb", "index": "index", "middle": "middle", "ring": "ring", "little": "little"},
+     ("", "{left}_{F}_middle|{F}_middle", "", "{left}_{F}_tip|{F}_tip"), ""),
 )
-"""The last template names the convention's wrist point (the hand frame's origin)."""
+"""The last template names the convention's wrist point (the hand frame's origin); an empty template, a
+point the convention does not have. A glove's chain (:data:`pipeline.canonical.GLOVE`) needs both its markers, another one
+its base and one more point."""
 
 
-def finger_chains(point_names: Sequence[str], side: str) -> tuple[str, dict[str, tuple[str | None, ...]], str | None]:
+def finger_chains(point_names: Sequence[str], side: str, *, unsided: bool = False
+                  ) -> tuple[str, dict[str, tuple[str | None, ...]], str | None]:
     """The capture points of each finger's chain on ``side``: ``(convention, {finger: four names or None},
     wrist point or None)``, the first convention (:data:`FINGER_CONVENTIONS`) that names at least one
-    finger's base and next point; ``("", {}, None)`` where none does. Names match as landmarks do (exactly,
-    then without a subject prefix, case-insensitively)."""
+    finger's chain; ``("", {}, None)`` where none does. Names match as landmarks do (exactly, then without a
+    subject prefix, case-insensitively); a name without a side word (a glove's ``index_tip``) only where
+    ``unsided`` (the capture's only arm is ``side``)."""
     from pipeline.canonical import FINGERS
 
     look = _Lookup(point_names)
-    words = _SIDE_WORDS[side]
+    words, other = _SIDE_WORDS[side], _SIDE_WORDS["left" if side == "right" else "right"]
     for name, fingers, templates, wrist in FINGER_CONVENTIONS:
         found: dict[str, tuple[str | None, ...]] = {}
         for finger in FINGERS:
             chain = []
             for template in templates:
                 hit = None
-                for alt in template.split("|"):
-                    hit = look.find(alt.format(**words, F=fingers[finger]))
+                for alt in template.split("|") if template else ():
+                    here = alt.format(**words, F=fingers[finger])
+                    if not unsided and here == alt.format(**other, F=fingers[finger]):
+                        continue
+                    hit = look.find(here)
                     if hit:
                         break
                 chain.append(hit[0] if hit else None)
-            if chain[0] is not None and any(c is not None for c in chain[1:]):
+            need = [c for c, t in zip(chain, templates, strict=True) if t]
+            if (all(c is not None for c in need) if not templates[0]
+                    else chain[0] is not None and any(c is not None for c in chain[1:])):
                 found[finger] = tuple(chain)
         if found:
-            w = look.find(wrist.format(**words))
+            w = look.find(wrist.format(**words)) if wrist else None
             return name, found, (w[0] if w else None)
     return "", {}, None
 
 
-def finger_points(capture: Capture, side: str) -> FingerPoints | None:
-    """``side``'s finger chains in ``capture`` (:func:`finger_chains`): ``(source, names, points, wrist)``,
-    points ``(T, 5, 4, 3)`` m (fingers in :data:`pipeline.canonical.FINGERS` order, NaN where a point is
-    missing or not seen), wrist ``(T, 3)`` m (NaN likewise), source ``"joints"`` for a skeleton's joints,
-    else ``"points"``; None without any chain."""
+def finger_points(capture: Capture, side: str, arms: Sequence[str] = ()) -> FingerPoints | None:
+    """``side``'s finger chains in ``capture`` (:func:`finger_chains`; names without a side word where
+    ``arms``, the capture's arms, are ``side`` alone): ``(source, names, points, wrist)``, points ``(T, 5, 4,
+    3)`` m (fingers in :data:`pipeline.canonical.FINGERS` order, NaN where a point is missing or not seen),
+    wrist ``(T, 3)`` m (NaN likewise), source ``"joints"`` for a skeleton's joints, ``GLOVE`` for a
+    marker glove's markers, else ``"points"``; None without any chain."""
     from pipeline.canonical import FINGERS
 
-    _, names, wrist = finger_chains(capture.point_names, side)
+    convention, names, wrist = finger_chains(capture.point_names, side, unsided=tuple(arms) == (side,))
     if not names:
         return None
 
@@ -539,7 +555,8 @@ def finger_points(capture: Capture, side: str) -> FingerPoints | None:
         return np.where(capture.valid[:, j, None], capture.points[:, j], np.nan)
 
     out = np.stack([np.stack([path(n) for n in names.get(f, (None,) * 4)], axis=1) for f in FINGERS], axis=1)
-    return ("joints" if capture.skeleton is not None else "points"), names, out, path(wrist)
+    source = GLOVE if convention == GLOVE else "joints" if capture.skeleton is not None else "points"
+    return source, names, out, path(wrist)
 
 
 def _hand_only(capture: Capture) -> LandmarkMap | None:

@@ -39,6 +39,7 @@ from pipeline.canonical import (
     ARM,
     FINGER_JOINTS,
     FINGERS,
+    GLOVE,
     ArmChannels,
     BodyChannels,
     FingerChannels,
@@ -134,6 +135,7 @@ def retarget(
     skeleton: Skeleton | None = None,
     fingers: Mapping[str, FingerPoints | None] | None = None,
     held: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    finger_lengths: Mapping[str, np.ndarray] | None = None,
     where: str = "capture",
 ) -> Retargeted:
     """Retarget every arm that both the capture (complete landmarks) and the character have.
@@ -152,6 +154,9 @@ def retarget(
             (``pair`` cue), torso-fixed frame, for the hands of a capture without arms (``lm.hand_only``):
             such an arm's path holds that point and its hand frame turns as the captured hand turns about
             its mean orientation (:func:`_held_arm`).
+        finger_lengths: side -> ``(5, 3)`` m, the character's finger bones (base to tip, fingers in
+            :data:`pipeline.canonical.FINGERS` order): the finger model a marker glove's markers are read
+            with (:func:`pipeline.anatomy.glove_hand_angles`); without them a glove's fingers are not read.
         where: what errors name (the capture's file).
 
     Raises:
@@ -181,7 +186,17 @@ def retarget(
         own = {n for lmk in ARM for n in lm.sources.get(f"{side}_{lmk}", ())}
         arms[side].stats["spikes"] = int(sum(lm.spikes.get(n, 0) for n in own))
     # The hand frame of each hand with finger chains, once: the held arm's target and the fingers' frame.
-    hand_frames = {s: _hand_frame(c[2], c[3]) for s, c in (fingers or {}).items() if c is not None}
+    # A glove has no finger joints to take it from: its arm's hand landmarks give it.
+    hand_frames = {s: _hand_frame(c[2], c[3]) for s, c in (fingers or {}).items()
+                   if c is not None and c[0] != GLOVE}
+    for side, c in (fingers or {}).items():
+        if c is not None and c[0] == GLOVE and side in sides:
+            H, ok, _, _ = _hand_rotation_points(lm, side)
+            if H is None or (finger_lengths or {}).get(side) is None:
+                warnings.append(f"{side} hand: glove finger markers but no hand frame (map {side}_radial and "
+                                f"{side}_ulnar) or no finger model: its fingers are not retargeted")
+            else:
+                hand_frames[side] = (H, ok)
     for side in hands:
         arms[side], channels[side] = _held_arm(lm, side, held[side], hand_frames[side], fingers[side][0],
                                                float(arm_lengths[side]))
@@ -195,7 +210,7 @@ def retarget(
     finger_ch = {}
     for side in arms:
         if side in hand_frames:
-            fc = _finger_channels(lm, side, fingers[side], hand_frames[side])
+            fc = _finger_channels(lm, side, fingers[side], hand_frames[side], (finger_lengths or {}).get(side))
             if fc is not None:
                 finger_ch[side] = fc
     found = channels_found(arms, channels, body, warnings, finger_ch)
@@ -243,18 +258,24 @@ def _hand_frame(pts: np.ndarray, wrist: np.ndarray) -> tuple[np.ndarray, np.ndar
     return R, ok & np.isfinite(wrist).all(axis=1) & np.isfinite(mid).all(axis=1) & np.isfinite(index - little).all(axis=1)
 
 
-def _finger_channels(lm: LandmarkTable, side: str, chains: FingerPoints,
-                     hand_frame: tuple[np.ndarray, np.ndarray]) -> FingerChannels | None:
+def _finger_channels(lm: LandmarkTable, side: str, chains: FingerPoints, hand_frame: tuple[np.ndarray, np.ndarray],
+                     lengths: np.ndarray | None) -> FingerChannels | None:
     """The hand's finger angles from its chains (:data:`pipeline.canonical.FingerPoints`) in its hand frames
-    and their validity (:func:`_hand_frame`); None where no angle is valid."""
+    and their validity (:func:`_hand_frame`), a glove's through the finger model of ``lengths`` ``(5, 3)``
+    m; None where no angle is valid."""
     source, names, pts, _ = chains
     R, ok = hand_frame
-    angles = np.full((len(lm.time), len(FINGERS), 4), np.nan)
-    valid = np.zeros((len(lm.time), len(FINGERS), 4), dtype=bool)
-    for i, finger in enumerate(FINGERS):
-        a, v = anatomy.finger_angles(R, pts[:, i], side, finger)
-        valid[:, i] = v & ok[:, None]
-        angles[:, i] = np.where(valid[:, i], a, np.nan)
+    if source == GLOVE:
+        angles, valid, _ = anatomy.glove_hand_angles(R, pts[:, :, 1], pts[:, :, 3], side, np.asarray(lengths),
+                                                     FINGERS)
+        valid &= ok[:, None, None]
+    else:
+        angles = np.full((len(lm.time), len(FINGERS), 4), np.nan)
+        valid = np.zeros((len(lm.time), len(FINGERS), 4), dtype=bool)
+        for i, finger in enumerate(FINGERS):
+            angles[:, i], v = anatomy.finger_angles(R, pts[:, i], side, finger)
+            valid[:, i] = v & ok[:, None]
+    angles = np.where(valid, angles, np.nan)
     if not valid.any():
         return None
     return FingerChannels(side, *_frozen(lm.time.copy(), angles, valid), source, dict(names))

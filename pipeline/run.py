@@ -207,11 +207,12 @@ def prepare(path: Path, cfg: Config, ch, subject: str | None = None) -> Prepared
     shoulders = {s: ch.shoulder_point(s) for s in ch.sides}
     lengths = {s: ch.arms[s].length for s in ch.sides}
     bones = {s: ch.bone_lengths(s) for s in ch.sides}
-    fingers = {s: landmarks.finger_points(capture, s) for s in ch.sides}
+    fingers = {s: landmarks.finger_points(capture, s, lm.sides) for s in ch.sides}
+    finger_lengths = {s: ch.finger_lengths(s) for s in ch.sides}
     spec = figure_spec(ch)
     held = {s: held_hand(ch, spec, s)[1:] for s in table.hand_only if s in ch.sides}
     rt = retarget(table, cfg.retarget, shoulders, lengths, bone_lengths=bones, skeleton=capture.skeleton,
-                  fingers=fingers, held=held, where=capture.source.file)
+                  fingers=fingers, held=held, finger_lengths=finger_lengths, where=capture.source.file)
     timings["retarget_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

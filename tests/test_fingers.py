@@ -15,6 +15,8 @@ from pipeline.config import Config
 from pipeline.formats import read_capture
 
 LEAP = ROOT / "data" / "fixtures" / "leap_clenching.bvh"
+GLOVE_FIXTURE = ROOT / "data" / "fixtures" / "dfki_glove_pillow_qualisys_100.tsv"
+GLOVE_CONFIG = ROOT / "configs" / "dfki_glove.yaml"
 SMALL = ["--set", "learn.samples=1500", "--set", "video.enabled=false", "--no-progress"]
 
 
@@ -108,15 +110,17 @@ def test_passive_fingers_do_not_follow(tmp_path):
     assert m["results"]["jacobian"]["right"]["finger_deg_median"] > 15.0
 
 
-@pytest.mark.parametrize("rel", ["c3d/arm_hand/ART-Human_hands_real_no6dof.c3d", "bvh/hands/leap_fingers_ok.bvh"])
+@pytest.mark.parametrize("rel", ["c3d/arm_hand/ART-Human_hands_real_no6dof.c3d", "bvh/hands/leap_fingers_ok.bvh",
+                                 "tsv/dfki_glove_pillow_qualisys.tsv", "trc/dfki_glove_pillow.trc"])
 def test_the_shared_finger_captures_are_followed_within_10_degrees(tmp_path_factory, rel):
-    """Issue 16's target, with the default map (20k samples, learned once for both): the DSMC's fingers
+    """Issue 16's target, with the default map (20k samples, learned once for all): the DSMC's fingers
     within 10 degrees, its hands within 1% of the arm where the capture has arms."""
     path = shared_file(rel)
     out = tmp_path_factory.mktemp("out")
     models = tmp_path_factory.getbasetemp() / "fingers-default-map"
+    glove = ["--config", str(GLOVE_CONFIG)] if "glove" in rel else []
     proc = dsmc("run", str(path), "--out", str(out), "--models", str(models), "--set", "video.enabled=false",
-                "--no-progress", "--set", "run.max_duration_s=4", "--set", "run.methods=[dsmc]")
+                "--no-progress", "--set", "run.max_duration_s=4", "--set", "run.methods=[dsmc]", *glove)
     assert proc.returncode == 0, proc.stderr
     m = json.loads((out / path.stem / "metrics.json").read_text())
     for side, r in m["results"]["dsmc"].items():
@@ -125,3 +129,83 @@ def test_the_shared_finger_captures_are_followed_within_10_degrees(tmp_path_fact
         assert r["finger_deg_median"] < 10.0, (side, r["finger_deg_median"])
         if m["retarget"][side]["hand_path"] != "held":  # a hand-only capture has no arm path to follow
             assert r["rmse_lag_rel"] < 0.01, (side, r["rmse_lag_rel"])
+
+
+def test_finger_bones_invert_finger_angles():
+    """The glove's finger model turns its joints as :func:`anatomy.finger_angles` reads them, on both sides."""
+    rng = np.random.default_rng(3)
+    for finger in FINGERS:
+        a = rng.uniform(-0.3, 1.2, (40, 4))
+        a[:, 1] = rng.uniform(-0.4, 0.4, 40)
+        bones, dorsal = anatomy.finger_bones(a, finger)
+        np.testing.assert_allclose(np.einsum("tki,tki->tk", bones, dorsal), 0.0, atol=1e-12)
+        pts = np.concatenate([np.zeros((40, 1, 3)), np.cumsum(bones, axis=1)], axis=1)
+        for side in ("left", "right"):
+            p = pts.copy()
+            if side == "right":  # the right hand's palm is its frame's -z
+                p[..., 2] *= -1.0
+            got, ok = anatomy.finger_angles(np.broadcast_to(np.eye(3), (40, 3, 3)), p, side, finger)
+            assert ok.all()
+            np.testing.assert_allclose(got, a, atol=1e-9, err_msg=f"{side} {finger}")
+
+
+def test_a_glove_reads_back_each_fingers_curl_and_spread(default):
+    """Markers made by the model (the character's finger proportions, a curl and a spread per finger, the
+    markers above the bones) in a hand-back frame turned off the metacarpals: the turn and every angle
+    come back, and a frame with an unseen marker is invalid."""
+    lengths = default.finger_lengths("right")
+    rng = np.random.default_rng(5)
+    n, turn = 30, np.radians(12.0)
+    truth = np.zeros((n, len(FINGERS), 4))
+    middle, tip = np.zeros((n, len(FINGERS), 3)), np.zeros((n, len(FINGERS), 3))
+    for i, finger in enumerate(FINGERS):
+        kind = "thumb" if finger == "thumb" else "long"
+        (a_lo, a_hi), (q_lo, q_hi) = (np.radians(r) for r in anatomy.GLOVE_RANGE_DEG[kind])
+        spread = np.zeros(n) if finger == "middle" else rng.uniform(a_lo + 0.05, a_hi - 0.05, n)
+        curl = rng.uniform(q_lo + 0.05, q_hi - 0.05, n)
+        truth[:, i] = curl[:, None] * np.asarray(anatomy.FINGER_CURL[kind])
+        truth[:, i, 1] = spread
+        bones, dorsal = anatomy.finger_bones(truth[:, i], finger)
+        m = anatomy.GLOVE_MARKER_BONE[kind]
+        h = anatomy.GLOVE_MARKER_HEIGHT * lengths[i, m]
+        seg = lengths[i][None, :, None] * bones
+        middle[:, i] = seg[:, :m].sum(axis=1) + 0.5 * seg[:, m] + h * dorsal[:, m]
+        tip[:, i] = seg.sum(axis=1) + h * dorsal[:, 2]
+    middle[..., 2] *= -1.0  # a right hand: anatomical palmar is the frame's -z
+    tip[..., 2] *= -1.0
+    # The true hand frame, turned about its z; the markers' frame sees it turned back by `turn`.
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.random(n, random_state=9).as_matrix()
+    Rz = Rotation.from_rotvec([0.0, 0.0, -turn]).as_matrix()
+    world = lambda v: np.einsum("tij,tfj->tfi", R, v) + 0.3  # noqa: E731
+    middle, tip = world(middle), world(tip)
+    tip[4, 2] = np.nan
+    angles, valid, got_turn = anatomy.glove_hand_angles(R @ Rz, middle, tip, "right", lengths, FINGERS)
+    assert got_turn == pytest.approx(np.degrees(turn), abs=1e-4)
+    assert not valid[4, 2].any() and valid[4, 1].all() and valid.sum() == n * len(FINGERS) * 4 - 4
+    np.testing.assert_allclose(angles[valid], truth[valid], atol=1e-5)
+
+
+def test_a_gloves_unsided_finger_markers_belong_to_the_captures_only_arm():
+    cap = read_capture(GLOVE_FIXTURE, Config().ingest)
+    source, names, pts, _ = landmarks.finger_points(cap, "right", ("right",))
+    assert source == "glove" and set(names) == set(FINGERS)
+    assert names["index"] == (None, "index_middle", None, "index_tip")
+    assert np.isnan(pts[:, :, [0, 2]]).all() and np.isfinite(pts[:, :, [1, 3]]).all()
+    # Names without a side word are nobody's where the capture has two arms, or another one.
+    assert landmarks.finger_points(cap, "right", ("left", "right")) is None
+    assert landmarks.finger_points(cap, "left", ("right",)) is None
+
+
+def test_a_glove_capture_drives_the_fingers(tmp_path):
+    """The glove's first second with its shipped config: the fingers are read from the glove (all four
+    angles of each) and followed."""
+    out = tmp_path / "out"
+    proc = dsmc("run", str(GLOVE_FIXTURE), "--config", str(GLOVE_CONFIG), "--out", str(out),
+                "--models", str(tmp_path / "models"), *SMALL, "--set", "run.methods=[jacobian]")
+    assert proc.returncode == 0, proc.stderr
+    m = json.loads((out / GLOVE_FIXTURE.stem / "metrics.json").read_text())
+    fingers = m["retarget"]["channels"]["right"]["fingers"]
+    assert fingers["found"] and fingers["source"] == "glove" and len(fingers["joints"]) == 20
+    assert m["results"]["jacobian"]["right"]["finger_deg_median"] < 10.0

@@ -42,6 +42,7 @@ from pipeline.canonical.channels import (
     FINGER_JOINTS,
     FINGER_POINTS,
     FINGERS,
+    GLOVE,
     ArmChannels,
     BodyChannels,
     FingerChannels,
@@ -72,7 +73,7 @@ from pipeline.canonical.tracking import (
 __all__ = [
     "ARM", "ARM_LANDMARKS", "CAPTURE_SCHEMA", "CAPTURE_SCHEMA_VERSION", "CORE_LANDMARKS", "HAND_CUES", "HEAD",
     "LANDMARKS", "PELVIS", "THORAX", "MAX_MEMBER_BYTES", "METHOD_NAME",
-    "RESERVED_SOURCES", "SIDES", "TORSO", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION", "ArmChannels", "BodyChannels", "FINGERS", "FINGER_JOINTS", "FINGER_POINTS", "FingerChannels", "FingerPoints",
+    "RESERVED_SOURCES", "SIDES", "TORSO", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION", "ArmChannels", "BodyChannels", "FINGERS", "FINGER_JOINTS", "FINGER_POINTS", "FingerChannels", "FingerPoints", "GLOVE",
     "BodyTree", "Capture", "CaptureFigure", "LandmarkTable", "MethodTrack", "Segments", "Skeleton", "Source",
     "TrackRecord", "finite_json", "load_npz_safe", "read_meta", "readonly", "save_npz_atomic", "unique_names",
     "write_atomic", "write_bytes_atomic",

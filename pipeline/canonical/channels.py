@@ -97,8 +97,12 @@ FINGER_POINTS = ("base", "second", "third", "tip")
 
 FingerPoints = tuple[str, dict[str, tuple[str | None, ...]], np.ndarray, np.ndarray]
 """A hand's finger chains as a capture has them (:func:`pipeline.landmarks.finger_points`): ``(source, names,
-points, wrist)``: ``"joints"`` or ``"points"``, finger -> its four point names (None where absent), ``(T, 5, 4,
-3)`` m (NaN where missing or unseen) and the wrist ``(T, 3)`` m."""
+points, wrist)``: ``"joints"``, ``"points"`` or :data:`GLOVE`, finger -> its four point names (None where
+absent), ``(T, 5, 4, 3)`` m (NaN where missing or unseen) and the wrist ``(T, 3)`` m."""
+
+GLOVE = "glove"
+"""The source of a marker glove's fingers: no joint centres, a marker over the proximal phalanx in a chain's
+``second`` slot (:data:`FINGER_POINTS`) and one on the tip in its ``tip`` slot, the others NaN."""
 
 
 @dataclass(frozen=True, eq=False)

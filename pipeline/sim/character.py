@@ -760,6 +760,12 @@ class Character:
             out[i, 3] = T[:3, 3] + T[:3, 2] * (0.5 * shape.getHeight() + 0.5 * shape.getRadius())
         return out
 
+    def finger_lengths(self, side: str) -> np.ndarray | None:
+        """``(5, 3)`` m, each finger's three bones (:meth:`finger_points`' chain, base to tip; the posture
+        does not change them); None for a hand without fingers."""
+        lengths = np.linalg.norm(np.diff(self.finger_points(side), axis=1), axis=2)
+        return None if np.isnan(lengths).all() else lengths
+
     def body_transforms(self) -> np.ndarray:
         """``(B, 4, 4)`` float64 world poses of the bodies, in ``body_names`` order."""
         return np.stack([b.getWorldTransform().matrix() for b in self._bodies])
