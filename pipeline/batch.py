@@ -2,7 +2,9 @@
 
 The only module that imports dask. Every capture runs in a child process (``pipeline.worker``) that
 carries paths and the frozen config, and loads the learned map from the cache the parent filled
-before the fan-out. A child that crashes, or runs past its time limit (``run.time_limit_factor`` x
+before the fan-out; where the platform can fork, each batch worker keeps a warm server that has done
+that once and forks a fresh child per capture (:func:`pipeline.worker.serve`), so a capture does not
+pay the interpreter's, the libraries' and the map's start-up (about 2.5 CPU-seconds). A child that crashes, or runs past its time limit (``run.time_limit_factor`` x
 the capture's duration + ``run.time_limit_base_s``), is killed and its capture recorded as failed;
 the others go on. A file with several performers is one job per performer. Each capture's
 ``metrics.json`` is written last and records the input's sha256 (and subject), the resolved config's
@@ -56,33 +58,28 @@ class Job:
 
 def run_job(job: Job) -> dict[str, Any]:
     """Run one capture in a child process and return its ``metrics.json`` dict (a failure dict when the
-    child crashed or ran out of time). Runs in the parent (local executor) or on a Dask worker."""
+    child crashed or ran out of time). Runs in the parent (local executor) or on a Dask worker. The child
+    is forked from a warm server (:func:`pipeline.worker.serve`) where the platform can fork, else started
+    afresh."""
     job_file, progress = job.files()
     progress.unlink(missing_ok=True)
+    # The child's stderr goes to a file, not a pipe: a chatty child must never block on a full pipe.
+    err_file = job_file.with_suffix(".stderr")
+    err_file.unlink(missing_ok=True)
     job_file.write_text(json.dumps({
         "input": job.input, "name": job.name, "out_dir": job.out_dir, "config": job.config, "models": job.models,
         "debug": job.debug, "progress": str(progress), "subject": job.subject,
+        "stderr": None if job.debug else str(err_file),
     }))
-    env = dict(os.environ)
-    for k in _THREAD_ENV:
-        env[k] = "1"  # the same numerics wherever the capture runs
+    t_start = time.monotonic()
+    child = _SERVERS.start(job, job_file) if hasattr(os, "fork") else _Spawned(job_file)
+    # The time limit is the capture's own: a server's warm-up before its first fork does not count.
     t0 = time.monotonic()
-    # The child's stderr goes to a file, not a pipe: a chatty child must never block on a full pipe.
-    err_file = job_file.with_suffix(".stderr")
-    err = None if job.debug else open(err_file, "wb")  # noqa: SIM115 - closed once the child is done
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "pipeline.worker", str(job_file)], env=env, stdout=subprocess.DEVNULL,
-        stderr=err, start_new_session=True, preexec_fn=_die_with_parent,
-    )
     limit = job.time_limit_base_s + job.time_limit_factor * 60.0  # until the duration is known
     known = False
     reason = ""
-    while True:
-        try:
-            proc.wait(timeout=_POLL_S)
-            break
-        except subprocess.TimeoutExpired:
-            pass
+    code = child.wait(_POLL_S)
+    while code is None:
         if not known and progress.exists():
             try:
                 duration = float(json.loads(progress.read_text())["duration_s"])
@@ -90,22 +87,22 @@ def run_job(job: Job) -> dict[str, Any]:
             except (OSError, ValueError, KeyError):
                 pass
         if time.monotonic() - t0 > limit:
-            _kill(proc)
+            child.kill()
             reason = f"over its time limit of {limit:.0f} s ({job.time_limit_factor:g} x its duration + {job.time_limit_base_s:g} s)"
             break
-    stderr = ""
-    if err is not None:
-        err.close()
-        stderr = err_file.read_bytes()[-4096:].decode(errors="replace")
-    seconds = time.monotonic() - t0
+        code = child.wait(_POLL_S)
+    stderr = err_file.read_bytes()[-4096:].decode(errors="replace") if err_file.exists() else ""
+    seconds = time.monotonic() - t_start
     metrics_path = Path(job.out_dir) / job.name / "metrics.json"
-    if not reason and proc.returncode == 0 and metrics_path.exists():
+    if not reason and code == 0 and metrics_path.exists():
         m = json.loads(metrics_path.read_text())
         m["seconds"] = seconds
         return m
     if not reason:
-        code = proc.returncode
-        reason = f"crashed ({signal.Signals(-code).name})" if code < 0 else f"worker exited with status {code}"
+        if code is None or code == _LOST:
+            reason = "its worker server ended before the capture did"
+        else:
+            reason = f"crashed ({signal.Signals(-code).name})" if code < 0 else f"worker exited with status {code}"
         tail = [ln for ln in stderr.strip().splitlines() if ln.strip()][-1:]
         if tail:
             reason += f": {tail[0][:300]}"
@@ -118,7 +115,179 @@ def run_job(job: Job) -> dict[str, Any]:
     return m
 
 
-def _die_with_parent() -> None:
+def _child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    for k in _THREAD_ENV:
+        env[k] = "1"  # the same numerics wherever the capture runs
+    return env
+
+
+_WARM_UP_S = 600.0
+"""The longest a warm server may take to start (imports, the character, loading the map) and fork a job."""
+
+_LOST = 10**6
+"""The exit code :meth:`_Server.wait` reports when the server itself is gone (no child's code is this)."""
+
+
+class _Spawned:
+    """A capture's child started afresh (``python -m pipeline.worker JOB``): where the platform cannot fork."""
+
+    def __init__(self, job_file: Path):
+        # The job's own stderr file is opened by the child (pipeline.worker), as a forked one does.
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "pipeline.worker", str(job_file)], env=_child_env(), stdout=subprocess.DEVNULL,
+            stderr=None, start_new_session=True, preexec_fn=die_with_parent,
+        )
+
+    def wait(self, timeout: float) -> int | None:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            return None
+
+    def kill(self) -> None:
+        _kill(self.proc)
+
+
+class _Server:
+    """A warm worker server (:func:`pipeline.worker.serve`) and the one capture it runs at a time."""
+
+    def __init__(self, config: str, models: str | None):
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "pipeline.worker", "--serve", config, models or ""], env=_child_env(),
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=None, start_new_session=True,
+            preexec_fn=die_with_parent,
+        )
+        self._buf = b""
+        self.pid: int | None = None
+
+    def _line(self, timeout: float | None) -> str | None:
+        """The server's next line, None if none came within ``timeout`` s; "" once it is gone."""
+        import select
+
+        fd = self.proc.stdout.fileno()
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while b"\n" not in self._buf:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if not select.select([fd], [], [], left)[0]:
+                return None
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                return ""
+            self._buf += chunk
+        line, self._buf = self._buf.split(b"\n", 1)
+        return line.decode()
+
+    def start(self, job_file: Path) -> bool:
+        """Hand the server a job; False where it is gone."""
+        try:
+            self.proc.stdin.write(f"{job_file}\n".encode())
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            return False
+        line = self._line(_WARM_UP_S)
+        if line is None:  # stuck before its first fork: no capture of it can run
+            _kill(self.proc)
+        self.pid = int(line) if line else None
+        return self.pid is not None
+
+    def wait(self, timeout: float) -> int | None:
+        line = self._line(timeout)
+        if line is None:
+            return None
+        self.pid = None
+        return int(line) if line else _LOST
+
+    def kill(self) -> None:
+        if self.pid is not None:
+            try:
+                os.killpg(self.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            _kill(self.proc)
+
+
+class _Servers:
+    """The idle warm servers of this process, per (config file, its contents, models folder): each batch
+    worker thread (local executor) or Dask worker takes one, runs a capture, and gives it back."""
+
+    def __init__(self):
+        import threading
+
+        self._lock = threading.Lock()
+        self._idle: dict[tuple[str, str, str | None], list[_Server]] = {}
+
+    def start(self, job: Job, job_file: Path) -> _Lease:
+        import hashlib
+
+        key = (job.config, hashlib.sha256(Path(job.config).read_bytes()).hexdigest(), job.models)
+        with self._lock:
+            idle = self._idle.setdefault(key, [])
+            server = idle.pop() if idle else None
+        # An idle server may have just ended (its idle limit): then one fresh server, which cannot have.
+        if server is not None and server.alive() and server.start(job_file):
+            return _Lease(self, key, server)
+        server = _Server(job.config, job.models)
+        lease = _Lease(self, key, server)
+        lease.lost = not server.start(job_file)
+        return lease
+
+    def give_back(self, key: tuple[str, str, str | None], server: _Server) -> None:
+        with self._lock:
+            self._idle.setdefault(key, []).append(server)
+
+    def close(self) -> None:
+        """End every idle server (a batch's end; a server also ends with the thread that started it)."""
+        with self._lock:
+            servers = [s for idle in self._idle.values() for s in idle]
+            self._idle.clear()
+        for s in servers:
+            s.close()
+
+
+class _Lease:
+    """One capture's child on a leased server: ``wait`` and ``kill`` as a spawned child's; the server goes
+    back to the pool once the child has ended, or is dropped where it is gone."""
+
+    def __init__(self, pool: _Servers, key: tuple[str, str, str | None], server: _Server):
+        self.pool, self.key, self.server, self.lost = pool, key, server, False
+
+    def wait(self, timeout: float) -> int | None:
+        if self.lost:
+            return _LOST
+        code = self.server.wait(timeout)
+        if code == _LOST:
+            self.lost = True
+            self.server.close()
+        elif code is not None:
+            self.pool.give_back(self.key, self.server)
+        return code
+
+    def kill(self) -> None:
+        if self.lost:
+            return
+        self.server.kill()
+        # The server reports the killed child's end; then it is free again.
+        while self.wait(_POLL_S) is None:
+            pass
+
+
+_SERVERS = _Servers()
+
+
+def die_with_parent() -> None:
     """Linux: a child dies with the process that started it, so a killed batch leaves no orphans.
 
     The signal fires when the *thread* that started the child ends; :func:`run_job` waits for its
@@ -260,10 +429,13 @@ def run_batch(
     for _, job in todo:
         log.event("queued", {"capture": job.name, "file": job.input})
     if todo:
-        if executor == "local":
-            _run_local(todo, n_jobs, finished, bar)
-        else:
-            _run_dask(todo, n_jobs, scheduler, finished, bar)
+        try:
+            if executor == "local":
+                _run_local(todo, n_jobs, finished, bar)
+            else:
+                _run_dask(todo, n_jobs, scheduler, finished, bar)
+        finally:
+            _SERVERS.close()
     bar.close()
     ordered = [rows[k] for k in sorted(rows)]
     write_summary(out, ordered)

@@ -429,6 +429,26 @@ def _record(capture, table: LandmarkTable, tracks: dict, captured: dict, plans: 
     )
 
 
+def warm_up(st: _Stages) -> None:
+    """What every capture needs before it starts, done once: the stages' and their libraries' imports, the
+    learned map (where the DSMC runs), the character's body tree and figure. A warm batch server
+    (:func:`pipeline.worker.serve`) does it once and forks each capture from there."""
+    import jinja2  # noqa: F401 - the report's templates
+
+    import pipeline.formats  # noqa: F401 - every reader
+    import pipeline.report  # noqa: F401
+    import pipeline.retarget  # noqa: F401
+    import pipeline.subsample  # noqa: F401
+    import pipeline.track  # noqa: F401
+    import pipeline.viz.plots  # noqa: F401 - matplotlib
+    import pipeline.viz.video  # noqa: F401 - cv2 and av
+
+    if "dsmc" in st.cfg.run.methods:
+        st.model()
+    st.body_tree()
+    st.figure_spec()
+
+
 def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool = False,
                 subject: str | None = None) -> dict[str, Any]:
     """One capture (``subject``: of that subject of the file, else ``landmarks.subject``'s where set), isolated

@@ -8,6 +8,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -155,3 +156,36 @@ def test_batch_usage_errors(inputs, tmp_path):
     for args, key in ((["--jobs", "0"], "--jobs"), (["--scheduler", "tcp://127.0.0.1:1"], "--scheduler")):
         proc = dsmc("run", str(inputs / "still.trc"), "--out", str(tmp_path), *args)
         assert proc.returncode == 2 and key in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_a_warm_server_outlives_a_capture_killed_on_its_time_limit(sequential):
+    """The batch's warm server forks each capture: one killed on its time limit fails alone, and the next
+    capture runs on the same server, with the same results as the batch's own."""
+    from pipeline import batch
+
+    fields = json.loads((sequential / ".dsmc" / "still.job.json").read_text())
+    keep = ("input", "name", "config", "models", "debug", "subject")
+
+    def job(out: Path, factor: float, base: float) -> batch.Job:
+        return batch.Job(**{k: fields[k] for k in keep}, out_dir=str(out), time_limit_factor=factor,
+                         time_limit_base_s=base, workdir=str(sequential / ".dsmc"))
+
+    out = sequential.parent / "warm"
+    try:
+        killed = batch.run_job(job(out / "a", 0.0, 0.0))
+        assert killed["status"] == "failed" and "over its time limit" in killed["error"]
+        [server] = [s for idle in batch._SERVERS._idle.values() for s in idle]
+        ok = batch.run_job(job(out / "b", 10.0, 60.0))
+        assert ok["status"] == "ok", ok.get("error")
+        assert [s for idle in batch._SERVERS._idle.values() for s in idle] == [server] and server.alive()
+    finally:
+        batch._SERVERS.close()
+    # A child started afresh (where the platform cannot fork) gives the same results as a forked one.
+    fresh = out / "c.job.json"
+    fresh.write_text(json.dumps({**fields, "out_dir": str(out / "c"), "progress": str(out / "c.progress.json"),
+                                 "stderr": None}))
+    proc = subprocess.run([sys.executable, "-m", "pipeline.worker", str(fresh)], env=dsmc_env(),
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    want = {k: v for k, v in results(sequential).items() if k == "still"}
+    assert results(out / "b") == want and results(out / "c") == want
