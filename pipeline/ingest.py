@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline import landmarks, provenance
-from pipeline.canonical import Capture, write_bytes_atomic
+from pipeline.canonical import FINGERS, SIDES, Capture, write_bytes_atomic
 from pipeline.config import Config
 from pipeline.errors import InputError, PipelineError, SubjectError, UsageError
 from pipeline.formats import READERS, read_capture
@@ -122,6 +122,12 @@ def describe(capture: Capture, lm: landmarks.LandmarkMap | None, subjects: Seque
     file's subjects (:func:`inspect_file`) and why they cannot be told apart, where they cannot."""
     box = capture.bbox()
     src = capture.source
+    arms = () if lm is None else lm.sides
+    fingers = {}
+    for side in SIDES:
+        convention, chains, _ = landmarks.finger_chains(capture.point_names, side, unsided=tuple(arms) == (side,))
+        if chains:
+            fingers[side] = {"convention": convention, "fingers": [f for f in FINGERS if f in chains]}
     return {
         "file": src.file,
         "format": src.format,
@@ -138,6 +144,7 @@ def describe(capture: Capture, lm: landmarks.LandmarkMap | None, subjects: Seque
         "landmark_sides": [] if lm is None else list(lm.sides),
         "landmark_hands_only": [] if lm is None else list(lm.hand_only),
         "landmarks": None if lm is None else {k: list(v) for k, v in lm.points.items()},
+        "fingers": fingers,
         "skeleton_joints": None if capture.skeleton is None else len(capture.skeleton.joint_names),
         "reader": src.reader,
         "sha256": src.sha256,
@@ -196,6 +203,8 @@ def format_description(d: dict[str, Any]) -> str:
             lines.append(f"  {key:<15} {' + '.join(pts)}")
     else:
         lines.append("landmarks     no preset matched (set landmarks.mapping)")
+    for side, f in (d.get("fingers") or {}).items():
+        lines.append(f"fingers       {side}: {', '.join(f['fingers'])} ({f['convention']})")
     for w in d["warnings"]:
         lines.append(f"warning       {w}")
     return "\n".join(lines)

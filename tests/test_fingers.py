@@ -209,3 +209,11 @@ def test_a_glove_capture_drives_the_fingers(tmp_path):
     fingers = m["retarget"]["channels"]["right"]["fingers"]
     assert fingers["found"] and fingers["source"] == "glove" and len(fingers["joints"]) == 20
     assert m["results"]["jacobian"]["right"]["finger_deg_median"] < 10.0
+
+
+def test_inspect_lists_each_hands_fingers():
+    proc = dsmc("inspect", str(GLOVE_FIXTURE), "--config", str(GLOVE_CONFIG), "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["fingers"] == {"right": {"convention": "glove", "fingers": list(FINGERS)}}
+    proc = dsmc("inspect", str(LEAP))
+    assert "fingers       right: thumb, index, middle, ring, little (leap)" in proc.stdout
