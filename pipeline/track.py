@@ -219,6 +219,9 @@ def track(
     pen_pair = [""] * n_rec
     body_times = np.empty(n_body)
     poses = np.empty((n_body, len(ch.body_names), 7))
+    # The bodies' transforms as DART gives them, turned into poses a block at a time (one conversion of
+    # a block's rotations instead of one per recorded instant: a tenth of the follower's time at 30 Hz).
+    transforms = np.empty((min(n_body, POSE_BLOCK), len(ch.body_names), 4, 4))
     arms = {s: ArmRecord(s, task.records) for s, task in tasks.items()}
     if not planned:
         for task in tasks.values():
@@ -246,7 +249,9 @@ def track(
                 i_rec += 1
             if k % body_every == 0:
                 body_times[i_body] = t
-                poses[i_body] = _poses(ch.body_transforms())
+                transforms[i_body % POSE_BLOCK] = ch.body_transforms()
+                if i_body % POSE_BLOCK == POSE_BLOCK - 1:
+                    poses[i_body + 1 - POSE_BLOCK:i_body + 1] = _poses(transforms)
                 i_body += 1
             if k == n_steps:
                 break
@@ -255,6 +260,8 @@ def track(
                 progress(k / n_steps)
     except SimulationDiverged as exc:
         status, error = "failed", f"{method}: simulation diverged at t = {t0 + k * dt:.3f} s: {exc}"
+    done = i_body - i_body % POSE_BLOCK
+    poses[done:i_body] = _poses(transforms[:i_body - done])
     if planned:
         for side, task in tasks.items():
             task.score_windows(times[:i_rec], ends[side][:i_rec])
@@ -272,13 +279,18 @@ def track(
     )
 
 
+POSE_BLOCK = 256
+"""Recorded instants whose body transforms are turned into poses at once."""
+
+
 def _poses(T: np.ndarray) -> np.ndarray:
-    """``(B, 4, 4)`` transforms -> ``(B, 7)`` [x, y, z, qx, qy, qz, qw]."""
+    """``(..., 4, 4)`` transforms -> ``(..., 7)`` [x, y, z, qx, qy, qz, qw]."""
     from scipy.spatial.transform import Rotation
 
-    out = np.empty((T.shape[0], 7))
-    out[:, :3] = T[:, :3, 3]
-    out[:, 3:] = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+    out = np.empty((*T.shape[:-2], 7))
+    out[..., :3] = T[..., :3, 3]
+    if out.size:
+        out[..., 3:] = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(*T.shape[:-2], 4)
     return out
 
 
