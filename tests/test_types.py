@@ -1,14 +1,26 @@
-"""The canonical Capture: invariants, read-only arrays, and a pickle-free, versioned save/load."""
+"""The canonical Capture: invariants, read-only arrays, a pickle-free, versioned save/load; the guarded .npz reader."""
 
 from __future__ import annotations
 
+import io
 import json
+import tracemalloc
 import zipfile
+import zlib
 
 import numpy as np
 import pytest
+from dsmc_testutil import corrupt_deflate, cut_member_short
 
-from pipeline.canonical import Capture, Skeleton, Source, load_npz_safe, unique_names
+from pipeline.canonical import (
+    MAX_NPZ_BYTES,
+    Capture,
+    Skeleton,
+    Source,
+    load_npz_safe,
+    save_npz_atomic,
+    unique_names,
+)
 from pipeline.errors import SchemaError
 
 
@@ -98,6 +110,90 @@ def test_object_arrays_are_refused(tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(SchemaError):
         Capture.load(tmp_path / "junk.npz")
+
+
+def _arrays() -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(1)
+    return {"a": rng.normal(size=(300, 7)).astype(np.float32), "t": np.arange(300) / 200.0,
+            "f": np.asfortranarray(rng.normal(size=(20, 9))), "i": np.arange(-5, 5, dtype=np.int32), "s": np.float64(2.5)}
+
+
+def test_npz_is_deflated_and_reads_back_exactly(tmp_path):
+    arrays = _arrays()
+    path = save_npz_atomic(tmp_path / "a.npz", arrays)
+    with zipfile.ZipFile(path) as zf:
+        assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED}
+    back = load_npz_safe(path)
+    assert set(back) == set(arrays)
+    for k, a in arrays.items():
+        assert back[k].dtype == a.dtype and back[k].shape == np.shape(a) and np.array_equal(back[k], a), k
+        assert not back[k].flags.writeable
+    with np.load(path, allow_pickle=False) as npz:  # numpy's own reader reads it too
+        assert all(np.array_equal(npz[k], a) for k, a in arrays.items())
+    np.savez(tmp_path / "stored.npz", **arrays)  # an uncompressed file (what older releases wrote) still reads
+    assert all(np.array_equal(load_npz_safe(tmp_path / "stored.npz")[k], a) for k, a in arrays.items())
+
+
+def _one_line_refusal(path, match: str) -> str:
+    with pytest.raises(SchemaError, match=match) as e:
+        load_npz_safe(path)
+    assert str(path) in str(e.value) and "\n" not in str(e.value)
+    return str(e.value)
+
+
+def test_a_corrupt_or_cut_deflate_stream_is_one_schema_error(tmp_path):
+    path = save_npz_atomic(tmp_path / "a.npz", _arrays())
+    corrupt_deflate(path, "a.npy")
+    with pytest.raises(zlib.error):  # what zlib itself says of it
+        with zipfile.ZipFile(path) as zf:
+            zf.read("a.npy")
+    _one_line_refusal(path, "invalid block type")
+    path = save_npz_atomic(tmp_path / "b.npz", _arrays())
+    cut_member_short(path, "a.npy")
+    _one_line_refusal(path, "not a readable .npz")
+
+
+def test_a_member_declaring_more_than_the_limit_is_refused_before_inflating(tmp_path):
+    path = tmp_path / "big.npz"
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        with zf.open("a.npy", "w", force_zip64=True) as m:
+            np.lib.format.write_array(m, np.zeros(10))
+        zf.filelist[0].file_size = MAX_NPZ_BYTES + 1  # what the central directory declares (zip64)
+    with zipfile.ZipFile(path) as zf:
+        assert zf.getinfo("a.npy").file_size == MAX_NPZ_BYTES + 1
+    _one_line_refusal(path, f"member a.npy declares {MAX_NPZ_BYTES + 1} bytes")
+
+
+def test_a_stream_that_inflates_past_its_declared_size_is_never_inflated(tmp_path):
+    """A member declaring 100 doubles whose deflate stream holds 64 MiB: reading stops at what it
+    declares (well under 64 MiB allocated), and its CRC, of the whole stream, then fails."""
+    path = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        header = io.BytesIO()
+        np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False, "shape": (100,)})
+        with zf.open("a.npy", "w", force_zip64=True) as m:
+            m.write(header.getvalue())
+            for _ in range(64):
+                m.write(bytes(1 << 20))
+        info = zf.filelist[0]
+        assert info.file_size == len(header.getvalue()) + (64 << 20) and info.compress_size < 1 << 20
+        info.file_size = len(header.getvalue()) + 800
+    tracemalloc.start()
+    try:
+        _one_line_refusal(path, "Bad CRC-32")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 4 << 20, peak
+
+
+def test_a_header_that_does_not_match_its_member_is_refused(tmp_path):
+    path = tmp_path / "lie.npz"
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        with zf.open("a.npy", "w", force_zip64=True) as m:
+            np.lib.format.write_array_header_1_0(m, {"descr": "<f8", "fortran_order": False, "shape": (10**9,)})
+            m.write(bytes(80))
+    _one_line_refusal(path, r"header's \(1000000000,\) float64 is not the 80 bytes it holds")
 
 
 def test_unique_names():

@@ -48,12 +48,13 @@ from pipeline.canonical.channels import (
     FingerPoints,
 )
 from pipeline.canonical.files import (
-    MAX_MEMBER_BYTES,
+    MAX_NPZ_BYTES,
     finite_json,
     load_npz_safe,
     read_meta,
     readonly,
     save_npz_atomic,
+    to_float32,
     write_atomic,
     write_bytes_atomic,
 )
@@ -71,9 +72,9 @@ from pipeline.canonical.tracking import (
 
 __all__ = [
     "ARM", "ARM_LANDMARKS", "CAPTURE_SCHEMA", "CAPTURE_SCHEMA_VERSION", "CORE_LANDMARKS", "HAND_CUES", "HEAD",
-    "LANDMARKS", "PELVIS", "THORAX", "MAX_MEMBER_BYTES", "METHOD_NAME",
+    "LANDMARKS", "PELVIS", "THORAX", "MAX_NPZ_BYTES", "METHOD_NAME",
     "RESERVED_SOURCES", "SIDES", "TORSO", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION", "ArmChannels", "BodyChannels", "FINGERS", "FINGER_JOINTS", "FINGER_POINTS", "FingerChannels", "FingerPoints",
     "BodyTree", "Capture", "CaptureFigure", "LandmarkTable", "MethodTrack", "Segments", "Skeleton", "Source",
-    "TrackRecord", "finite_json", "load_npz_safe", "read_meta", "readonly", "save_npz_atomic", "unique_names",
+    "TrackRecord", "finite_json", "load_npz_safe", "read_meta", "readonly", "save_npz_atomic", "to_float32", "unique_names",
     "write_atomic", "write_bytes_atomic",
 ]

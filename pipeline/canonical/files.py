@@ -7,16 +7,17 @@ import math
 import os
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
 
-from pipeline.errors import SchemaError
+from pipeline.errors import SchemaError, one_line
 
-#: Largest uncompressed member we accept in a saved artefact (a guard against zip bombs).
-MAX_MEMBER_BYTES = 4 << 30
+#: Most uncompressed bytes we accept in a saved artefact, all its members together (a guard against zip bombs).
+MAX_NPZ_BYTES = 4 << 30
 
 
 def readonly(a: Any, dtype: Any) -> np.ndarray:
@@ -24,6 +25,17 @@ def readonly(a: Any, dtype: Any) -> np.ndarray:
     out = np.array(a, dtype=dtype, copy=True, order="C")
     out.flags.writeable = False
     return out
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+def to_float32(a: Any) -> np.ndarray:
+    """``a`` as float32 (rounded to nearest: at most 6e-8 relative), or as float64 where a finite value
+    lies beyond float32's range (a diverged simulation's torques), which float32 would make infinite."""
+    a = np.asarray(a, dtype=np.float64)
+    finite = a[np.isfinite(a)]
+    return a if finite.size and np.abs(finite).max() > _F32_MAX else a.astype(np.float32)
 
 
 def _read_umask() -> int:
@@ -59,8 +71,18 @@ def write_atomic(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
 
 
 def save_npz_atomic(path: str | Path, arrays: Mapping[str, np.ndarray]) -> Path:
-    """Write an uncompressed ``.npz`` atomically (see :func:`write_atomic`)."""
-    return write_atomic(path, lambda fh: np.savez(fh, **{k: np.asarray(v) for k, v in arrays.items()}))
+    """Write a deflate-compressed ``.npz`` atomically (see :func:`write_atomic`), never pickling.
+
+    What ``np.savez_compressed`` writes (``np.load`` reads it), at zlib's default level: level 9 gains
+    under 0.1% on our artefacts for 20% more time.
+    """
+    def write(fh: BinaryIO) -> None:
+        with zipfile.ZipFile(fh, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for key, value in arrays.items():
+                with zf.open(f"{key}.npy", "w", force_zip64=True) as member:
+                    np.lib.format.write_array(member, np.asarray(value), allow_pickle=False)
+
+    return write_atomic(path, write)
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
@@ -69,33 +91,80 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
 
 
 def load_npz_safe(path: str | Path) -> dict[str, np.ndarray]:
-    """Load every member of an ``.npz`` without pickle, refusing oversized or object members.
+    """Load every member of an ``.npz`` without pickle, refusing oversized, object or damaged members.
 
-    Sizes declared inside the file are checked against :data:`MAX_MEMBER_BYTES` before anything is
-    decompressed, so a hostile archive cannot make us allocate gigabytes.
+    The sizes the archive declares are checked against :data:`MAX_NPZ_BYTES` before anything is
+    decompressed; then each member is inflated a block at a time and never past the size it declares
+    (so a deflate stream that inflates further cannot make us allocate more), its ``.npy`` header must
+    account for exactly that size, and its CRC must match. Only stored and deflated members are read:
+    bzip2 and LZMA members inflate without a bound per call. Every failure is one SchemaError naming
+    ``path``.
     """
     path = Path(path)
     try:
         with zipfile.ZipFile(path) as zf:
-            for info in zf.infolist():
-                if info.file_size > MAX_MEMBER_BYTES:
+            infos = zf.infolist()
+            declared = 0
+            for info in infos:
+                if info.file_size > MAX_NPZ_BYTES:
                     raise SchemaError(path, f"member {info.filename} declares {info.file_size} bytes")
-        with np.load(path, allow_pickle=False) as npz:
+                declared += info.file_size
+            if declared > MAX_NPZ_BYTES:
+                raise SchemaError(path, f"its members declare {declared} bytes in all")
             out: dict[str, np.ndarray] = {}
-            for key in npz.files:
-                arr = npz[key]
-                arr.flags.writeable = False
-                out[key] = arr
+            for info in infos:
+                key = info.filename.removesuffix(".npy")
+                if key in out:
+                    raise SchemaError(path, f"member {info.filename} appears twice")
+                out[key] = _read_member(zf, info, path)
             return out
     except SchemaError:
         raise
     except FileNotFoundError:
         raise SchemaError(path, "no such file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise SchemaError(path, f"not a readable .npz artefact ({exc})") from None
+    except (OSError, ValueError, zipfile.BadZipFile, zlib.error, EOFError, RuntimeError) as exc:
+        # zlib.error: a corrupt deflate stream; RuntimeError: an encrypted member; BadZipFile: a CRC mismatch.
+        raise SchemaError(path, f"not a readable .npz artefact ({one_line(exc)})") from None
 
 
-def read_meta(arrays: Mapping[str, np.ndarray], path: str | Path, schema: str, version: int) -> dict[str, Any]:
+_BLOCK = 1 << 20
+
+
+def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> np.ndarray:
+    """One ``.npy`` member as a read-only array (see :func:`load_npz_safe`)."""
+    if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+        raise SchemaError(path, f"member {info.filename} is compressed with method {info.compress_type}, "
+                                "not deflate")
+    with zf.open(info) as fh:
+        version = np.lib.format.read_magic(fh)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+        else:
+            raise SchemaError(path, f"member {info.filename} is .npy version {version}")
+        if dtype.hasobject:
+            raise SchemaError(path, f"member {info.filename} holds Python objects (it would need pickle)")
+        size = math.prod(shape) * dtype.itemsize
+        if fh.tell() + size != info.file_size:
+            raise SchemaError(path, f"member {info.filename}: its header's {shape} {dtype} is not the "
+                                    f"{info.file_size - fh.tell()} bytes it holds")
+        # zipfile stops at the declared size and checks the CRC on the block that reaches it.
+        data = bytearray()
+        while len(data) < size:
+            block = fh.read(min(_BLOCK, size - len(data)))
+            if not block:
+                raise SchemaError(path, f"member {info.filename} ends after {len(data)} of {size} bytes")
+            data += block
+    arr = np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+    arr.flags.writeable = False
+    return arr
+
+
+def read_meta(arrays: Mapping[str, np.ndarray], path: str | Path, schema: str, version: int,
+              older: str = "") -> dict[str, Any]:
+    """The JSON header of an artefact's ``meta`` member, checked to be ``schema`` at ``version``;
+    ``older``: what to do about a file of an earlier version (said in the error)."""
     if "meta" not in arrays:
         raise SchemaError(path, "no metadata header; not a pipeline artefact")
     try:
@@ -104,10 +173,10 @@ def read_meta(arrays: Mapping[str, np.ndarray], path: str | Path, schema: str, v
         raise SchemaError(path, f"unreadable metadata header ({exc})") from None
     if not isinstance(meta, dict) or meta.get("schema") != schema:
         raise SchemaError(path, f"not a {schema} artefact")
-    if meta.get("schema_version") != version:
-        raise SchemaError(
-            path, f"schema version {meta.get('schema_version')!r} is not supported (this code reads {version})"
-        )
+    got = meta.get("schema_version")
+    if got != version:
+        hint = f": an earlier release wrote it; {older}" if older and isinstance(got, int) and got < version else ""
+        raise SchemaError(path, f"schema version {got!r} is not supported (this code reads {version}{hint})")
     return meta
 
 
