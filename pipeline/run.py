@@ -329,8 +329,10 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
     capture_movement = {side: metrics.path_movement(captured[side]) for side in plans}
 
     t = time.perf_counter()
-    record = _record(capture, table, tracks, captured, plans, ch)
-    record.save(folder / "track.npz")
+    # The MCAP, the exports and the plots are drawn from what track.npz holds (float32 values), so that
+    # dsmc export and dsmc report, which read it later, make the same files.
+    _record(capture, table, tracks, captured, plans, ch).save(folder / "track.npz")
+    record = TrackRecord.load(folder)
     write_track_mcap(folder / "track.mcap", record)
     timings["write_s"] = time.perf_counter() - t
     if cfg.export.enabled:

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dsmc_testutil import ROOT, SAMPLES, dsmc
+from dsmc_testutil import ROOT, SAMPLES, corrupt_deflate, cut_member_short, dsmc
 
 from pipeline import learn
-from pipeline.canonical import load_npz_safe
+from pipeline.canonical import TRACK_SCHEMA_VERSION, load_npz_safe
 from pipeline.config import LearnConfig
 from pipeline.errors import InputError, SchemaError
 from pipeline.grnn import GRNNRegressor
@@ -218,8 +218,10 @@ TRACK_TAMPERS = {
     "not a zip": lambda p: p.write_bytes(b"PK\x03\x04 but nothing else"),
     "meta not JSON": lambda p: _rewrite_meta_bytes(p, b"\xff{not json"),
     "meta a list": lambda p: _rewrite_meta_bytes(p, b"[1, 2]"),
-    "schema version": lambda p: _rewrite(p, _set("schema_version", 2)),
+    "schema version": lambda p: _rewrite(p, _set("schema_version", 1)),  # what releases before compression wrote
     "other schema": lambda p: _rewrite(p, _set("schema", "dsmc.grnn")),
+    "corrupt deflate": lambda p: corrupt_deflate(p, "dsmc/q.npy"),
+    "member cut short": lambda p: cut_member_short(p, "dsmc/body_poses.npy"),
     "missing array": lambda p: _rewrite(p, _drop("dsmc/end_right")),
     "missing targets": lambda p: _rewrite(p, _drop("targets/right/0/points")),
     "flat points": lambda p: _rewrite(p, _array("captured/right/0/points", lambda a: a.ravel())),
@@ -232,6 +234,7 @@ TRACK_TAMPERS = {
 }
 # What the video reader (which draws bodies, not plots) also refuses.
 VIDEO_TOO = {"truncated", "bit flip", "not a zip", "meta not JSON", "meta a list", "schema version", "other schema",
+             "corrupt deflate", "member cut short",
              "missing array", "flat points", "short end path", "string array", "methods a list", "segments huge",
              "segments a string"}
 
@@ -254,6 +257,9 @@ def test_a_tampered_track_npz_is_a_clean_input_error(how, run_dir, tmp_path):
     with pytest.raises(InputError) as e:
         plot_capture(folder)
     assert e.value.where == str(folder) and e.value.reason.startswith("track.npz") and "\n" not in str(e.value)
+    if how == "schema version":
+        assert e.value.reason.endswith(f"this code reads {TRACK_SCHEMA_VERSION}: an earlier release wrote it; "
+                                       "dsmc run makes it again)")
     if how in VIDEO_TOO or how == "pickled":
         with pytest.raises(InputError) as e:
             load_track(folder)

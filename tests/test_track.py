@@ -321,11 +321,48 @@ def test_track_npz_carries_the_penetration_and_reads_records_without_it(tmp_path
                       {s: [0] for s in sides}, {s: [10.0] for s in sides})
     rec.save(tmp_path / "track.npz")
     back = TrackRecord.load(tmp_path)
-    np.testing.assert_array_equal(back.methods["dsmc"].penetration_m, pen)
+    np.testing.assert_array_equal(back.methods["dsmc"].penetration_m, pen.astype(np.float32))  # stored as float32
     assert back.methods["dsmc"].penetration_pair == pairs
     assert back.methods["jacobian"].penetration_m is None and back.methods["jacobian"].penetration_pair == ()
     with pytest.raises(ValueError, match="penetration_pair"):
         dc.replace(rec, methods={"dsmc": dc.replace(m, penetration_pair=pairs[:2])}).save(tmp_path / "bad.npz")
+
+
+def test_track_npz_keeps_times_as_float64_and_values_as_float32_where_they_fit(tmp_path):
+    """What track.npz stores: times exactly; joint states, poses and points rounded to float32 (6e-8
+    relative), except an array with a value beyond float32's range (a diverged simulation's torques);
+    the record loads back as float64."""
+    import zipfile
+
+    from pipeline.canonical import CaptureFigure, MethodTrack, TrackRecord, load_npz_safe
+
+    rng = np.random.default_rng(3)
+    S, sides = 40, ("left", "right")
+    t = 1000.0 + np.arange(S) / 200.0 + 1e-9  # float32 would put these on a 61 µs grid
+    poses = np.concatenate([rng.normal(size=(S, 2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (S, 2, 1))], axis=-1)
+    q, tau = rng.normal(size=(S, 3)), rng.normal(size=(S, 3))
+    tau[5, 1] = 1e39
+    m = MethodTrack("failed", "diverged", ("torso", "hand"), ("a", "b", "c"), t, q, q * 2.0, tau,
+                    {s: rng.normal(size=(S, 3)) for s in sides}, t[::4].copy(), poses[::4])
+    segs = {s: [(t.copy(), rng.normal(size=(S, 3)))] for s in sides}
+    fig = CaptureFigure(t, rng.normal(size=(S, 2, 3)), rng.normal(size=(S, 1, 3)), ("p", "r"), ("l",), (), 200.0)
+    rec = TrackRecord("c", "default", {"dsmc": m}, segs, segs, fig, {s: 0.6 for s in sides},
+                      {s: [0.0, 0.0, 1.4] for s in sides}, {s: [0] for s in sides}, {s: [10.0] for s in sides})
+    path = rec.save(tmp_path / "track.npz")
+    with zipfile.ZipFile(path) as zf:
+        assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED}
+    stored = load_npz_safe(path)
+    dtypes = {k: a.dtype for k, a in stored.items() if k != "meta"}
+    times = {"dsmc/times", "dsmc/body_times", "capture/time", "captured/left/0/times", "captured/right/0/times",
+             "targets/left/0/times", "targets/right/0/times"}
+    assert {k for k, d in dtypes.items() if d == np.float64} == times | {"dsmc/tau"}
+    assert {k for k, d in dtypes.items() if d == np.float32} == set(dtypes) - times - {"dsmc/tau"}
+    back = TrackRecord.load(tmp_path)
+    b = back.methods["dsmc"]
+    assert b.times.dtype == b.q.dtype == np.float64 and np.array_equal(b.times, t) and np.array_equal(b.tau, tau)
+    np.testing.assert_array_equal(b.q, q.astype(np.float32))
+    np.testing.assert_allclose(b.body_poses, poses[::4], rtol=6e-8, atol=0)
+    np.testing.assert_array_equal(back.figure.points, fig.points.astype(np.float32))
 
 
 def test_saturated_torques_give_the_free_joints_their_accelerations(default):

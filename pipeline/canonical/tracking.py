@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.canonical.capture import SIDES
-from pipeline.canonical.files import finite_json, load_npz_safe, read_meta, save_npz_atomic
+from pipeline.canonical.files import finite_json, load_npz_safe, read_meta, save_npz_atomic, to_float32
 
 # ---------------------------------------------------------------------------------------------
 # The character's skeleton, as the exporters see it
@@ -74,7 +74,8 @@ class BodyTree:
 
 TRACK_SCHEMA = "dsmc.track"
 """Schema of a capture's ``track.npz`` (what ``dsmc run`` recorded; plots, videos, exports and reports read it)."""
-TRACK_SCHEMA_VERSION = 1
+TRACK_SCHEMA_VERSION = 2
+"""2: deflate-compressed, values float32 (:meth:`TrackRecord.save`); 1 was uncompressed float64."""
 
 Segments = Sequence[tuple[np.ndarray, np.ndarray]]
 """Path segments: ``(times (N,) s, points (N, 3) m)`` each, in time order."""
@@ -262,10 +263,17 @@ class TrackRecord:
             raise ValueError("figure.point_bones: an index names no point")
 
     def save(self, path: str | Path) -> Path:
-        """Write ``path`` atomically (schema :data:`TRACK_SCHEMA`)."""
+        """Write ``path`` atomically (schema :data:`TRACK_SCHEMA`), deflate-compressed.
+
+        Times stay float64: they are the clock of every export frame and MCAP stamp (float32 would put
+        a 25 s capture's samples on a 2 µs grid). Every other array is stored as float32 (:func:`_f32`):
+        its rounding, at most 6e-8 relative, is 1e-5 degrees on a joint angle of pi (the exports print
+        1e-4) and 0.25 µm on a position within 4 m (they print 1 µm); the metrics are computed before,
+        from the simulation's own float64 values. :meth:`load` hands them back as float64.
+        """
         f = self.figure
-        arrays: dict[str, np.ndarray] = {"capture/time": f.time, "capture/points": f.points,
-                                         "capture/landmarks": f.landmarks}
+        arrays: dict[str, np.ndarray] = {"capture/time": f.time, "capture/points": to_float32(f.points),
+                                         "capture/landmarks": to_float32(f.landmarks)}
         meta: dict[str, Any] = {
             "schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "capture": self.capture, "methods": {},
             "character": self.character,
@@ -279,22 +287,22 @@ class TrackRecord:
         for m, r in self.methods.items():
             meta["methods"][m] = {"status": r.status, "error": r.error, "bodies": list(r.bodies),
                                   "dof_names": list(r.dof_names), "sides": r.sides, "targets": dict(r.targets)}
-            arrays.update({f"{m}/times": r.times, f"{m}/q": r.q, f"{m}/qd": r.qd, f"{m}/tau": r.tau,
-                           f"{m}/body_times": r.body_times, f"{m}/body_poses": r.body_poses})
+            arrays.update({f"{m}/times": r.times, f"{m}/q": to_float32(r.q), f"{m}/qd": to_float32(r.qd), f"{m}/tau": to_float32(r.tau),
+                           f"{m}/body_times": r.body_times, f"{m}/body_poses": to_float32(r.body_poses)})
             for s, e in r.end_points.items():
-                arrays[f"{m}/end_{s}"] = e
+                arrays[f"{m}/end_{s}"] = to_float32(e)
             if r.penetration_m is not None:
                 # The pairs as indices into a list of names in the header (-1: no contact).
                 pairs = sorted({x for x in r.penetration_pair if x})
                 index = {x: i for i, x in enumerate(pairs)}
-                arrays[f"{m}/penetration_m"] = r.penetration_m
-                arrays[f"{m}/penetration_pair"] = np.array([index.get(x, -1) for x in r.penetration_pair], dtype=np.int64)
+                arrays[f"{m}/penetration_m"] = to_float32(r.penetration_m)
+                arrays[f"{m}/penetration_pair"] = np.array([index.get(x, -1) for x in r.penetration_pair], dtype=np.int32)
                 meta["methods"][m]["penetration_pairs"] = pairs
         for kind, paths in (("captured", self.captured), ("targets", self.targets)):
             for s, segs in paths.items():
                 for j, (t, p) in enumerate(segs):
                     arrays[f"{kind}/{s}/{j}/times"] = t
-                    arrays[f"{kind}/{s}/{j}/points"] = p
+                    arrays[f"{kind}/{s}/{j}/points"] = to_float32(p)
         meta["segments"] = {s: len(v) for s, v in self.captured.items()}
         arrays["meta"] = np.frombuffer(json.dumps(finite_json(meta)).encode(), dtype=np.uint8)
         return save_npz_atomic(path, arrays)
@@ -309,7 +317,7 @@ class TrackRecord:
         path = folder / "track.npz"
         try:
             arrays = load_npz_safe(path)
-            meta = read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
+            meta = read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION, older="dsmc run makes it again")
         except InputError as exc:
             raise InputError(folder, f"track.npz: {exc.reason}") from None
         try:
