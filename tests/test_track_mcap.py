@@ -48,10 +48,15 @@ def _track(seed: int = 0) -> TrackRecord:
                        {s: [0.0, 0.0, 1.4] for s in SIDES}, {s: [0] for s in SIDES}, {s: [10.0] for s in SIDES})
 
 
+def _f32(a: np.ndarray) -> np.ndarray:
+    """What the file holds of the record's coordinates: each the nearest float32 (as a double)."""
+    return np.asarray(a, dtype=np.float32).astype(np.float64)
+
+
 def _view(r: TrackRecord) -> dict:
     """The record's paths as plain dicts: what the file's messages must hold."""
     def path(t, p):
-        return {"times": t, "points": p}
+        return {"times": t, "points": _f32(p)}
 
     return {
         "methods": {m: {"body_times": x.body_times, "body_poses": x.body_poses,
@@ -160,11 +165,12 @@ def test_tf_frames_and_quaternions(written):
         for x in d["transforms"]:
             assert x["parent_frame_id"] == "world" and _ns(x["timestamp"]) == t
             q = np.array([x["rotation"][a] for a in "xyzw"])
-            assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+            assert abs(np.linalg.norm(q) - 1.0) < 2e-7  # normalised, then rounded to float32
+            assert np.array_equal(q, _f32(q))
             m, b = x["child_frame_id"].split("/")
             pose = track["methods"][m]["body_poses"][i, BODIES.index(b)]
-            np.testing.assert_allclose([x["translation"][a] for a in "xyz"], pose[:3], rtol=0, atol=0)
-            np.testing.assert_allclose(q, pose[3:], atol=1e-12)
+            np.testing.assert_array_equal([x["translation"][a] for a in "xyz"], _f32(pose[:3]))
+            np.testing.assert_allclose(q, pose[3:], rtol=0, atol=6e-8)  # half a float32 step at 1
 
 
 def test_scene_update_lines_and_spheres(written):
