@@ -15,6 +15,7 @@ from dsmc_testutil import ROOT, SAMPLES, dsmc
 from pipeline.canonical import TrackRecord
 from pipeline.config import ExportConfig, IngestConfig
 from pipeline.export.motion import frame_times, postures
+from pipeline.export.tables import DEGREE_PLACES, SECOND_PLACES, format_rows, length_places
 from pipeline.formats import bvh
 from pipeline.sim.bodies import body_tree, posed
 from pipeline.sim.character import Character
@@ -23,6 +24,8 @@ METHODS = ("dsmc", "jacobian")
 RUN = ["--set", "learn.samples=1500", "--set", "video.enabled=false", "--set", "run.max_duration_s=2.5",
        "--no-progress", "--quiet"]
 PROBE = ROOT / "tests" / "tools" / "blender_bvh_probe.py"
+#: How far an exported angle may lie from the recorded one: half its last printed place (and a rounding).
+HALF_DEGREE_PLACE = 0.5 * 10.0**-DEGREE_PLACES + 1e-9
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +99,7 @@ def test_hinges_turn_about_one_channel_and_the_table_maps_every_dof(run_dir, cha
         assert np.abs(block[:, 1:]).max() < 1e-6, dof  # its first channel is its DoF, the other two stay 0
         q = postures(TrackRecord.load(folder), "dsmc", frame_times(TrackRecord.load(folder), "dsmc",
                                                                    side["rate_hz"]))[:, tree.dofs[k][0]]
-        np.testing.assert_allclose(block[:, 0], sign * np.degrees(q), atol=1e-5)
+        np.testing.assert_allclose(block[:, 0], sign * np.degrees(q), rtol=0, atol=HALF_DEGREE_PLACE)
 
 
 def _hierarchy_index(text: str, joint: str) -> int:
@@ -114,8 +117,11 @@ def test_angle_tables(run_dir, character):
     lines = (folder / "export" / "jacobian_angles.csv").read_text().splitlines()
     assert lines[0].split(",") == ["time", *character.dof_names]
     table = np.loadtxt(lines[1:], delimiter=",", ndmin=2)
-    np.testing.assert_allclose(table[:, 0], t - t[0], atol=1e-9)
-    np.testing.assert_allclose(table[:, 1:], np.degrees(q), rtol=1e-8, atol=1e-6)
+    np.testing.assert_allclose(table[:, 0], t - t[0], rtol=0, atol=0.5 * 10.0**-SECOND_PLACES + 1e-12)
+    np.testing.assert_allclose(table[:, 1:], np.degrees(q), rtol=0, atol=HALF_DEGREE_PLACE)
+    # Printed to those places and no further, in the fewest characters: no trailing zero, no -0.
+    cells = [c for row in lines[1:] for c in row.split(",")[1:]]
+    assert not any(c == "-0" or "." in c and (len(c.split(".")[1]) > DEGREE_PLACES or c.endswith("0")) for c in cells)
     mot = (folder / "export" / "jacobian.mot").read_text().splitlines()
     head = mot[: mot.index("endheader") + 1]
     assert head[1:] == ["version=1", f"nRows={len(t)}", f"nColumns={len(character.dof_names) + 1}", "inDegrees=yes",
@@ -177,6 +183,17 @@ def test_export_again_skips_failed_and_damaged_captures(run_dir, tmp_path):
     assert sorted(p.name for p in (copy / names[2] / "export").iterdir()) == [
         "jacobian.bvh", "jacobian.json", "jacobian_angles.csv"]
     assert proc.stdout.strip().endswith(f"{len(names) - 2} of {len(names)} captures exported")
+    # Exported again from track.npz, the files are the run's own, byte for byte: the run drew them from
+    # what it stored (float32 values), not from the simulation's float64 ones.
+    for name in ("jacobian.bvh", "jacobian_angles.csv"):  # (its .json records the command's own config)
+        assert (copy / names[2] / "export" / name).read_bytes() == (run_dir / names[2] / "export" / name).read_bytes()
+
+
+def test_rows_print_each_column_to_its_places_in_the_fewest_characters():
+    values = np.array([[-0.00004, 1.23456789, 2.5, 1e-12, -12.34567, 120.0], [0.0, -1.0, 3.99999, 0.1 + 0.2, 7.0, 1e7]])
+    assert format_rows(values, [4, 4, 4, 6, 4, 0], ",") == "0,1.2346,2.5,0,-12.3457,120\n0,-1,4,0.3,7,10000000\n"
+    assert format_rows(np.zeros((0, 3)), 4, ",") == ""
+    assert [length_places(UNIT) for UNIT in (1.0, 100.0, 1000.0, 1 / 0.0254)] == [6, 4, 3, 5]  # m, cm, mm, inch
 
 
 def test_export_settings(tmp_path):

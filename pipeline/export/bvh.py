@@ -18,7 +18,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.canonical import write_bytes_atomic
-from pipeline.export.tables import format_rows
+from pipeline.export.tables import DEGREE_PLACES, format_rows
 
 AXES = "XYZ"
 
@@ -58,8 +58,10 @@ def euler_channels(local: np.ndarray, orders: Sequence[str]) -> np.ndarray:
     return np.unwrap(out, period=360.0, axis=0) if n_frames > 1 else out
 
 
-def bvh_text(joints: Sequence[Joint], root_positions: np.ndarray, channels: np.ndarray, frame_time: float) -> str:
-    """The whole BVH file.
+def bvh_text(joints: Sequence[Joint], root_positions: np.ndarray, channels: np.ndarray, frame_time: float,
+             position_places: int = 6) -> str:
+    """The whole BVH file: the motion's angles to :data:`DEGREE_PLACES` decimals, the root's position to
+    ``position_places`` (the header's offsets to 6).
 
     Args:
         joints: the hierarchy, parents before children; joint 0 is the root (6 channels: position then
@@ -103,7 +105,8 @@ def bvh_text(joints: Sequence[Joint], root_positions: np.ndarray, channels: np.n
     # The file's channel order: the root's position, then every joint's rotations in hierarchy order.
     order = hierarchy_order(joints)
     values = np.concatenate([root_positions, channels[:, order].reshape(n_frames, -1)], axis=1)
-    return "\n".join(lines) + "\n" + format_rows(values, "%.6f", " ")
+    places = [position_places] * 3 + [DEGREE_PLACES] * (values.shape[1] - 3)
+    return "\n".join(lines) + "\n" + format_rows(values, places, " ")
 
 
 def hierarchy_order(joints: Sequence[Joint]) -> list[int]:
@@ -120,6 +123,7 @@ def hierarchy_order(joints: Sequence[Joint]) -> list[int]:
 
 
 def write_bvh(path: str | Path, joints: Sequence[Joint], root_positions: np.ndarray, channels: np.ndarray,
-              frame_time: float) -> Path:
+              frame_time: float, position_places: int = 6) -> Path:
     """Write :func:`bvh_text` to ``path`` atomically (a temporary file beside it, then a rename)."""
-    return write_bytes_atomic(path, bvh_text(joints, root_positions, channels, frame_time).encode("ascii"))
+    text = bvh_text(joints, root_positions, channels, frame_time, position_places)
+    return write_bytes_atomic(path, text.encode("ascii"))

@@ -26,7 +26,7 @@ import numpy as np
 from pipeline.canonical import BodyTree, TrackRecord, finite_json, write_bytes_atomic
 from pipeline.config import ExportConfig
 from pipeline.export.bvh import AXES, Joint, euler_channels, hierarchy_order, write_bvh
-from pipeline.export.tables import write_angles_csv, write_mot
+from pipeline.export.tables import DEGREE_PLACES, RADIAN_PLACES, length_places, write_angles_csv, write_mot
 
 UNIT_SCALE = {"m": 1.0, "cm": 100.0, "mm": 1000.0, "inch": 1.0 / 0.0254}
 """Metres to each length unit ``export.units`` may name."""
@@ -164,12 +164,19 @@ def export_method(folder: Path, record: TrackRecord, method: str, tree: BodyTree
     rel_times = times - times[0]
     if "bvh" in cfg.formats:
         root, channels = bvh_motion(sk, pose(Q), tree)
-        write_bvh(folder / names["bvh"], sk.joints, root, channels, 1.0 / rate)
+        write_bvh(folder / names["bvh"], sk.joints, root, channels, 1.0 / rate, length_places(sk.scale))
     degrees = np.where(angular, np.degrees(Q), Q)
+    # Translations in metres to 1 µm; angles to 1e-4 degrees, or 1e-6 radians.
+    in_degrees = np.where(angular, DEGREE_PLACES, length_places(1.0)).tolist()
     if "csv" in cfg.formats:
-        write_angles_csv(folder / names["csv"], rel_times, m.dof_names, degrees if cfg.angles == "deg" else Q)
+        if cfg.angles == "deg":
+            write_angles_csv(folder / names["csv"], rel_times, m.dof_names, degrees, in_degrees)
+        else:
+            write_angles_csv(folder / names["csv"], rel_times, m.dof_names, Q,
+                             np.where(angular, RADIAN_PLACES, length_places(1.0)).tolist())
     if "mot" in cfg.formats:
-        write_mot(folder / names["mot"], rel_times, m.dof_names, degrees, title=f"{record.capture} {method}")
+        write_mot(folder / names["mot"], rel_times, m.dof_names, degrees, in_degrees,
+                  title=f"{record.capture} {method}")
     sidecar = {
         "schema": "dsmc.export", "schema_version": 1, "capture": record.capture, "method": method,
         "character": record.character, **dict(provenance), "files": {f: n for f, n in names.items() if f != "json"},
