@@ -414,7 +414,7 @@ def _record(capture, table: LandmarkTable, tracks: dict, captured: dict, plans: 
     targets, the capture's own figure and the character's arms and shapes."""
     methods = {
         m: MethodTrack(status=r.status, error=r.error, bodies=tuple(r.bodies), dof_names=tuple(r.dof_names),
-                       times=r.times, q=r.q, qd=r.qd, tau=r.tau, end_points=r.end_points, body_times=r.body_times,
+                       times=r.times, q=r.q, tau=r.tau, end_points=r.end_points, body_times=r.body_times,
                        body_poses=r.body_poses, targets={s: a.targets for s, a in r.arms.items()},
                        penetration_m=r.penetration_m, penetration_pair=tuple(r.penetration_pair))
         for m, r in tracks.items()

@@ -312,7 +312,7 @@ def test_track_npz_carries_the_penetration_and_reads_records_without_it(tmp_path
     poses = np.tile(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]), (S, 1, 1))
     pen = np.array([0.0, 0.002, 0.011, 0.0, np.nan, 0.0])
     pairs = ("", "torso|right_hand", "torso|right_forearm", "", "", "")
-    m = MethodTrack("ok", "", ("torso",), ("a",), t, np.zeros((S, 1)), np.zeros((S, 1)), np.zeros((S, 1)),
+    m = MethodTrack("ok", "", ("torso",), ("a",), t, np.zeros((S, 1)), np.zeros((S, 1)),
                     {s: np.zeros((S, 3)) for s in sides}, t.copy(), poses, penetration_m=pen, penetration_pair=pairs)
     segs = {s: [(t.copy(), np.zeros((S, 3)))] for s in sides}
     fig = CaptureFigure(t[:1], np.zeros((1, 0, 3)), np.zeros((1, 0, 3)), (), (), (), 100.0)
@@ -342,7 +342,7 @@ def test_track_npz_keeps_times_as_float64_and_values_as_float32_where_they_fit(t
     poses = np.concatenate([rng.normal(size=(S, 2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (S, 2, 1))], axis=-1)
     q, tau = rng.normal(size=(S, 3)), rng.normal(size=(S, 3))
     tau[5, 1] = 1e39
-    m = MethodTrack("failed", "diverged", ("torso", "hand"), ("a", "b", "c"), t, q, q * 2.0, tau,
+    m = MethodTrack("failed", "diverged", ("torso", "hand"), ("a", "b", "c"), t, q, tau,
                     {s: rng.normal(size=(S, 3)) for s in sides}, t[::4].copy(), poses[::4])
     segs = {s: [(t.copy(), rng.normal(size=(S, 3)))] for s in sides}
     fig = CaptureFigure(t, rng.normal(size=(S, 2, 3)), rng.normal(size=(S, 1, 3)), ("p", "r"), ("l",), (), 200.0)

@@ -39,7 +39,7 @@ def _track(seed: int = 0) -> TrackRecord:
         q /= np.linalg.norm(q, axis=-1, keepdims=True)
         poses = np.concatenate([rng.normal(size=(S, len(BODIES), 3)), q], axis=-1)
         joints = np.zeros((S, 2))
-        methods[m] = MethodTrack("ok", "", BODIES, ("a", "b"), t.copy(), joints, joints, joints,
+        methods[m] = MethodTrack("ok", "", BODIES, ("a", "b"), t.copy(), joints, joints,
                                  {s: rng.normal(size=(S, 3)) + k for s in SIDES}, t.copy(), poses)
     captured = {s: [(t.copy(), rng.normal(size=(S, 3)))] for s in SIDES}
     targets = {s: [(np.linspace(0.3, 0.7, N_TARGETS), rng.normal(size=(N_TARGETS, 3)))] for s in SIDES}

@@ -75,7 +75,8 @@ class BodyTree:
 TRACK_SCHEMA = "dsmc.track"
 """Schema of a capture's ``track.npz`` (what ``dsmc run`` recorded; plots, videos, exports and reports read it)."""
 TRACK_SCHEMA_VERSION = 2
-"""2: deflate-compressed, values float32 (:meth:`TrackRecord.save`); 1 was uncompressed float64."""
+"""2: deflate-compressed, values float32 (:meth:`TrackRecord.save`), no joint velocities; 1 was uncompressed
+float64."""
 
 Segments = Sequence[tuple[np.ndarray, np.ndarray]]
 """Path segments: ``(times (N,) s, points (N, 3) m)`` each, in time order."""
@@ -91,7 +92,8 @@ class MethodTrack:
         status, error: ``ok`` or ``failed`` and why (a diverging simulation).
         bodies: the ``B`` body names; dof_names: the ``n`` DoF names, in DART's order.
         times: ``(S,)`` s, capture clock, at ``run.record_hz``.
-        q, qd, tau: ``(S, n)`` joint positions (rad), velocities (rad/s), generalized forces (N·m).
+        q, tau: ``(S, n)`` joint positions (rad) and generalized forces (N·m). (The joint velocities are
+            not stored: nothing that is drawn or exported from a record reads them.)
         end_points: side -> ``(S, 3)`` m, the end point (the character's torso-fixed frame: its world frame with the torso at neutral).
         body_times: ``(F,)`` s at ``run.body_hz``; body_poses: ``(F, B, 7)`` world ``[x, y, z, qx, qy, qz, qw]``.
         targets: side -> per scored target: ``time``, ``point``, ``segment``, ``min_distance_m`` (null
@@ -109,7 +111,6 @@ class MethodTrack:
     dof_names: tuple[str, ...]
     times: np.ndarray
     q: np.ndarray
-    qd: np.ndarray
     tau: np.ndarray
     end_points: Mapping[str, np.ndarray]
     body_times: np.ndarray
@@ -232,7 +233,7 @@ class TrackRecord:
             names(r.bodies, f"{key}.bodies")
             names(r.dof_names, f"{key}.dof_names")
             arr(r.times, f"{key}.times", (None,))
-            for q in ("q", "qd", "tau"):
+            for q in ("q", "tau"):
                 arr(getattr(r, q), f"{key}.{q}", (len(r.times), len(r.dof_names)))
             arr(r.body_times, f"{key}.body_times", (None,))
             arr(r.body_poses, f"{key}.body_poses", (len(r.body_times), len(r.bodies), 7))
@@ -288,7 +289,7 @@ class TrackRecord:
         for m, r in self.methods.items():
             meta["methods"][m] = {"status": r.status, "error": r.error, "bodies": list(r.bodies),
                                   "dof_names": list(r.dof_names), "sides": r.sides, "targets": dict(r.targets)}
-            arrays.update({f"{m}/times": r.times, f"{m}/q": to_float32(r.q), f"{m}/qd": to_float32(r.qd), f"{m}/tau": to_float32(r.tau),
+            arrays.update({f"{m}/times": r.times, f"{m}/q": to_float32(r.q), f"{m}/tau": to_float32(r.tau),
                            f"{m}/body_times": r.body_times, f"{m}/body_poses": to_float32(r.body_poses)})
             for s, e in r.end_points.items():
                 arrays[f"{m}/end_{s}"] = to_float32(e)
@@ -360,7 +361,7 @@ def _track_from(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Tr
     methods = {
         m: MethodTrack(
             status=str(info.get("status", "ok")), error=str(info.get("error", "")), bodies=tuple(info["bodies"]),
-            dof_names=tuple(info["dof_names"]), times=num(f"{m}/times"), q=num(f"{m}/q"), qd=num(f"{m}/qd"),
+            dof_names=tuple(info["dof_names"]), times=num(f"{m}/times"), q=num(f"{m}/q"),
             tau=num(f"{m}/tau"), end_points={s: num(f"{m}/end_{s}") for s in info.get("sides", [])},
             body_times=num(f"{m}/body_times"), body_poses=num(f"{m}/body_poses"), targets=info.get("targets", {}),
             **penetration(m, info))
