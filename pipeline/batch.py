@@ -384,7 +384,8 @@ def run_batch(
     if Path(out_dir).exists() and not Path(out_dir).is_dir():
         raise UsageError("--out", f"{out_dir} exists and is not a folder")
     # A file with several performers is one capture per performer (read here to find them).
-    files = expand_subjects(expand_inputs(inputs), cfg)
+    durations: dict[Path, float] = {}
+    files = expand_subjects(expand_inputs(inputs), cfg, durations)
     names = _folder_names([(f, r) for f, r, _ in files], [s for _, _, s in files])
     out = check_out_dir(Path(out_dir).resolve())
     t_all = time.perf_counter()
@@ -415,6 +416,10 @@ def run_batch(
         todo.append((i, Job(str(path.resolve()), name, str(out), str(cfg_file), models_dir, debug,
                             cfg.run.time_limit_factor, cfg.run.time_limit_base_s, str(work), subject)))
 
+    # The longest captures first (their tracking time is about proportional to their duration, to
+    # run.max_duration_s): the last capture to start is then a short one, and the workers end together.
+    limit = cfg.run.max_duration_s if cfg.run.max_duration_s is not None else math.inf
+    todo.sort(key=lambda item: -min(durations.get(Path(files[item[0]][0]), 0.0), limit))
     bar = _Bar(len(files), len(rows), progress)
 
     def finished(i: int, m: dict[str, Any]) -> None:

@@ -55,15 +55,20 @@ def expand_inputs(inputs: Sequence[str]) -> list[tuple[Path, Path]]:
     return out
 
 
-def expand_subjects(files: Iterable[tuple[Path, Path]], cfg: Config) -> list[tuple[Path, Path, str | None]]:
+def expand_subjects(files: Iterable[tuple[Path, Path]], cfg: Config,
+                    durations: dict[Path, float] | None = None) -> list[tuple[Path, Path, str | None]]:
     """Each input once per capture it gives: ``(file, relative name, subject)``, the subject set for each
     performer of a file that holds several (``landmarks.subject``: that one alone), else None (the file's
     own capture). The files are read here to find their subjects; one that fails to read, or whose
-    subjects cannot be told apart, is listed once with None, so that its own job reports the error."""
+    subjects cannot be told apart, is listed once with None, so that its own job reports the error.
+    ``durations``, where given, gets each file's duration, s (a batch runs the longest first)."""
     out: list[tuple[Path, Path, str | None]] = []
     for path, rel in files:
         try:
-            found = landmarks.subjects(read_capture(path, cfg.ingest), cfg.landmarks)
+            capture = read_capture(path, cfg.ingest)
+            if durations is not None:
+                durations[path] = capture.duration_s
+            found = landmarks.subjects(capture, cfg.landmarks)
             wanted = found.wanted(cfg.landmarks.subject) if found.several else (None,)
         except Exception:  # whatever it is, the file's own job meets it again and reports it
             wanted = (None,)
