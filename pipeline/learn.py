@@ -22,7 +22,7 @@ from pipeline.grnn import GRNNRegressor, unit_rows
 from pipeline.provenance import code_version
 from pipeline.sim.body_schema import SENSE_WIDTH, sensed_rows
 from pipeline.sim.character import Character
-from pipeline.sim.dsmc import mirror_direction
+from pipeline.sim.dsmc import mirror_coordinates, mirror_direction
 from pipeline.sim.kinematics import arm_sensors
 
 MAP_SOURCES = ("learn.py", "grnn.py", "neighbours.py", "canonical", "sim", "characters")
@@ -345,7 +345,8 @@ def map_quality(
         character: the character whose ``side`` arm moves.
         side: the arm that moves.
         map_side: the arm the map was learned on (default ``side``); a different one is queried with the
-            direction mirrored (:func:`mirror_direction`).
+            direction mirrored (:func:`mirror_direction`) and its posture by the character's mirror signs
+            (:func:`mirror_coordinates`), and its answer mirrored back.
 
     Returns:
         ``pairs``, ``median_deg``, ``p90_deg``, ``frac_over_90`` (the fraction of answers that move the hand
@@ -355,8 +356,9 @@ def map_quality(
     rng = np.random.default_rng(seed)
     q = rng.uniform(arm.lower, arm.upper, (pairs, arm.n))
     d = unit_rows(rng.standard_normal((pairs, 3)))
-    pred = model.predict_full(np.hstack([q, mirror_direction(side, map_side or side, d)]))
-    q1 = np.clip(q + step * pred.y, arm.lower, arm.upper)
+    signs = mirror_coordinates(character, side, map_side or side)
+    pred = model.predict_full(np.hstack([q * signs, mirror_direction(side, map_side or side, d)]))
+    q1 = np.clip(q + step * pred.y * signs, arm.lower, arm.upper)
     s = character.fk_many(side, np.vstack([q, q1]))
     cos = np.clip(_cos_rows(s[pairs:] - s[:pairs], d), -1.0, 1.0)
     angle = np.degrees(np.arccos(cos))

@@ -360,7 +360,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
         "retarget": rt.to_json(),
         "subsample": sub_stats,
         "landmarks": table.to_json(),
-        "warnings": list(capture.warnings) + list(table.warnings) + rt.warnings,
+        "warnings": list(ch.warnings) + list(capture.warnings) + list(table.warnings) + rt.warnings,
         "simulation": {
             m: {"status": r.status, "error": r.error, "steps": r.steps, "seconds": r.seconds,
                 "real_time_factor": (r.steps * ch.dt) / r.seconds if r.seconds > 0 else None,

@@ -15,7 +15,8 @@ task, pipeline/sim/tasks.py: its schedule, switching rule and scoring).
 
 The trunk (a character with a waist and a neck) follows ``body``, the retargeted torso and head
 orientations: converted to the joints' coordinates, smoothed and followed by the same controller as
-the arms (pipeline/sim/trunk.py); the arms' targets and measurements are in the character's
+the arms (pipeline/sim/trunk.py); a model's other joints (a robot's legs and waist:
+``Character.held_dofs``) are held at their neutral by that controller too; the arms' targets and measurements are in the character's
 torso-fixed frame (:meth:`Character.torso_fixed`), so a turning torso carries the hands' paths with it.
 
 Arrays: times ``(N,)`` s on the capture's clock (the first target of the capture is simulated time
@@ -170,7 +171,8 @@ def track(
     trunk = None
     if ch.body_dofs.size:
         # The trunk's targets at every step; it starts on the first, at rest, like the arms.
-        trunk = body_targets(ch.trunk, body, t0 + np.arange(n_steps + 1) * dt, tc.trunk_cutoff_hz)
+        trunk = body_targets(ch.trunk, body, t0 + np.arange(n_steps + 1) * dt, tc.trunk_cutoff_hz,
+                             held=ch.neutral[ch.held_dofs])
         q[ch.body_dofs] = trunk[0][0]
     planned = tc.loop == "planned"
     drive = finger_drive(ch, fingers, t0 + np.arange(n_steps + 1) * dt, tc.finger_cutoff_hz) if fingers and planned else None

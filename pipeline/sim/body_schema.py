@@ -81,19 +81,22 @@ class BodySchema:
         self._tree = cKDTree(self.Q, leafsize=32)
 
     def jacobians(
-        self, side: str, q: np.ndarray, R: np.ndarray, sw: float
+        self, side: str, q: np.ndarray, R: np.ndarray, sw: float, *, signs: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """The learned Jacobians of the ``side`` arm at posture ``q`` ``(n,)`` rad, where it senses its hand
         frame ``R`` ``(3, 3)`` and swivel ``sw`` rad: hand position ``(3, n)`` m/rad, hand rotation ``(3, n)``
         (world angular velocity) and swivel ``(1, n)`` (None where too few neighbours had one).
 
         The other arm than the schema's is its mirror image with the same joint conventions: its frame
-        is queried as ``M R diag(1, 1, -1)`` and its swivel as ``-sw``, and the slopes mirror back.
+        is queried as ``M R diag(1, 1, -1)`` and its swivel as ``-sw``, and the slopes mirror back; ``signs``
+        ``(n,)`` (``Character.mirror_signs``; None: all 1) mirror its posture, ``S q``, and the slopes' columns.
         """
         mirrored = side != self.side
         if mirrored:
             R = (MIRROR[:, None] * R) * np.array([1.0, 1.0, -1.0])
             sw = -sw
+            if signs is not None:
+                q = q * signs
         k = min(self.n_neighbors, len(self.Q))
         d, idx = self._tree.query(q, k=k)
         d2 = np.atleast_1d(d) ** 2
@@ -114,7 +117,8 @@ class BodySchema:
             J_pos, J_rot, J_sw = J[:3], J[3:6], J[6:]
         else:
             J_pos = self._fit(A, w, Y[:, :3])
-            J_rot = self._fit(A, w * near, Y[:, 3:6])
+            # Too few neighbours with a comparable hand frame leave the orientation's slopes undetermined: none.
+            J_rot = self._fit(A, w * near, Y[:, 3:6]) if near.sum() > A.shape[1] else np.zeros((3, A.shape[1] - 1))
             J_sw = self._fit(A, w * ok, np.where(ok, Y[:, 6], 0.0)[:, None]) if ok.sum() > A.shape[1] else None
         if math.isnan(sw):
             J_sw = None
@@ -122,6 +126,9 @@ class BodySchema:
             J_pos = MIRROR[:, None] * J_pos
             J_rot = -MIRROR[:, None] * J_rot
             J_sw = None if J_sw is None else -J_sw
+            if signs is not None:
+                J_pos, J_rot = J_pos * signs, J_rot * signs
+                J_sw = None if J_sw is None else J_sw * signs
         return J_pos, J_rot, J_sw
 
     @staticmethod

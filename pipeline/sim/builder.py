@@ -9,17 +9,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any
 
 import dartpy as dart
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from pipeline.anatomy import THUMB_SPREAD_DEG
 from pipeline.canonical import FINGERS, SIDES, readonly
-from pipeline.errors import ConfigError
 from pipeline.sim.anthropometry import (
     ARM_LAYOUTS,
     DE_LEVA,
@@ -112,13 +109,15 @@ class Built:
     """A built or loaded skeleton (not yet in a world), its arms, finger DoF names and root joint name.
 
     ``trunk``: the built-in trunk's joints with DoFs (``waist``, ``neck``), each joint name -> its
-    ``(3, 3)`` joint-frame rotation ``Rj`` (the child's rotation in its parent is ``Rj R_xyz(q) Rj^T``)."""
+    ``(3, 3)`` joint-frame rotation ``Rj`` (the child's rotation in its parent is ``Rj R_xyz(q) Rj^T``).
+    ``warnings``: what loading a model file dropped or changed (pipeline/sim/models.py), one line each."""
 
     skeleton: Any
     arms: dict[str, ArmDef]
     finger_dofs: list[str]
     root_joint: str
     trunk: dict[str, np.ndarray] | None = None
+    warnings: list[str] = field(default_factory=list)
 
 
 TRUNK_AXES = np.column_stack([(0.0, 1.0, 0.0), (-1.0, 0.0, 0.0), (0.0, 0.0, 1.0)])
@@ -533,98 +532,6 @@ class Builder:
             colour,
         )
         return finger_dofs
-
-
-# ---------------------------------------------------------------------------------------------
-# Bring-your-own models
-# ---------------------------------------------------------------------------------------------
-
-
-def load_model(spec: CharacterSpec) -> Built:
-    """Load a URDF/SDF/MJCF/SKEL file with dartpy's parsers and describe its arms."""
-    assert spec.model is not None
-    path = Path(spec.model)
-    where = str(path)
-    ext = path.suffix.lower()
-    if ext not in (".urdf", ".sdf", ".world", ".xml", ".skel"):
-        raise ConfigError(where, f"unsupported model format {ext!r}; expected .urdf, .sdf, .xml (MJCF) or .skel")
-    if not path.is_file():
-        raise ConfigError(where, "no such model file")
-    uri = str(path.resolve())
-    skel = None
-    try:
-        if ext == ".urdf":
-            loader = dart.utils.DartLoader()
-            opts = dart.utils.DartLoaderOptions()
-            opts.mDefaultRootJointType = (
-                dart.utils.DartLoaderRootJointType.FLOATING if spec.root == "free" else dart.utils.DartLoaderRootJointType.FIXED
-            )
-            loader.setOptions(opts)
-            skel = loader.parseSkeleton(uri)
-            skels = [skel] if skel is not None else []
-        elif ext in (".sdf", ".world"):
-            # A file with a <world> reads as a world; one with a bare <model> only as a skeleton.
-            world = dart.utils.SdfParser.readWorld(uri)
-            skels = _world_skeletons(world)
-            if not skels:
-                skel = dart.utils.SdfParser.readSkeleton(uri)
-                skels = [skel] if skel is not None else []
-        elif ext == ".xml":
-            world = dart.utils.MjcfParser.readWorld(uri)
-            skels = _world_skeletons(world)
-        else:
-            world = dart.utils.SkelParser.readWorld(uri)
-            skels = _world_skeletons(world)
-    except Exception as exc:  # dartpy raises plain RuntimeErrors for parse failures
-        raise ConfigError(where, f"cannot load model ({exc})") from None
-    if not skels:
-        raise ConfigError(where, "the model file holds no skeleton (DART could not parse it; see its log)")
-    if spec.skeleton is not None:
-        named = [s for s in skels if s.getName() == spec.skeleton]
-        if not named:
-            raise ConfigError(where, f"skeleton: no skeleton {spec.skeleton!r}; the file has {', '.join(s.getName() for s in skels)}")
-        skel = named[0]
-    else:
-        movable = [s for s in skels if s.getNumDofs() > 0]
-        skel = movable[0] if movable else skels[0]
-    root = skel.getRootJoint()
-    rtype = root.getType()
-    # Roll, pitch, yaw about the fixed X, Y, Z axes (extrinsic "xyz"): R = Rz(yaw) Ry(pitch) Rx(roll).
-    base = iso(Rotation.from_euler("xyz", spec.base_rpy_deg, degrees=True).as_matrix(), spec.base_position)
-    if rtype == "FreeJoint":
-        if spec.root == "fixed":
-            raise ConfigError(where, "root: fixed, but the model's root joint is a FreeJoint; set root: free (held by springs)")
-        hold = spec.root_hold
-        root.setTransformFromParentBodyNode(base.multiply(root.getTransformFromParentBodyNode()))
-        for i in range(6):
-            k, c = (hold.angular_stiffness, hold.angular_damping) if i < 3 else (hold.linear_stiffness, hold.linear_damping)
-            root.setSpringStiffness(i, k)
-            root.setRestPosition(i, float(root.getPosition(i)))
-            root.setDampingCoefficient(i, c)
-    elif rtype == "WeldJoint":
-        if spec.root == "free":
-            raise ConfigError(where, "root: free, but the model's root is welded to the world; set root: fixed")
-        root.setTransformFromParentBodyNode(base.multiply(root.getTransformFromParentBodyNode()))
-    else:
-        raise ConfigError(where, f"the model's root joint is a {rtype}; only a fixed (weld) or free root is supported")
-    arms: dict[str, ArmDef] = {}
-    for side, a in spec.arms.items():
-        arms[side] = ArmDef(
-            joints=list(a.joints),
-            shoulder_body=a.shoulder,
-            end_body=a.end_effector,
-            end_offset=np.asarray(a.end_offset, float),
-        )
-    return Built(skeleton=skel, arms=arms, finger_dofs=[], root_joint=root.getName())
-
-
-def _world_skeletons(world: Any) -> list[Any]:
-    if world is None:
-        return []
-    skels = [world.getSkeleton(i) for i in range(world.getNumSkeletons())]
-    for s in skels:
-        world.removeSkeleton(s)
-    return skels
 
 
 # ---------------------------------------------------------------------------------------------

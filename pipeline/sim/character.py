@@ -8,9 +8,10 @@ The parts live beside it: the anthropometric tables (anthropometry.py), the char
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from pipeline.canonical import readonly
 from pipeline.errors import ConfigError, SimulationDiverged
+from pipeline.sim import arm_geometry
 from pipeline.sim.builder import (
     ArmDef,
     Builder,
@@ -27,11 +29,11 @@ from pipeline.sim.builder import (
     arm_collision_pair,
     contact_pairs,
     iso,
-    load_model,
     read_shapes,
 )
-from pipeline.sim.kinematics import Chain, right_jacobian
-from pipeline.sim.spec import CharacterSpec, ModelArmSpec, load_spec, resolve_character_path
+from pipeline.sim.kinematics import HAND_RADIAL_AXIS, Chain, right_jacobian
+from pipeline.sim.models import load_model, model_arm_tables
+from pipeline.sim.spec import CharacterSpec, load_spec, resolve_character_path
 from pipeline.sim.trunk import TrunkJoint
 
 __all__ = ["GRAVITY", "Arm", "Character", "FastHandle", "Shape", "check_state"]
@@ -61,6 +63,12 @@ class Arm:
         torque_limits: ``(n,)`` float64, N·m, symmetric (the controller clamps to +-limit).
         ball_dofs: ``(k,)`` int64 indices *into this arm's dofs* of BallJoint coordinates (rotation
             vectors; take errors with the log map). Empty for Euler/revolute chains.
+        elbow: index into ``joint_names`` of the elbow joint (:func:`pipeline.sim.arm_geometry.elbow_index`),
+            -1 for an arm without one.
+        radial_axis: ``(3,)`` the hand's radial (thumb-side) direction in ``end_body``'s frame (the built-in
+            palm's x axis; a model's from its file or :func:`pipeline.sim.arm_geometry.radial_axis`).
+        velocity_limits: ``(n,)`` float64 rad/s, the model's joint speed limits (DART enforces them with the
+            position limits; inf: none, as for the built-in arms); the planner keeps its steps within them.
     """
 
     side: str
@@ -76,14 +84,19 @@ class Arm:
     length: float
     torque_limits: np.ndarray
     ball_dofs: np.ndarray
+    elbow: int = -1
+    radial_axis: np.ndarray = field(default_factory=lambda: HAND_RADIAL_AXIS.copy())
+    velocity_limits: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.velocity_limits is None:
+            object.__setattr__(self, "velocity_limits", np.full(len(self.dofs), np.inf))
         for key in ("dofs", "ball_dofs"):
             object.__setattr__(self, key, readonly(getattr(self, key), np.int64))
-        for key in ("lower", "upper", "neutral", "end_offset", "torque_limits"):
+        for key in ("lower", "upper", "neutral", "end_offset", "torque_limits", "radial_axis", "velocity_limits"):
             object.__setattr__(self, key, readonly(getattr(self, key), np.float64))
         n = self.dofs.shape[0]
-        if any(getattr(self, k).shape != (n,) for k in ("lower", "upper", "neutral", "torque_limits")):
+        if any(getattr(self, k).shape != (n,) for k in ("lower", "upper", "neutral", "torque_limits", "velocity_limits")):
             raise ValueError(f"arm {self.side}: per-DoF arrays must be ({n},)")
 
     @property
@@ -209,7 +222,14 @@ class Character:
             empty for a fixed root.
         trunk: ``waist`` and/or ``neck`` -> :class:`~pipeline.sim.trunk.TrunkJoint` (built-in characters
             with ``trunk.waist`` / ``trunk.neck``; empty otherwise).
-        body_dofs: ``(k,)`` int64 indices of the trunk's DoFs (waist then neck), servoed beside the arms.
+        held_dofs: ``(h,)`` int64 indices of a model's DoFs outside the arms (a robot's legs, waist, head),
+            held at their neutral (``hold_deg``, else 0 within the model's limits); empty for the built-in ones.
+        body_dofs: ``(k,)`` int64 indices of the trunk's DoFs (waist then neck), then the held DoFs: servoed
+            beside the arms by the same controllers.
+        body_torque_limits: ``(k,)`` float64 N·m, the model's effort limits of ``body_dofs`` (inf: none).
+        mirror_signs: ``(n_arm,)`` float64 of +-1, the left arm at ``S q`` mirrors the right at ``q`` (all 1 for
+            the built-in arms; a robot's roll and yaw joints -1), or None where the arms are no mirror images.
+        warnings: what loading a model file dropped or changed (missing meshes, a welded base, a turn).
         torso_neutral: ``(4, 4)`` the torso's world pose at the neutral posture: the torso-fixed frame
             (:meth:`torso_fixed`) in the world.
         torso_moves: whether any joint between the world and the torso has DoFs (a waist, a free root);
@@ -296,8 +316,13 @@ class Character:
                 lower=np.array([j.getPositionLowerLimit(i) for i in range(3)]),
                 upper=np.array([j.getPositionUpperLimit(i) for i in range(3)]),
                 neutral=neutral[d], torque_limits=np.array([j.getForceUpperLimit(i) for i in range(3)]), axes=axes)
-        self.body_dofs = readonly(np.concatenate([t.dofs for t in self.trunk.values()]) if self.trunk else [], np.int64)
+        self.held_dofs = readonly(self._held(neutral, where), np.int64)
+        trunk_dofs = [int(i) for t in self.trunk.values() for i in t.dofs]
+        self.body_dofs = readonly(trunk_dofs + self.held_dofs.tolist(), np.int64)
+        lim = np.array([skel.getDof(int(i)).getForceUpperLimit() for i in self.body_dofs])
+        self.body_torque_limits = readonly(np.where(np.isfinite(lim) & (lim > 0), lim, np.inf), np.float64)
         self.neutral = readonly(neutral, np.float64)
+        self.warnings = tuple(built.warnings)
         self.shapes = tuple(read_shapes(self._bodies))
         self.reset()
         torso = skel.getBodyNode("torso")
@@ -311,8 +336,109 @@ class Character:
         if self.torso_moves:
             for chain in self._chains.values():
                 chain.frame = self.fixed_from_world
+        self._measure_arms()
         if spec.self_collision:
             self._filter_designed_contacts()
+
+    def _dof_joints(self) -> dict[int, Any]:
+        """DoF index -> the joint it belongs to (dartpy's DoF has no getJoint)."""
+        skel = self.skeleton
+        return {j.getIndexInSkeleton(k): j for j in (skel.getJoint(i) for i in range(skel.getNumJoints()))
+                for k in range(j.getNumDofs())}
+
+    def _held(self, neutral: np.ndarray, where: str) -> list[int]:
+        """The DoFs outside the arms, the fingers, the trunk joints and a free root (a robot's legs, waist,
+        head): held by the arms' controllers at ``hold_deg`` (0 clipped into the model's limits), which is
+        written into ``neutral`` ``(n_dofs,)``; their joints keep the model's limits, enforced as the arms'."""
+        skel = self.skeleton
+        taken = {int(i) for a in self.arms.values() for i in a.dofs}
+        taken |= {int(i) for i in self.finger_dofs} | {int(i) for i in self.root_dofs}
+        taken |= {int(i) for t in self.trunk.values() for i in t.dofs}
+        held = [i for i in range(self.n_dofs) if i not in taken]
+        owner = self._dof_joints()
+        names = {self.dof_names[i]: i for i in held}
+        hold = self.spec.hold_deg if self.spec.model is not None else {}
+        for name in hold:
+            if name not in names:
+                raise ConfigError(where, f"hold_deg: {name!r} is not a DoF outside the arms; those are: {', '.join(names) or '(none)'}")
+        for i in held:
+            dof = skel.getDof(i)
+            value = hold.get(self.dof_names[i])
+            if value is not None:
+                q = float(value) if owner[i].getType() == "PrismaticJoint" else math.radians(float(value))
+            else:
+                q = 0.0 if dof.getSpringStiffness() == 0 else neutral[i]
+            lo, hi = dof.getPositionLowerLimit(), dof.getPositionUpperLimit()
+            if value is not None and not (lo - 1e-9 <= q <= hi + 1e-9):
+                raise ConfigError(where, f"hold_deg.{self.dof_names[i]}: {value} is outside the model's limits")
+            neutral[i] = min(max(q, lo), hi)
+        for j in {id(owner[i]): owner[i] for i in held}.values():
+            j.setLimitEnforcement(self.spec.enforce_limits)
+        return held
+
+    def _measure_arms(self) -> None:
+        """Each arm's elbow, shoulder centre, reach, radial axis, and the arms' mirror signs, from the model
+        (:mod:`pipeline.sim.arm_geometry`); the built-in arms keep their designed shoulder centre, length and
+        radial axis. Read at the neutral posture (the radial axis and the mirror at the arms' zero posture)."""
+        skel = self.skeleton
+        model = self.spec.model is not None
+        self._shoulder_centre: dict[str, tuple[Any, np.ndarray]] = {}
+        zero = np.array(self.neutral)
+        for arm in self.arms.values():
+            zero[arm.dofs] = 0.0
+        for side, arm in list(self.arms.items()):
+            joints = [skel.getJoint(n) for n in arm.joint_names]
+            elbow = arm_geometry.elbow_index(joints, arm.length)
+            base = skel.getBodyNode(arm.shoulder_body)
+            T = base.getWorldTransform().matrix()
+            centre = arm_geometry.shoulder_centre(joints, elbow) if model else self._joint_centre(joints[0])
+            self._shoulder_centre[side] = (base, T[:3, :3].T @ (centre - T[:3, 3]))
+            changes: dict[str, Any] = {"elbow": elbow}
+            if model:
+                changes["length"] = arm_geometry.reach(lambda Q, s=side: self.fk_many(s, Q), self.torso_fixed(centre),
+                                                       arm.lower, arm.upper)
+                given = self.spec.arms[side].radial_axis
+                if given is not None:
+                    changes["radial_axis"] = np.asarray(given, float) / np.linalg.norm(given)
+                else:
+                    skel.setPositions(zero)
+                    end = self._end[side]
+                    el = self._joint_centre(joints[elbow]) if elbow >= 0 else centre
+                    changes["radial_axis"] = arm_geometry.radial_axis(
+                        end.getWorldTransform().matrix()[:3, :3], self._joint_centre(joints[-1]),
+                        self._end_world(end, arm.end_offset), el)
+                    skel.setPositions(np.array(self.neutral))
+            self.arms[side] = dataclasses.replace(arm, **changes)
+        self.mirror_signs = self._mirror_signs(zero)
+
+    def _mirror_signs(self, zero: np.ndarray) -> np.ndarray | None:
+        if set(self.arms) != {"left", "right"}:
+            return None
+        left, right = self.arms["left"], self.arms["right"]
+        if left.n != right.n:
+            return None
+        skel = self.skeleton
+        skel.setPositions(zero)
+
+        def axes(arm: Arm) -> list[np.ndarray | None]:
+            out: list[np.ndarray | None] = []
+            for d in arm.dofs:
+                j = owner[int(d)]
+                out.append(arm_geometry.joint_axis(j)[1] if j.getNumDofs() == 1 else None)
+            return out
+
+        owner = self._dof_joints()
+        a_left, a_right = axes(left), axes(right)
+        skel.setPositions(np.array(self.neutral))
+        mid = 0.5 * (self.shoulder_point("left") + self.shoulder_point("right"))
+        Q = np.random.default_rng(0).uniform(right.lower, right.upper, size=(64, right.n))
+
+        def check(S: np.ndarray) -> float:
+            p = self.fk_many("right", Q) - mid
+            p[:, 1] *= -1.0
+            return float(np.abs(self.fk_many("left", Q * S) - (p + mid)).max())
+
+        return arm_geometry.mirror_signs(a_left, a_right, check)
 
     @staticmethod
     def _moves(body: Any) -> bool:
@@ -425,7 +551,7 @@ class Character:
         spec_arm = self.spec.arms.get(side) if self.spec.model is not None else None
         lower, upper, neutral, torque = adef.lower, adef.upper, adef.neutral, adef.torque_limits
         if spec_arm is not None:
-            lower, upper, neutral, torque = self._model_arm_tables(spec_arm, dofs, key, where)
+            lower, upper, neutral, torque = model_arm_tables(self.skeleton, spec_arm, dofs, key, where)
         # DART's dependent-DoF order for the end body's Jacobian columns: map ours onto it.
         dep = [end.getDependentGenCoordIndex(i) for i in range(end.getNumDependentGenCoords())]
         self._jac_cols[side] = np.array([dep.index(d) for d in dofs], dtype=np.int64)
@@ -458,42 +584,9 @@ class Character:
             length=length,
             torque_limits=torque,
             ball_dofs=np.array(ball, dtype=np.int64).reshape(-1),
+            velocity_limits=np.array([min(-skel.getDof(d).getVelocityLowerLimit(), skel.getDof(d).getVelocityUpperLimit())
+                                      for d in dofs]),
         )
-
-    def _model_arm_tables(self, a: ModelArmSpec, dofs: list[int], key: str, where: str) -> tuple[np.ndarray, ...]:
-        skel = self.skeleton
-        n = len(dofs)
-        if a.limits_deg is not None:
-            if len(a.limits_deg) != n or any(len(x) != 2 or not x[0] < x[1] for x in a.limits_deg):
-                raise ConfigError(where, f"{key}.limits_deg: expected {n} pairs [lower, upper] (deg), got {a.limits_deg}")
-            lim = np.radians(np.array(a.limits_deg, float))
-            lower, upper = lim[:, 0], lim[:, 1]
-        else:
-            lower = np.array([skel.getDof(d).getPositionLowerLimit() for d in dofs])
-            upper = np.array([skel.getDof(d).getPositionUpperLimit() for d in dofs])
-            # A controller needs a finite box to sample and clamp in; unlimited DoFs get one turn.
-            lower = np.where(np.isfinite(lower), lower, -math.pi)
-            upper = np.where(np.isfinite(upper), upper, math.pi)
-        if a.neutral_deg is not None:
-            if len(a.neutral_deg) != n:
-                raise ConfigError(where, f"{key}.neutral_deg: expected {n} angles (deg), got {list(a.neutral_deg)}")
-            neutral = np.radians(np.array(a.neutral_deg, float))
-            if np.any(neutral < lower) or np.any(neutral > upper):
-                raise ConfigError(where, f"{key}.neutral_deg: outside the limits")
-        else:
-            neutral = np.clip(0.0, lower, upper)
-        if a.torque_limits is None:
-            torque = np.array([skel.getDof(d).getForceUpperLimit() for d in dofs])
-            torque = np.where(np.isfinite(torque) & (torque > 0), torque, np.inf)
-        elif isinstance(a.torque_limits, float):
-            torque = np.full(n, a.torque_limits)
-        else:
-            if len(a.torque_limits) != n:
-                raise ConfigError(where, f"{key}.torque_limits: expected {n} values (N·m), got {list(a.torque_limits)}")
-            torque = np.array(a.torque_limits, float)
-        if np.any(torque <= 0):
-            raise ConfigError(where, f"{key}.torque_limits: must be > 0")
-        return lower, upper, neutral, torque
 
     def _chain_length(self, joints: list[Any], end: Any, offset: np.ndarray) -> float:
         # Joint centres are rigidly linked in pairs, so the sum of their distances (plus the last to
@@ -594,9 +687,12 @@ class Character:
             raise
 
     def shoulder_point(self, side: str) -> np.ndarray:
-        """``(3,)`` position of the shoulder joint centre (the first arm joint's), torso-fixed frame, m."""
+        """``(3,)`` position of the shoulder centre, torso-fixed frame, m: the first arm joint's centre for the
+        built-in characters, a model's the point nearest its shoulder joints' axes
+        (:func:`pipeline.sim.arm_geometry.shoulder_centre`); fixed on the shoulder body."""
         self.arm(side)
-        return self.torso_fixed(self._joint_centre(self._first_joint[side]))
+        body, offset = self._shoulder_centre[side]
+        return self.torso_fixed(self._end_world(body, offset))
 
     def bone_lengths(self, side: str) -> tuple[float, float, float] | None:
         """The arm's upper arm, forearm and hand lengths, m: its successive distinct joint centres (joints at

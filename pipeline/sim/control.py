@@ -398,8 +398,7 @@ class Controller:
         tau_max = np.zeros(ch.n_dofs)
         for s in self.sides:
             tau_max[ch.arms[s].dofs] = ch.arms[s].torque_limits
-        for j in ch.trunk.values():
-            tau_max[j.dofs] = j.torque_limits
+        tau_max[ch.body_dofs] = ch.body_torque_limits
         self._body_path = None
         gains = self._gains_here(tau_max)
         wrap = np.zeros(ch.n_dofs, dtype=bool)

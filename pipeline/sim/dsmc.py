@@ -2,8 +2,10 @@
 
 The map answers ξ = [q_arm (rad), ds (unit 3-vector, world frame)] with a unit joint direction and
 the task-space gain of a unit joint step (m/rad). It is learned on one arm; the other arm, a mirror
-image about the sagittal x-z plane with the same joint-angle conventions, reuses it by mirroring the
-query direction (``y -> -y``).
+image about the sagittal x-z plane, reuses it by mirroring the query direction (``y -> -y``) and its
+posture by the character's per-DoF mirror signs (``Character.mirror_signs``: all +1 for the built-in
+arms, whose joint-angle conventions are mirrored; -1 on a robot's roll and yaw joints, whose axes are
+not), the answer's joint direction mirrored back by the same signs.
 """
 
 from __future__ import annotations
@@ -48,6 +50,22 @@ def mirror_direction(side_from: str, side_to: str, d: np.ndarray) -> np.ndarray:
     return d * MIRROR if side_from != side_to else d
 
 
+def mirror_coordinates(character: Character, side_from: str, side_to: str) -> np.ndarray:
+    """``(n_arm,)`` of +-1: the ``side_from`` arm at posture q is the mirror image of the ``side_to`` arm at
+    ``S q`` (and a joint step mirrors the same way); all 1 where the sides are equal.
+
+    Raises:
+        ValueError: the character's arms are no mirror images (``Character.mirror_signs`` is None), so a
+            map learned on one cannot serve the other.
+    """
+    n = character.arm(side_from).n
+    if side_from == side_to:
+        return np.ones(n)
+    if character.mirror_signs is None:
+        raise ValueError(f"{character.name}: its arms are not mirror images, so a map learned on the {side_to} arm "
+                         f"cannot serve the {side_from} arm")
+    return np.asarray(character.mirror_signs, dtype=np.float64)
+
 
 
 @dataclass
@@ -91,7 +109,8 @@ class DSMCDirection:
         if self.schema is None:
             raise ValueError("this DSMC map carries no body schema: it cannot follow a hand orientation or swivel")
         _, R, sw = arm_sensors(character, arm.side).sense()
-        return self.schema.jacobians(arm.side, q_arm, R, sw)
+        signs = None if arm.side == self.schema.side else mirror_coordinates(character, arm.side, self.schema.side)
+        return self.schema.jacobians(arm.side, q_arm, R, sw, signs=signs)
 
 
     def direction(
@@ -107,17 +126,18 @@ class DSMCDirection:
         dss: Sequence[np.ndarray],
     ) -> list[tuple[np.ndarray, float | None]]:
         """One map query for every arm at once: ``(u (n_arm,), gain m/rad or None)`` per arm."""
-        # mirror_direction's arithmetic, unchecked: this runs every kinematic tick.
+        # mirror_direction's and mirror_coordinates' arithmetic, unchecked: this runs every kinematic tick.
+        signs = [None if arm.side == self.side else mirror_coordinates(character, arm.side, self.side) for arm in arms]
         rows = [
-            np.concatenate((q, d if arm.side == self.side else d * MIRROR))
-            for arm, q, d in zip(arms, q_arms, dss, strict=True)
+            np.concatenate((q, d) if S is None else (q * S, d * MIRROR))
+            for S, q, d in zip(signs, q_arms, dss, strict=True)
         ]
         X = rows[0][None] if len(rows) == 1 else np.vstack(rows)
         y, fallback, gain = self.model.predict_direction(X, eps=self.search_eps, gain=self.use_map_gain)
         self.queries += 1
         out = []
         for i, arm in enumerate(arms):
-            u = y[i]
+            u = y[i] if signs[i] is None else y[i] * signs[i]
             if fallback[i]:
                 self.low_confidence += 1
                 u = self._previous.get(arm.side, u)

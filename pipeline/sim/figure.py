@@ -39,11 +39,7 @@ from pipeline.canonical import readonly
 from pipeline.canonical.channels import ARM_LANDMARKS, ArmChannels, BodyChannels
 from pipeline.sim.bodies import world_transforms
 
-ELBOW_MIN_OFFSET_M = 0.01
-"""A model file's elbow is its arm's first joint (after the shoulder's) whose centre lies this far from the
-shoulder's at the neutral posture (the built-in's is ``<side>_elbow``)."""
-
-_RADIAL_PROBE_M = 0.01  # the fallback radial pair: the end point and a point this far along the body's x
+_RADIAL_PROBE_M = 0.01  # the fallback radial pair: the end point and a point this far along the arm's radial axis
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,15 +112,11 @@ def figure_spec(character) -> FigureSpec:
             joints = [skel.getJoint(j) for j in arm.joint_names]
             shoulder = _joint_point(joints[0])
             wrist = _joint_point(joints[-1])
-            by_name = [j for j in joints[1:-1] if j.getName() == f"{side}_elbow"]
-            far = [j for j in joints[1:-1]
-                   if np.linalg.norm(world(*_joint_point(j)) - world(*shoulder)) > ELBOW_MIN_OFFSET_M]
-            elbow_joint = (by_name or far or [joints[len(joints) // 2]])[0]
-            elbow = _joint_point(elbow_joint)
+            elbow = _joint_point(joints[arm.elbow if arm.elbow > 0 else len(joints) // 2])
             hand = (arm.end_body, np.asarray(arm.end_offset, float))
             for lm, (body, off) in zip(ARM_LANDMARKS, (shoulder, elbow, wrist, hand), strict=True):
                 points.append((f"{side}.{lm}", body, off))
-            for cue, (a, b) in _radial_points(skel, side, arm.end_body, wrist, hand[1]).items():
+            for cue, (a, b) in _radial_points(skel, side, arm.end_body, wrist, hand[1], arm.radial_axis).items():
                 points.append((f"{side}.radial.{cue}.from", *a))
                 points.append((f"{side}.radial.{cue}.to", *b))
         torso_name = character.arms[character.sides[0]].shoulder_body if character.sides else names[0]
@@ -153,12 +145,12 @@ def figure_spec(character) -> FigureSpec:
 
 
 def _radial_points(skel, side: str, hand_body: str, wrist: tuple[str, np.ndarray],
-                   end_offset: np.ndarray) -> dict[str, tuple]:
+                   end_offset: np.ndarray, radial_axis: np.ndarray) -> dict[str, tuple]:
     """Per radial cue (:data:`pipeline.anatomy.RADIAL_CUES`) the (from, to) points, each (body, offset):
     ``pair``, the little finger's MCP centre to the index's; ``thumb``, the wrist joint centre to the
     thumb's CMC centre (both MCP and CMC on the palm's side of their joints); where the hand lacks those
-    fingers, the end point to a point along the hand body's x axis (the built-in palm's radial axis);
-    ``rest``, the rest pose's forward direction: that x axis too."""
+    fingers, the end point to a point along the arm's radial axis (``Arm.radial_axis``: the built-in palm's
+    x axis); ``rest``, the rest pose's forward direction: that axis too."""
 
     def base(finger_body: str):
         bn = skel.getBodyNode(finger_body)
@@ -166,7 +158,7 @@ def _radial_points(skel, side: str, hand_body: str, wrist: tuple[str, np.ndarray
             return None
         return _on_parent(bn.getParentJoint())
 
-    fallback = ((hand_body, end_offset), (hand_body, end_offset + np.array([_RADIAL_PROBE_M, 0.0, 0.0])))
+    fallback = ((hand_body, end_offset), (hand_body, end_offset + _RADIAL_PROBE_M * np.asarray(radial_axis, float)))
     index, little, thumb = (base(f"{side}_{f}") for f in ("index_proximal", "little_proximal", "thumb_metacarpal"))
     return {
         "pair": (little, index) if index is not None and little is not None else fallback,

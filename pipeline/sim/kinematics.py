@@ -226,12 +226,9 @@ class BodyFK:
 # ---------------------------------------------------------------------------------------------
 
 HAND_RADIAL_AXIS = np.array([1.0, 0.0, 0.0])
-"""The radial (thumb-side) direction in the frame of an arm's end body (the built-in palm's x, both
-sides): the character's hand frame is :func:`pipeline.anatomy.hand_frame` of its wrist joint centre,
-its end point and this direction, the recipe the capture's hand frame follows."""
-
-ELBOW_MIN_OFFSET_M = 0.01
-"""The elbow is the first arm joint after the shoulder whose centre lies this far from the shoulder's."""
+"""The built-in hands' radial (thumb-side) direction in the frame of an arm's end body (the palm's x, both
+sides; a model's is its ``Arm.radial_axis``): the character's hand frame is :func:`pipeline.anatomy.hand_frame`
+of its wrist joint centre, its end point and this direction, the recipe the capture's hand frame follows."""
 
 
 def _iso(t: np.ndarray) -> Any:
@@ -310,10 +307,9 @@ def _centre(joint: Any) -> tuple[Any, np.ndarray]:
 class ArmSensors:
     """One arm's own sensing of its posture (the character's side of pipeline/anatomy.py), from DART.
 
-    The points: the shoulder joint centre (the first arm joint's), the elbow (the first later joint
-    centred :data:`ELBOW_MIN_OFFSET_M` away from it), the wrist (the last arm joint's centre) and the end
-    point; the hand frame :func:`pipeline.anatomy.hand_frame` (wrist, end point, :data:`HAND_RADIAL_AXIS`
-    of the end body); the swivel :func:`pipeline.anatomy.swivel` (shoulder, elbow, wrist). All in the
+    The points: the shoulder joint centre (the first arm joint's), the elbow (``Arm.elbow``'s centre), the
+    wrist (the last arm joint's centre) and the end point; the hand frame :func:`pipeline.anatomy.hand_frame`
+    (wrist, end point, the end body's ``Arm.radial_axis``); the swivel :func:`pipeline.anatomy.swivel` (shoulder, elbow, wrist). All in the
     torso-fixed frame (``frame``: ``() -> (4, 4)`` world -> that frame, :meth:`Character.torso_fixed`), or in
     the world frame where the torso cannot move (``frame`` None): the frame the swivel's reference and
     the targets are defined in.
@@ -333,14 +329,10 @@ class ArmSensors:
         self._offset = np.asarray(arm.end_offset, float)
         self._shoulder = _centre(joints[0])
         self._wrist = _centre(joints[-1])
-        s = self._point(self._shoulder)
-        self._elbow = None
-        self._elbow_index = -1
-        for k, j in enumerate(joints[1:-1], start=1):
-            c = _centre(j)
-            if np.linalg.norm(self._point(c) - s) > ELBOW_MIN_OFFSET_M:
-                self._elbow, self._elbow_index = c, k
-                break
+        # The elbow: the joint whose axis misses the shoulder's (Arm.elbow, pipeline/sim/arm_geometry.py).
+        self._elbow_index = int(arm.elbow) if 0 < int(arm.elbow) < len(joints) - 1 else -1
+        self._elbow = None if self._elbow_index < 0 else _centre(joints[self._elbow_index])
+        self._radial = np.asarray(arm.radial_axis, float)
         dofs = [int(d) for d in arm.dofs]
         self._cols = {}
         for body in {id(b): b for b in (end_body, self._wrist[0], *(() if self._elbow is None else (self._elbow[0],)))}.values():
@@ -406,7 +398,7 @@ class ArmSensors:
         M = None if self._frame is None else self._frame()
         if M is not None:
             end, R_end, wrist = M[:3, :3] @ end + M[:3, 3], M[:3, :3] @ R_end, M[:3, :3] @ wrist + M[:3, 3]
-        R = _hand_frame3(wrist.tolist(), end.tolist(), (R_end @ HAND_RADIAL_AXIS).tolist())
+        R = _hand_frame3(wrist.tolist(), end.tolist(), (R_end @ self._radial).tolist())
         sw = math.nan
         if self._elbow is not None:
             sh, el = (self._frames[k].getWorldTransform().translation() for k in (0, 2))
@@ -424,7 +416,7 @@ class ArmSensors:
             raise RuntimeError("no batched kinematics for this arm's joints")
         self._chain.refresh()
         end, R_end, centres = self._chain.walk(Q, self._steps)
-        R, _ = hand_frame(centres[1], end, R_end @ HAND_RADIAL_AXIS)
+        R, _ = hand_frame(centres[1], end, R_end @ self._radial)
         sw = swivel(centres[0], centres[2], centres[1])[0] if self._elbow is not None else np.full(len(Q), np.nan)
         return end, R, sw
 

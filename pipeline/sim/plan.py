@@ -107,18 +107,24 @@ class JointPath:
         return sp(held), np.where(inside, sp(held, 1), 0.0), np.where(inside, sp(held, 2), 0.0)
 
 
+VELOCITY_SHARE = 0.8
+"""A planned sample's step is at most this share of the model's joint velocity limits (``Arm.velocity_limits``)
+times the sample's period: the path's low-pass and the follower's lag take some of the rest."""
+
+
 SENSED_SCALE_RANGE = (0.3, 3.0)
 """The sensed rescaling of a step (:func:`_sensed_rescale`) lengthens or shortens it at most this much."""
 SENSED_SCALE_DEADBAND = 0.2
 """... and only where the sensed scale differs from 1 by more than this (a near-right step stays as it was)."""
 
 
-def _sensed_rescale(fast, arm, e: np.ndarray, moved: np.ndarray, q_from: np.ndarray, step: np.ndarray,
-                    q_new: np.ndarray, target: np.ndarray, s_new: np.ndarray, read):
+def _sensed_rescale(fast, side: str, box: tuple[np.ndarray, np.ndarray], e: np.ndarray, moved: np.ndarray,
+                    q_from: np.ndarray, step: np.ndarray, q_new: np.ndarray, target: np.ndarray, s_new: np.ndarray, read):
     """The step law's gain, measured on the step just taken and used at once (dsmc.md 2.2 step 5's online
     estimate, for this one step): where the end point moved ``moved`` ``(3,)`` m for the error ``e`` ``(3,)`` m
     it was asked to correct, the length along it that fits best is ``a = e . moved / |moved|^2`` times
-    the step's. The posture ``q_from + a step`` ``(n_arm,)`` rad is sensed (``read()`` returns what the arm
+    the step's. The posture ``q_from + a step`` ``(n_arm,)`` rad (clipped to ``box``, the sample's joint
+    bounds ``(lower, upper)``) is sensed (``read()`` returns what the arm
     senses where it is, the end point first) and kept if it is closer to ``target`` than ``s_new``, the end
     point after the step to ``q_new``: then ``(q, read())``, else None, and the arm is put back at ``q_new``.
 
@@ -132,13 +138,13 @@ def _sensed_rescale(fast, arm, e: np.ndarray, moved: np.ndarray, q_from: np.ndar
     a = float(e @ moved) / dd
     if a <= 0.0 or abs(a - 1.0) < SENSED_SCALE_DEADBAND:
         return None
-    q_c = np.clip(q_from + min(max(a, SENSED_SCALE_RANGE[0]), SENSED_SCALE_RANGE[1]) * step, arm.lower, arm.upper)
-    fast.set_arm_positions(arm.side, q_c)
+    q_c = np.clip(q_from + min(max(a, SENSED_SCALE_RANGE[0]), SENSED_SCALE_RANGE[1]) * step, box[0], box[1])
+    fast.set_arm_positions(side, q_c)
     sensed = read()
     d = target - sensed[0]
     if float(d @ d) < float((target - s_new) @ (target - s_new)):
         return q_c, sensed
-    fast.set_arm_positions(arm.side, q_new)
+    fast.set_arm_positions(side, q_new)
     return None
 
 
@@ -211,6 +217,10 @@ def plan_arm(
     sensors = arm_sensors(character, side) if rot_ref is not None or sw_ref is not None else None
     jac_cache: list = [None, None, {}]
     q = np.clip(np.asarray(q_start, dtype=np.float64), arm.lower, arm.upper)
+    # The model's joint speeds bound each sample's step (a robot's URDF velocity limits; DART enforces them, so a
+    # faster plan would only be followed late): the sample's box is the limits within reach of the last sample.
+    v_step = VELOCITY_SHARE * arm.velocity_limits / rate
+    speed_bound = bool(np.isfinite(v_step).any())
     gain = 0.5 * L
     Q = np.empty((n, arm.n))
     steps = 0
@@ -219,16 +229,18 @@ def plan_arm(
         for i in range(n):
             R_t = None if rot_ref is None or np.isnan(rot_ref[i, 0, 0]) else rot_ref[i]
             sw_t = None if sw_ref is None or math.isnan(sw_ref[i]) else float(sw_ref[i])
+            box = ((np.maximum(arm.lower, q - v_step), np.minimum(arm.upper, q + v_step)) if speed_bound and i > 0
+                   else (arm.lower, arm.upper))
             if plan.posture_k > 0.0 and i > 0 and (R_t is None or sw_t is None):
                 # The pull resolves the redundancy that the tasks leave; with both lower tasks the 7-DoF arm
                 # has none left, and the pull would only be undone by them.
                 grad = -2.0 * (q - mid) * inv_half2
-                q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), arm.lower, arm.upper)
+                q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), box[0], box[1])
             s = end_point(q)
             if plan.warm_start > 0.0 and i >= 2:
                 # The last sample's step, once more (a share of it): the path's motion goes on from sample to
                 # sample, and the first map query then starts from a few millimetres instead of the step.
-                q_ws = np.clip(q + plan.warm_start * (Q[i - 1] - Q[i - 2]), arm.lower, arm.upper)
+                q_ws = np.clip(q + plan.warm_start * (Q[i - 1] - Q[i - 2]), box[0], box[1])
                 s_ws = end_point(q_ws)
                 if float((ref[i] - s_ws) @ (ref[i] - s_ws)) < float((ref[i] - s) @ (ref[i] - s)):
                     q, s = q_ws, s_ws
@@ -239,7 +251,7 @@ def plan_arm(
                 # sample may take longer to meet them, so that the path does not begin with a swing.
                 iters = plan.iters * (FIRST_SAMPLE_ITERS_FACTOR if i == 0 else 1)
                 q, gain, k = _prioritised(character, provider, sensors, q, s, ref[i], R_t, sw_t, gain, tol, g_floor,
-                                          plan, loop, jac_cache, iters)
+                                          plan, loop, jac_cache, iters, box)
                 steps += k
                 Q[i] = q
                 continue
@@ -254,9 +266,9 @@ def plan_arm(
                 if nu < 1e-12:
                     break
                 eta = min(loop.eta_max, r / max(g if g is not None else gain, g_floor))
-                q_new = np.clip(q + (eta / nu) * u, arm.lower, arm.upper)
+                q_new = np.clip(q + (eta / nu) * u, box[0], box[1])
                 s_new = end_point(q_new)
-                better = _sensed_rescale(fast, arm, e, s_new - s, q, q_new - q, q_new, ref[i], s_new,
+                better = _sensed_rescale(fast, side, box, e, s_new - s, q, q_new - q, q_new, ref[i], s_new,
                                          lambda: (fast.end_point(side),))
                 if better is not None:
                     q_new, s_new = better[0], better[1][0]
@@ -284,10 +296,12 @@ def plan_arm(
                      sw_err if sw_ref is not None else np.empty(0))
 
 
-def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, cache, iters):
+def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, cache, iters,
+                 box):
     """One sample of :func:`plan_arm` with a hand orientation target ``R_t`` ``(3, 3)`` and/or a swivel
     target ``sw_t`` rad (None: none): ``(q, gain, provider steps)``. ``cache``: the task Jacobians
-    ``[posture, (J_pos, J_rot, J_swivel), {tasks: PriorityStep}]`` carried from sample to sample.
+    ``[posture, (J_pos, J_rot, J_swivel), {tasks: PriorityStep}]`` carried from sample to sample; ``box`` the
+    sample's joint bounds ``(lower, upper)`` (the limits, within the joint speeds of the last sample).
 
     The provider's task Jacobians are taken afresh only once the posture has moved
     :data:`JACOBIAN_REFRESH_RAD` from where they were (the primary, which senses the hand, takes back
@@ -340,11 +354,11 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
             if nu >= 1e-12:
                 dq1 = (min(loop.eta_max, r / max(g if g is not None else gain, g_floor)) / nu) * u
         dq2 = prio.step(dq1, w, plan.secondary_max_step) if it < iters - POSITION_ONLY_ITERS else zero
-        q_new = np.clip(q + dq1 + dq2, arm.lower, arm.upper)
+        q_new = np.clip(q + dq1 + dq2, box[0], box[1])
         fast.set_arm_positions(arm.side, q_new)
         s_new, R, sw = sensors.sense()  # the end point with the hand frame and swivel, in one reading
         if r > tol:
-            better = _sensed_rescale(fast, arm, e, s_new - s, q + dq2, dq1, q_new, target, s_new, sensors.sense)
+            better = _sensed_rescale(fast, arm.side, box, e, s_new - s, q + dq2, dq1, q_new, target, s_new, sensors.sense)
             if better is not None:
                 q_new, (s_new, R, sw) = better
         n1 = math.sqrt(float(dq1 @ dq1))
@@ -425,8 +439,8 @@ class PathFollower:
     """Both arms on their planned paths at the physics rate, by computed torque (see the module doc).
 
     The desired states are sampled once for every step of the simulation (``t0 + k dt``, k = 0..n_steps);
-    an arm without a path holds the posture it starts in. The trunk's joints (``character.body_dofs``:
-    waist, neck) follow ``body``, their desired ``(q, qd, qdd)``, each ``(n_steps + 1, len(body_dofs))``
+    an arm without a path holds the posture it starts in. The body's joints (``character.body_dofs``: the
+    waist and neck, then a model's held DoFs) follow ``body``, their desired ``(q, qd, qdd)``, each ``(n_steps + 1, len(body_dofs))``
     rad (rad/s, rad/s^2) on the same steps (:func:`pipeline.sim.trunk.body_targets`), by the same law in
     the same block of the mass matrix; with ``body`` None they hold the posture they start in. The finger
     DoFs of ``fingers`` (:func:`pipeline.sim.hands.finger_drive`, on the same steps) follow theirs by the same
@@ -465,7 +479,7 @@ class PathFollower:
                 body = (hold, np.zeros_like(hold), np.zeros_like(hold))
             parts.append(body)
             self.dofs = np.concatenate([self.dofs, bd])
-            tau_max += [j.torque_limits for j in character.trunk.values()]
+            tau_max.append(character.body_torque_limits)
         self._springs = None
         if fingers is not None:
             parts.append((fingers.q, fingers.qd, fingers.qdd))
@@ -509,6 +523,12 @@ class PathFollower:
         if (np.abs(tau_a) > self._tau_max).any():
             m = fast.mass_matrix()[self._ix]
             tau_a = saturated_torques(m, acc, tau_a - m @ acc, self._tau_max)
+            # Conditional integration (anti-windup): a joint held at its torque limit does not integrate its
+            # error. Without it a weak arm (a robot's 40 N·m shoulder at a capture's start) winds the
+            # integral up while it lags, then swings past its path at the limits and never settles.
+            sat = np.abs(tau_a) >= self._tau_max
+            if sat.any():
+                self._integral[sat] -= e[sat] * ch.dt
         tau = np.zeros(ch.n_dofs)
         tau[dofs] = tau_a
         self.tau = tau

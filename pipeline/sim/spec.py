@@ -124,6 +124,10 @@ class ModelArmSpec:
     """Per arm DoF neutral angle, degrees; null: 0 clipped into the limits."""
     torque_limits: tuple[float, ...] | float | None = None
     """N·m per arm DoF (a list, or one value for all); null: the model's effort limits (else unlimited)."""
+    radial_axis: tuple[float, ...] | None = None
+    """The hand's radial (thumb-side) direction in the end-effector body's frame; null: from the model, the
+    direction a quarter turn from the forearm towards the front and up in the sagittal plane at the zero
+    posture (a hanging arm's thumb points forward, a forearm held forward has its thumb up)."""
 
 
 @dataclass(frozen=True)
@@ -158,6 +162,12 @@ class CharacterSpec:
     """Model files: world position of the model's root, m."""
     base_rpy_deg: tuple[float, ...] = (0.0, 0.0, 0.0)
     """Model files: world orientation of the model's root, roll-pitch-yaw about fixed X, Y, Z, degrees."""
+    face_forward: bool = True
+    """Model files with two arms: turn the model about the vertical so that it faces +X, its right shoulder ->
+    left shoulder along +Y (the frame the retargeted paths and the mirrored map are in)."""
+    hold_deg: Mapping[str, float] = field(default_factory=dict)
+    """Model files: the posture at which the DoFs outside the arms (legs, waist, head, a gripper) are held,
+    degrees (metres for a prismatic DoF) by DoF name; unlisted: 0 clipped into the model's limits."""
     arm: ArmSpec = field(default_factory=ArmSpec)
     """Built-in: the arms."""
     hand: HandSpec = field(default_factory=HandSpec)
@@ -172,7 +182,7 @@ class CharacterSpec:
 
 _NESTED = {"arm": ArmSpec, "hand": HandSpec, "trunk": TrunkSpec, "root_hold": RootHoldSpec}
 _BUILTIN_ONLY = ("height_m", "mass_kg", "sex", "arm", "hand", "trunk")
-_MODEL_ONLY = ("skeleton", "base_position", "base_rpy_deg", "arms")
+_MODEL_ONLY = ("skeleton", "base_position", "base_rpy_deg", "arms", "face_forward", "hold_deg")
 
 
 def _builtin_dir() -> Path:
@@ -293,6 +303,8 @@ def _check_spec(spec: CharacterSpec, where: str) -> None:
                 raise ConfigError(where, f"{key}: shoulder, joints and end_effector are required")
             if len(arm.end_offset) != 3:
                 raise ConfigError(where, f"{key}.end_offset: expected 3 numbers (m), got {list(arm.end_offset)}")
+            if arm.radial_axis is not None and (len(arm.radial_axis) != 3 or not any(arm.radial_axis)):
+                raise ConfigError(where, f"{key}.radial_axis: expected 3 numbers, not all 0, got {list(arm.radial_axis)}")
         if len(spec.base_position) != 3 or len(spec.base_rpy_deg) != 3:
             raise ConfigError(where, "base_position and base_rpy_deg: expected 3 numbers each")
         return

@@ -71,10 +71,12 @@ class TrunkJoint:
 
 
 def body_targets(joints: dict[str, TrunkJoint], body: BodyChannels | None, times: np.ndarray,
-                 cutoff_hz: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The trunk joints' desired positions, velocities and accelerations at ``times`` ``(S,)`` s.
+                 cutoff_hz: float, held: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The body's desired positions, velocities and accelerations at ``times`` ``(S,)`` s: the trunk joints',
+    then the held DoFs' (``held`` ``(k,)`` rad, ``Character.neutral[Character.held_dofs]``: a robot's legs and
+    waist, held still), in ``Character.body_dofs`` order.
 
-    Each ``(S, 3 * len(joints))`` in the order of ``joints`` (waist then neck). The waist follows
+    Each ``(S, 3 * len(joints) + k)``, the trunk in the order of ``joints`` (waist then neck). The waist follows
     ``body.torso``, the neck ``body.head``; where a row is invalid (or ``body`` is None) the joint's
     target is its neutral posture. The coordinates are low-passed (zero phase, ``cutoff_hz`` at the
     capture's rate) and clipped to the limits, then sampled by a cubic spline; before the first and
@@ -96,6 +98,9 @@ def body_targets(joints: dict[str, TrunkJoint], body: BodyChannels | None, times
             if smoothed:
                 qb = np.clip(qb, joint.lower, joint.upper)
         parts.append(sample_held(tb, qb, times))
+    if held is not None and len(held):
+        q = np.broadcast_to(np.asarray(held, dtype=np.float64), (len(times), len(held))).copy()
+        parts.append((q, np.zeros_like(q), np.zeros_like(q)))
     if not parts:
         z = np.zeros((len(times), 0))
         return z, z, z

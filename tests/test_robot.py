@@ -1,0 +1,205 @@
+"""A real humanoid's URDF as it comes (the Unitree H1-2 of ../shared/data/robots): loading, the held body,
+the model's limits and anatomy, and a short tracking run on a bundled capture with both methods."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from dsmc_testutil import ROOT, SAMPLES, shared_file
+
+from pipeline.config import LearnConfig, load_config
+from pipeline.sim.character import Character
+
+H1_2 = "robots/unitree_h1_2_handless_nomesh.urdf"
+PRESET = ROOT / "configs" / "characters" / "unitree_h1_2.yaml"
+
+
+def _robot_yaml(tmp: Path, **changes) -> Path:
+    """The H1-2 preset with its model path pointed at the shared copy (wherever DSMC_SHARED_DATA puts it)."""
+    data = yaml.safe_load(PRESET.read_text())
+    data["model"] = str(shared_file(H1_2))
+    data.update(changes)
+    p = tmp / "h1_2.yaml"
+    p.write_text(yaml.safe_dump(data))
+    return p
+
+
+@pytest.fixture(scope="module")
+def robot(tmp_path_factory) -> Character:
+    return Character.load(_robot_yaml(tmp_path_factory.mktemp("h1_2")))
+
+
+def test_the_h1_2_loads_as_it_comes(robot):
+    c = robot
+    # The floating base (the pelvis, the URDF's root link) welded where it stands: no root DoFs.
+    assert c.skeleton.getRootJoint().getType() == "WeldJoint" and c.root_dofs.size == 0
+    # 6-DoF legs and the torso joint are held; the two 7-DoF arms are the arms.
+    held = [c.dof_names[i] for i in c.held_dofs]
+    assert len(held) == 13 and "torso_joint" in held and "left_knee_joint" in held
+    assert np.array_equal(c.body_dofs, c.held_dofs) and not c.trunk
+    assert c.arms["left"].n == c.arms["right"].n == 7
+    # Limits and efforts from the URDF: left shoulder roll [-0.38, 3.4] rad, 40/40/18/18/19/19/19 N·m; knees 300.
+    left = c.arms["left"]
+    k = left.dof_names.index("left_shoulder_roll_joint")
+    assert (left.lower[k], left.upper[k]) == pytest.approx((-0.38, 3.4))
+    assert left.torque_limits.tolist() == [40, 40, 18, 18, 19, 19, 19]
+    assert c.body_torque_limits[held.index("left_knee_joint")] == 300.0
+    knee = c.skeleton.getDof(int(c.held_dofs[held.index("left_knee_joint")]))
+    assert (knee.getPositionLowerLimit(), knee.getPositionUpperLimit()) == pytest.approx((-0.12, 2.19))
+    # The anatomy from the model: the shoulder centres (nearest the pitch, roll and yaw axes) mirror each other
+    # about the sagittal plane, the robot faces +X, the elbow is the elbow joint, the reach is shorter than
+    # the chain (the H1-2's elbow does not straighten).
+    sl, sr = c.shoulder_point("left"), c.shoulder_point("right")
+    np.testing.assert_allclose(sl * [1, -1, 1], sr, atol=1e-9)
+    assert sl[1] > 0.15
+    for side in c.sides:
+        arm = c.arms[side]
+        assert arm.joint_names[arm.elbow] == f"{side}_elbow_joint"
+        assert 0.6 < arm.length < 0.7
+        Q = np.random.default_rng(0).uniform(arm.lower, arm.upper, size=(2000, arm.n))
+        assert np.linalg.norm(c.fk_many(side, Q) - c.shoulder_point(side), axis=1).max() <= arm.length + 1e-9
+    # The arms mirror each other with the roll and yaw coordinates negated: one learned map serves both.
+    assert c.mirror_signs.tolist() == [1, -1, -1, 1, -1, 1, -1]
+    assert Character.load("default").mirror_signs.tolist() == [1.0] * 7
+
+
+def test_the_body_the_arms_hang_from_is_held(robot):
+    """The arms swing fast (as a wave does) and the legs and the torso joint stay where they are held, by
+    the same computed torque as the arms, within the model's effort limits."""
+    from pipeline.sim.plan import JointPath, PathFollower
+
+    c = robot.clone()
+    c.reset()
+    t = np.arange(0.0, 1.0, 0.02)
+    paths = {}
+    for side, arm in c.arms.items():
+        swing = 0.8 * np.sin(2 * math.pi * 1.5 * t)[:, None] * np.array([1, 0, 0, 1, 0, 0, 0])
+        q = np.clip(arm.neutral + swing - np.array([0.3, 0, 0, -0.8, 0, 0, 0]), arm.lower, arm.upper)
+        paths[side] = JointPath(side, t, q, np.zeros(len(t)), 0)
+    q0 = c.positions()
+    for side in c.sides:
+        q0[c.arms[side].dofs] = paths[side].q[0]
+    c.set_positions(q0)
+    f = PathFollower(c, paths, 0.0, 1000, bandwidth_hz=12.0, max_joint_velocity=100.0)
+    torso = c.skeleton.getBodyNode("torso_link")
+    worst, tau_ratio = 0.0, 0.0
+    limits = np.full(c.n_dofs, np.inf)
+    limits[c.body_dofs] = c.body_torque_limits
+    for side in c.sides:
+        limits[c.arms[side].dofs] = c.arms[side].torque_limits
+    for _ in range(1000):
+        f.step()
+        worst = max(worst, float(np.abs(c.positions()[c.held_dofs] - c.neutral[c.held_dofs]).max()))
+        tau_ratio = max(tau_ratio, float((np.abs(f.tau) / limits).max()))
+    assert math.degrees(worst) < 1.0, math.degrees(worst)
+    assert tau_ratio <= 1.0 + 1e-12
+    np.testing.assert_allclose(torso.getWorldTransform().matrix(), c.torso_neutral, atol=0.02)
+
+
+def test_a_short_wave_on_the_h1_2_with_both_methods(robot, tmp_path):
+    """The bundled traffic wave's first 3 s on the H1-2. The baseline within the targets (hands within 1.5% of
+    the arm length, 95% of targets reached) and its joint limits kept (DART enforces them; 0.01 rad of
+    constraint slack), the held body within 3 deg of its posture; both methods without diverging, the model's
+    effort limits never exceeded.
+    The DSMC's map of this size (4000 samples) is not within the targets on the robot: README, Robots."""
+    from pipeline import metrics
+    from pipeline.learn import load_or_learn
+    from pipeline.run import followed_body, prepare
+    from pipeline.sim.control import make_provider
+    from pipeline.track import track
+
+    path = _robot_yaml(tmp_path)
+    cfg = load_config(None, [f"character.name={path}", "run.max_duration_s=3"])
+    pr = prepare(SAMPLES / "cmu_13_26_direct_traffic_wave.bvh", cfg, robot)
+    model, _ = load_or_learn(robot, LearnConfig(samples=4000, seed=1), models_dir=tmp_path / "models")
+    lo = robot.skeleton.getPositionLowerLimits()
+    hi = robot.skeleton.getPositionUpperLimits()
+    for method in ("jacobian", "dsmc"):
+        provider = make_provider(method, model=model if method == "dsmc" else None)
+        res = track(robot, provider, pr.plans, cfg, method, body=followed_body(pr.body, cfg.track.follow))
+        assert res.status == "ok", res.error
+        for side in pr.plans:
+            arm = robot.arms[side]
+            assert (np.abs(res.tau[:, arm.dofs]) <= arm.torque_limits + 1e-9).all()
+            if method != "jacobian":
+                continue
+            m = metrics.arm_metrics(res.times, res.end_points[side], pr.captured[side], res.arms[side].targets,
+                                    arm.length, reached_rel=cfg.track.tracking.via_radius_rel)
+            assert m["rmse_lag_rel"] < 0.015, (method, side, m["rmse_lag_rel"])
+            assert m["targets_reached"] >= 0.95 * m["targets"], (method, side, m["targets_reached"], m["targets"])
+        assert (np.abs(res.tau[:, robot.body_dofs]) <= robot.body_torque_limits + 1e-9).all()
+        if method == "jacobian":
+            # (The DSMC's jerkier path strikes the wrist pitch's stop, 0.04 rad past it, and turns the torso 10 deg.)
+            assert (res.q >= lo - 0.01).all() and (res.q <= hi + 0.01).all()
+            held = np.abs(res.q[:, robot.held_dofs] - robot.neutral[robot.held_dofs]).max()
+            assert math.degrees(held) < 3.0, (method, math.degrees(held))
+
+
+URDF_MESH = """<?xml version="1.0"?>
+<robot name="meshy">
+  <link name="world"/>
+  <joint name="floating_base_joint" type="floating"><parent link="world"/><child link="base"/></joint>
+  <link name="base">
+    <inertial><mass value="5.0"/><inertia ixx="0.1" iyy="0.1" izz="0.1" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><geometry><mesh filename="meshes/base.stl"/></geometry></visual>
+    <visual><geometry><box size="0.2 0.2 0.2"/></geometry></visual>
+    <collision><geometry><mesh filename="package://meshy_description/meshes/base.stl"/></geometry></collision>
+  </link>
+  <joint name="shoulder" type="revolute">
+    <parent link="base"/><child link="upper"/><origin xyz="0 0 1.0"/><axis xyz="0 1 0"/>
+    <limit lower="-2.0" upper="2.0" effort="60" velocity="10"/>
+  </joint>
+  <link name="upper">
+    <inertial><origin xyz="0 0 -0.15"/><mass value="2.0"/>
+      <inertia ixx="0.015" iyy="0.015" izz="0.002" ixy="0" ixz="0" iyz="0"/></inertial>
+    <visual><geometry><mesh filename="meshes/upper.dae"/></geometry></visual>
+  </link>
+  <joint name="elbow" type="revolute">
+    <parent link="upper"/><child link="fore"/><origin xyz="0 0 -0.3"/><axis xyz="0 1 0"/>
+    <limit lower="0" upper="2.5" effort="40" velocity="10"/>
+  </joint>
+  <link name="fore">
+    <inertial><origin xyz="0 0 -0.125"/><mass value="1.2"/>
+      <inertia ixx="0.006" iyy="0.006" izz="0.001" ixy="0" ixz="0" iyz="0"/></inertial>
+  </link>
+  <joint name="neck" type="revolute">
+    <parent link="base"/><child link="head"/><origin xyz="0 0 1.2"/><axis xyz="0 0 1"/>
+    <limit lower="-1.0" upper="1.0" effort="5" velocity="10"/>
+  </joint>
+  <link name="head">
+    <inertial><mass value="1.0"/><inertia ixx="0.01" iyy="0.01" izz="0.01" ixy="0" ixz="0" iyz="0"/></inertial>
+  </link>
+</robot>
+"""
+
+
+def test_missing_meshes_are_warnings_and_a_floating_base_is_welded(tmp_path):
+    (tmp_path / "meshy.urdf").write_text(URDF_MESH)
+    arm = "arms:\n  right: {shoulder: base, joints: [shoulder, elbow], end_effector: fore, end_offset: [0, 0, -0.25]}\n"
+    (tmp_path / "fixed.yaml").write_text("model: meshy.urdf\nroot: fixed\nhold_deg: {neck: 20}\n" + arm)
+    c = Character.load(tmp_path / "fixed.yaml")
+    assert c.skeleton.getRootJoint().getType() == "WeldJoint" and c.root_dofs.size == 0
+    assert any("3 shape(s) dropped" in w and "meshes/base.stl" in w for w in c.warnings), c.warnings
+    assert any("welded" in w for w in c.warnings)
+    assert [s.kind for s in c.shapes] == ["box"]  # the primitive kept, the missing meshes dropped
+    # The neck is held where hold_deg puts it, within the model's limits; the arm's limits are the URDF's.
+    assert [c.dof_names[i] for i in c.held_dofs] == ["neck"]
+    assert math.degrees(c.neutral[c.held_dofs[0]]) == pytest.approx(20.0)
+    assert c.body_torque_limits.tolist() == [5.0]
+    assert np.allclose(c.arms["right"].upper, [2.0, 2.5])
+    (tmp_path / "bad.yaml").write_text("model: meshy.urdf\nhold_deg: {neck: 80}\n" + arm)
+    from pipeline.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="hold_deg.neck: 80.0 is outside the model's limits"):
+        Character.load(tmp_path / "bad.yaml")
+    (tmp_path / "bad.yaml").write_text("model: meshy.urdf\nhold_deg: {shoulder: 10}\n" + arm)
+    with pytest.raises(ConfigError, match="'shoulder' is not a DoF outside the arms"):
+        Character.load(tmp_path / "bad.yaml")
+    # root: free keeps the floating base, held by the root springs.
+    (tmp_path / "free.yaml").write_text("model: meshy.urdf\nroot: free\n" + arm)
+    free = Character.load(tmp_path / "free.yaml")
+    assert free.root_dofs.size == 6 and free.skeleton.getRootJoint().getType() == "FreeJoint"
