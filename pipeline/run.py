@@ -276,6 +276,36 @@ def followed_body(body: BodyChannels | None, follow: Sequence[str]) -> BodyChann
         head_valid=body.head_valid if "head" in follow else np.zeros_like(body.head_valid))
 
 
+def applicable_channels(ch) -> dict[str, Any]:
+    """Which retargeted channels the character has joints for: per side ``hand_orientation`` (at least two DoFs
+    after the elbow: a wrist), ``swivel`` (an elbow), ``fingers`` (finger DoFs); ``torso`` (a waist joint) and
+    ``head`` (a neck joint). A channel a capture has and the character lacks is reported, not followed."""
+    from pipeline.sim.hands import finger_dofs
+
+    out: dict[str, Any] = {}
+    for side in ch.sides:
+        arm = ch.arms[side]
+        wrist = 0
+        if arm.elbow >= 0:
+            wrist = sum(ch.skeleton.getJoint(j).getNumDofs() for j in arm.joint_names[arm.elbow + 1:])
+        out[side] = {"hand_orientation": wrist >= 2, "swivel": arm.elbow >= 0, "fingers": finger_dofs(ch, side) is not None}
+    out["torso"], out["head"] = "waist" in ch.trunk, "neck" in ch.trunk
+    return out
+
+
+def _not_applicable(ch, applicable: dict[str, Any], found: dict[str, Any]) -> list[str]:
+    """A warning per channel the capture has (``retarget.channels``) and the character has no joints for."""
+    lines = []
+    for side in ch.sides:
+        for key in ("hand_orientation", "swivel", "fingers"):
+            if found.get(side, {}).get(key, {}).get("found") and not applicable[side][key]:
+                lines.append(f"{side} {key.replace('_', ' ')}: captured, not applicable to {ch.name} (no joints for it)")
+    for key in ("torso", "head"):
+        if found.get(key, {}).get("found") and not applicable[key]:
+            lines.append(f"{key}: captured, not applicable to {ch.name} (no {'waist' if key == 'torso' else 'neck'} joint)")
+    return lines
+
+
 def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | None = None) -> dict[str, Any]:
     """The whole pipeline for one capture (``subject``: of that subject of the file); returns its
     ``metrics.json`` dict (:func:`run_capture` writes it)."""
@@ -344,6 +374,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
     from pipeline.report import render_capture
 
     render_capture(folder, cfg.video, record=record, timings=timings)
+    applicable = applicable_channels(ch)
     out = {
         "capture": name,
         "file": str(path),
@@ -360,7 +391,9 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
         "retarget": rt.to_json(),
         "subsample": sub_stats,
         "landmarks": table.to_json(),
-        "warnings": list(ch.warnings) + list(capture.warnings) + list(table.warnings) + rt.warnings,
+        "channels_applicable": applicable,
+        "warnings": (list(ch.warnings) + list(capture.warnings) + list(table.warnings) + rt.warnings
+                     + _not_applicable(ch, applicable, rt.to_json().get("channels", {}))),
         "simulation": {
             m: {"status": r.status, "error": r.error, "steps": r.steps, "seconds": r.seconds,
                 "real_time_factor": (r.steps * ch.dt) / r.seconds if r.seconds > 0 else None,

@@ -65,6 +65,17 @@ def test_the_h1_2_loads_as_it_comes(robot):
     # The arms mirror each other with the roll and yaw coordinates negated: one learned map serves both.
     assert c.mirror_signs.tolist() == [1, -1, -1, 1, -1, 1, -1]
     assert Character.load("default").mirror_signs.tolist() == [1.0] * 7
+    # The upper-body channels it has joints for: a 3-DoF wrist (the hand orientation) and an elbow (the swivel);
+    # no fingers, no waist or neck joint (its torso joint is held): those are reported as not applicable.
+    from pipeline.run import _not_applicable, applicable_channels
+
+    ap = applicable_channels(c)
+    assert ap["left"] == ap["right"] == {"hand_orientation": True, "swivel": True, "fingers": False}
+    assert not ap["torso"] and not ap["head"]
+    found = {"right": {"fingers": {"found": True}, "swivel": {"found": True}}, "torso": {"found": True}}
+    assert _not_applicable(c, ap, found) == [
+        f"right fingers: captured, not applicable to {c.name} (no joints for it)",
+        f"torso: captured, not applicable to {c.name} (no waist joint)"]
 
 
 def test_the_body_the_arms_hang_from_is_held(robot):
@@ -185,7 +196,10 @@ def test_missing_meshes_are_warnings_and_a_floating_base_is_welded(tmp_path):
     assert c.skeleton.getRootJoint().getType() == "WeldJoint" and c.root_dofs.size == 0
     assert any("3 shape(s) dropped" in w and "meshes/base.stl" in w for w in c.warnings), c.warnings
     assert any("welded" in w for w in c.warnings)
-    assert [s.kind for s in c.shapes] == ["box"]  # the primitive kept, the missing meshes dropped
+    # The primitive kept, the missing meshes dropped; the shapeless bodies drawn as capsules between their joints.
+    assert [(s.body, s.kind) for s in c.shapes if s.kind != "capsule"] == [("base", "box")]
+    capsules = {s.body: s.size[1] for s in c.shapes if s.kind == "capsule"}
+    assert capsules == pytest.approx({"upper": 0.3})
     # The neck is held where hold_deg puts it, within the model's limits; the arm's limits are the URDF's.
     assert [c.dof_names[i] for i in c.held_dofs] == ["neck"]
     assert math.degrees(c.neutral[c.held_dofs[0]]) == pytest.approx(20.0)

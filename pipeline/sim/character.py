@@ -32,7 +32,7 @@ from pipeline.sim.builder import (
     read_shapes,
 )
 from pipeline.sim.kinematics import HAND_RADIAL_AXIS, Chain, right_jacobian
-from pipeline.sim.models import load_model, model_arm_tables
+from pipeline.sim.models import DRAWN_KINDS, joint_capsules, load_model, model_arm_tables
 from pipeline.sim.spec import CharacterSpec, load_spec, resolve_character_path
 from pipeline.sim.trunk import TrunkJoint
 
@@ -237,7 +237,8 @@ class Character:
         n_dofs: number of generalized coordinates of the skeleton.
         neutral: ``(n_dofs,)`` float64 neutral posture, rad (the state after load).
         body_names, joint_names, dof_names: in DART's order (``body_transforms`` uses body_names).
-        shapes: tuple of :class:`Shape`, plain data to draw the character from body transforms.
+        shapes: tuple of :class:`Shape`, plain data to draw the character from body transforms (a model's
+            bodies without a primitive shape: capsules between their joints, :func:`~pipeline.sim.models.joint_capsules`).
     """
 
     def __init__(self, spec: CharacterSpec, *, name: str, dt: float | None = None, source: str | Path | None = None):
@@ -323,7 +324,10 @@ class Character:
         self.body_torque_limits = readonly(np.where(np.isfinite(lim) & (lim > 0), lim, np.inf), np.float64)
         self.neutral = readonly(neutral, np.float64)
         self.warnings = tuple(built.warnings)
-        self.shapes = tuple(read_shapes(self._bodies))
+        shapes = read_shapes(self._bodies)
+        if spec.model is not None:
+            shapes += joint_capsules(self._bodies, {sh.body for sh in shapes if sh.kind in DRAWN_KINDS})
+        self.shapes = tuple(shapes)
         self.reset()
         torso = skel.getBodyNode("torso")
         if torso is None and self.arms:

@@ -30,11 +30,19 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.errors import ConfigError
-from pipeline.sim.builder import ArmDef, Built, iso
+from pipeline.sim.builder import ArmDef, Built, Shape, iso
 from pipeline.sim.spec import CharacterSpec, ModelArmSpec
 
 MODEL_FORMATS = (".urdf", ".sdf", ".world", ".xml", ".skel")
 """The model files dartpy reads: URDF, SDF (a model or a world), MJCF (``.xml``) and DART's ``.skel``."""
+
+DRAWN_KINDS = ("capsule", "cylinder", "sphere", "box", "ellipsoid")
+"""The primitive shapes the videos draw; a body with none of them gets :func:`joint_capsules`."""
+
+CAPSULE_RADIUS_M = 0.025
+"""Radius of the capsules drawn between a shapeless body's joints."""
+
+_CAPSULE_RGBA = (0.6, 0.65, 0.72, 1.0)
 
 FACING_TOLERANCE_DEG = 0.5
 """A two-armed model whose shoulder line is turned less than this from +Y is left as it is."""
@@ -340,3 +348,30 @@ def _facing_turn(skel: Any, spec: CharacterSpec, R_base: np.ndarray) -> float:
         return 0.0
     turn = math.pi / 2 - math.atan2(y[1], y[0])
     return (turn + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def joint_capsules(bodies: list[Any], drawn: set[str]) -> list[Shape]:
+    """Capsules for drawing (plain :class:`Shape` data, no collision) on each body not in ``drawn`` (the names of
+    those with a primitive shape): from its parent joint's centre to each child joint's centre, in its frame,
+    where they lie more than a centimetre apart (a robot without meshes, or whose meshes are missing, is drawn
+    as its skeleton)."""
+    out: list[Shape] = []
+    for bn in bodies:
+        if bn.getName() in drawn:
+            continue
+        start = np.asarray(bn.getParentJoint().getTransformFromChildBodyNode().translation(), float)
+        for i in range(bn.getNumChildJoints()):
+            end = np.asarray(bn.getChildJoint(i).getTransformFromParentBodyNode().translation(), float)
+            d = end - start
+            length = float(np.linalg.norm(d))
+            if length < 0.01:
+                continue
+            z = d / length
+            ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+            x = np.cross(ref, z)
+            x /= np.linalg.norm(x)
+            T = np.eye(4)
+            T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+            T[:3, 3] = 0.5 * (start + end)
+            out.append(Shape(bn.getName(), "capsule", (CAPSULE_RADIUS_M, length), T, _CAPSULE_RGBA))
+    return out
