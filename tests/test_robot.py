@@ -217,3 +217,26 @@ def test_missing_meshes_are_warnings_and_a_floating_base_is_welded(tmp_path):
     (tmp_path / "free.yaml").write_text("model: meshy.urdf\nroot: free\n" + arm)
     free = Character.load(tmp_path / "free.yaml")
     assert free.root_dofs.size == 6 and free.skeleton.getRootJoint().getType() == "FreeJoint"
+
+
+def test_arms_that_are_no_mirror_images_cannot_share_a_map(tmp_path):
+    from pipeline.errors import ConfigError
+    from pipeline.sim.dsmc import mirror_coordinates
+
+    data = yaml.safe_load(PRESET.read_text())
+    data["arms"]["left"]["end_offset"] = [0.2, 0, 0]  # a longer left hand: its end points do not mirror the right's
+    c = Character.load(_robot_yaml(tmp_path, arms=data["arms"]))
+    assert c.mirror_signs is None
+    with pytest.raises(ConfigError, match="not mirror images"):
+        mirror_coordinates(c, "left", "right")
+    assert mirror_coordinates(c, "right", "right").tolist() == [1.0] * 7
+
+
+def test_a_model_turned_away_is_turned_back_to_face_x(robot, tmp_path):
+    c = Character.load(_robot_yaml(tmp_path, base_rpy_deg=[0, 0, 90]))
+    assert any("turned -90.0 deg about the vertical" in w for w in c.warnings), c.warnings
+    for side in c.sides:
+        np.testing.assert_allclose(c.shoulder_point(side), robot.shoulder_point(side), atol=1e-9)
+    assert c.mirror_signs is not None
+    kept = Character.load(_robot_yaml(tmp_path, base_rpy_deg=[0, 0, 90], face_forward=False))
+    assert kept.shoulder_point("left")[0] < -0.15  # its left now towards -X

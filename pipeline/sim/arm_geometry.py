@@ -28,8 +28,13 @@ import numpy as np
 ELBOW_RESIDUAL = 0.1
 """Share of the arm's chain length by which a joint's axis must miss the shoulder joints' common point to be the elbow."""
 
-MIRROR_TOLERANCE_M = 1e-4
-"""The left arm's end point at ``S q`` must be within this of the right arm's mirrored, over random postures."""
+MIRROR_TOLERANCE_M = 2e-3
+"""The left arm's end point at ``S q`` must be within this of the right arm's mirrored, over random postures
+(a URDF's rounded origins and axes, ``0.2618`` against ``-0.26180``, leave the arms mirror images to a few
+hundredths of a millimetre; a map's own error is centimetres)."""
+
+MIRROR_AXIS_TOLERANCE = 1e-3
+"""The components of a left DoF's axis must match its mirrored right one's within this."""
 
 REACH_SAMPLES = 4096
 """Random postures sampled for the reach, before the best few climb to the farthest point."""
@@ -151,9 +156,9 @@ def mirror_signs(axes_left: Sequence[np.ndarray | None], axes_right: Sequence[np
             return None
         if a is None:
             continue
-        if np.allclose(a, -M * b, atol=1e-6):
+        if np.allclose(a, -M * b, atol=MIRROR_AXIS_TOLERANCE):
             signs[k] = 1.0
-        elif np.allclose(a, M * b, atol=1e-6):
+        elif np.allclose(a, M * b, atol=MIRROR_AXIS_TOLERANCE):
             signs[k] = -1.0
         else:
             return None

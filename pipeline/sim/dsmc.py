@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.canonical import SIDES
+from pipeline.errors import ConfigError
 from pipeline.grnn import GRNNRegressor
 from pipeline.sim.body_schema import BodySchema
 from pipeline.sim.character import Arm, Character
@@ -55,15 +56,16 @@ def mirror_coordinates(character: Character, side_from: str, side_to: str) -> np
     ``S q`` (and a joint step mirrors the same way); all 1 where the sides are equal.
 
     Raises:
-        ValueError: the character's arms are no mirror images (``Character.mirror_signs`` is None), so a
-            map learned on one cannot serve the other.
+        ConfigError: the character's arms are no mirror images (``Character.mirror_signs`` is None), so a
+            map learned on one cannot serve the other (naming the character file).
     """
     n = character.arm(side_from).n
     if side_from == side_to:
         return np.ones(n)
     if character.mirror_signs is None:
-        raise ValueError(f"{character.name}: its arms are not mirror images, so a map learned on the {side_to} arm "
-                         f"cannot serve the {side_from} arm")
+        raise ConfigError(character.source or character.name,
+                          f"its arms are not mirror images (their joint axes or end points differ), so a map learned on "
+                          f"the {side_to} arm cannot serve the {side_from} arm; track the {side_to} arm alone")
     return np.asarray(character.mirror_signs, dtype=np.float64)
 
 
