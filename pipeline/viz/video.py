@@ -311,6 +311,17 @@ class _Renderer:
         self._shape_body = np.array([sh.body for sh in self.shapes], dtype=int)
         self._shape_R = np.array([sh.transform[:3, :3] for sh in self.shapes]).reshape(-1, 3, 3)
         self._shape_t = np.array([sh.transform[:3, 3] for sh in self.shapes]).reshape(-1, 3)
+        # The round shapes (everything but boxes) as tubes: half their length along the local z (0: a sphere),
+        # their radius and colour; _tube_of maps a shape to its tube (-1: a box).
+        tubes = [i for i, sh in enumerate(self.shapes) if sh.kind != "box"]
+        self._tubes = np.array(tubes, dtype=int)
+        self._tube_of = np.full(len(self.shapes), -1, dtype=int)
+        self._tube_of[self._tubes] = np.arange(len(tubes))
+        self._tube_half = np.array([self.shapes[i].size[1] / 2 if self.shapes[i].kind in ("capsule", "cylinder")
+                                    else 0.0 for i in tubes])
+        self._tube_r = np.array([float(np.mean(self.shapes[i].size)) / 2 if self.shapes[i].kind == "ellipsoid"
+                                 else self.shapes[i].size[0] for i in tubes])
+        self._tube_bgr = np.array([self.shapes[i].bgr for i in tubes]).reshape(-1, 3)
 
         # Simulated panel: frame every shape over the whole take and the paths drawn.
         bt = m["body_times"]
@@ -523,117 +534,119 @@ class _Renderer:
     def _draw_character(self, img, t: float) -> None:
         if not self.shapes:
             return
-        cam = self.sim_cam
+        cv2, cam = self.cv2, self.sim_cam
         SR, St = self._shape_world(t)
-        depth = cam.cam(St)[:, 2]
-        order = np.argsort(-depth)
-        for i in order:
+        depth = (St - cam.eye) @ cam.basis[2]
+        strokes = self._tube_strokes(SR[self._tubes], St[self._tubes]) if len(self._tubes) else []
+        for i in np.argsort(-depth).tolist():
             if not depth[i] > _NEAR:  # also NaN (a diverged run)
                 continue
-            sh = self.shapes[i]
-            if sh.kind in ("capsule", "cylinder"):
-                r, length = sh.size[0], sh.size[1]
-                a = SR[i][:, 2]
-                self._tube(img, St[i] - a * length / 2, St[i] + a * length / 2, r, sh.bgr)
-            elif sh.kind == "sphere":
-                self._tube(img, St[i], St[i], sh.size[0], sh.bgr)
-            elif sh.kind == "ellipsoid":
-                self._tube(img, St[i], St[i], float(np.mean(sh.size)) / 2, sh.bgr)
-            elif sh.kind == "box":
-                self._box(img, SR[i], St[i], np.asarray(sh.size) / 2, sh.bgr)
+            j = self._tube_of[i]
+            if j < 0:
+                self._box(img, SR[i], St[i], np.asarray(self.shapes[i].size) / 2, self.shapes[i].bgr)
+                continue
+            for c1, r1, c2, r2, quad, col in strokes[j]:
+                cv2.circle(img, c1, r1, col, -1, cv2.LINE_AA, _SHIFT)
+                if quad is not None:
+                    cv2.circle(img, c2, r2, col, -1, cv2.LINE_AA, _SHIFT)
+                    cv2.fillConvexPoly(img, quad, col, cv2.LINE_AA, _SHIFT)
 
-    def _stroke(self, img, u1, u2, r1, r2, colour) -> None:
-        """A filled stroke between two discs (radii in pixels): a projected capsule's silhouette.
+    # The nested strokes of a tube's shading, from the dark rim to the lit side: (width fraction, where
+    # across the width its shade is taken, relative to the lit peak); the last one is the highlight.
+    _LEVELS_W = np.array([1.0, 0.68, 0.34])
+    _LEVELS_AT = np.array([-0.8, -0.2, 0.0])
 
-        In Python floats: a frame draws about a hundred of these, where numpy's per-call cost on 2-vectors
-        was most of the drawing's time."""
-        cv2 = self.cv2
-        x1, y1, x2, y2 = float(u1[0]), float(u1[1]), float(u2[0]), float(u2[1])
-        if not all(map(math.isfinite, (x1, y1, x2, y2))):
-            return
-        cv2.circle(img, (round(x1 * _ONE), round(y1 * _ONE)), int(r1 * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
-        dx, dy = x2 - x1, y2 - y1
-        n = math.hypot(dx, dy)
-        if n > 1e-6:
-            cv2.circle(img, (round(x2 * _ONE), round(y2 * _ONE)), int(r2 * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
-            px, py = -dy / n, dx / n
-            quad = ((x1 + px * r1, y1 + py * r1), (x2 + px * r2, y2 + py * r2),
-                    (x2 - px * r2, y2 - py * r2), (x1 - px * r1, y1 - py * r1))
-            fixed = [[round(max(-1e5, min(1e5, v)) * _ONE) for v in corner] for corner in quad]
-            cv2.fillConvexPoly(img, np.array(fixed, dtype=np.int32), colour, cv2.LINE_AA, _SHIFT)
+    def _tube_strokes(self, R: np.ndarray, c: np.ndarray):
+        """Every tube's strokes (T tubes at rotations ``R`` (T, 3, 3) and centres ``c`` (T, 3)): a capsule
+        (or sphere) of radius r shaded across its width by a Lambert light as three nested filled strokes,
+        each the silhouette of two discs joined by their tangent quad; one stroke where the tube is under
+        2 px wide. All in numpy over the tubes at once (per tube it was most of the drawing's time).
 
-    def _tube(self, img, p1: np.ndarray, p2: np.ndarray, r: float, bgr) -> None:
-        """A capsule (or, with p1 == p2, a sphere) of radius ``r``, shaded across its width by a
-        Lambert light: three nested strokes from the dark rim to the lit side."""
+        Returns per tube its strokes (none where an end is behind the near plane or not finite), each
+        ``(centre1, radius1, centre2, radius2, quad or None, bgr)`` in cv2's fixed point (``_SHIFT``)."""
         cam, L = self.sim_cam, self.light
-        uv, d = cam.project(np.array([p1, p2]))
-        if not np.all(d > _NEAR):
-            return
-        r1, r2 = cam.f * r / d[0], cam.f * r / d[1]
-        centre = (p1 + p2) / 2
-        view = cam.eye - centre
-        view /= np.linalg.norm(view)
-        axis = p2 - p1
-        la = float(np.linalg.norm(axis))
-        if la > 1e-9:
-            axis = axis / la
-            n = view - (view @ axis) * axis
-            nn = float(np.linalg.norm(n))
-            n = n / nn if nn > 1e-6 else view
-            b = np.cross(axis, n)
-        else:
-            n = view
-            b = L - (L @ n) * n
-            if np.linalg.norm(b) < 1e-9:
-                b = cam.basis[0]
-        bn = float(np.linalg.norm(b))
-        b = b / bn if bn > 1e-9 else cam.basis[0]
-        if L @ b < 0:
-            b = -b
-        ln, lb = float(L @ n), float(L @ b)
-        # the across-tube direction b, on screen
-        sd = np.array([b @ cam.basis[0], -(b @ cam.basis[1])])
-        sn = float(np.hypot(*sd))
-        sd = sd / sn if sn > 1e-9 else np.array([-1.0, 0.0])
-        h = math.hypot(ln, lb)
-        peak = min(0.85, lb / h) if h > 1e-9 else 0.0
+        a = R[:, :, 2]
+        ends = c[:, None, :] + np.array([-1.0, 1.0])[None, :, None] * (a * self._tube_half[:, None])[:, None, :]
+        cc = (ends - cam.eye) @ cam.basis.T  # (T, 2, 3)
+        z = cc[..., 2]
+        seen = np.all(z > _NEAR, axis=1)
+        z = np.where(seen[:, None], z, 1.0)
+        uv = np.stack([cam.cx + cam.f * cc[..., 0] / z, cam.cy - cam.f * cc[..., 1] / z], axis=-1)  # (T, 2, 2)
+        rad = cam.f * self._tube_r[:, None] / z  # (T, 2) pixels
+        view = cam.eye - c
+        view /= np.linalg.norm(view, axis=1, keepdims=True)
+        # n: the normal facing the camera; b: across the tube, towards the light
+        long = self._tube_half > 5e-10
+        n = view - np.sum(view * a, axis=1, keepdims=True) * a
+        nn = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.where(long[:, None] & (nn > 1e-6), n / np.maximum(nn, 1e-12), view)
+        b_sphere = L - (view @ L)[:, None] * view
+        b_sphere = np.where(np.linalg.norm(b_sphere, axis=1, keepdims=True) < 1e-9, cam.basis[0], b_sphere)
+        b = np.where(long[:, None], np.cross(a, n), b_sphere)
+        bn = np.linalg.norm(b, axis=1, keepdims=True)
+        b = np.where(bn > 1e-9, b / np.maximum(bn, 1e-12), cam.basis[0])
+        b = np.where((b @ L < 0)[:, None], -b, b)
+        ln, lb = n @ L, b @ L
+        sd = np.stack([b @ cam.basis[0], -(b @ cam.basis[1])], axis=1)  # b on screen
+        sn = np.linalg.norm(sd, axis=1, keepdims=True)
+        sd = np.where(sn > 1e-9, sd / np.maximum(sn, 1e-12), np.array([-1.0, 0.0]))
+        h = np.hypot(ln, lb)
+        peak = np.where(h > 1e-9, np.minimum(0.85, lb / np.maximum(h, 1e-12)), 0.0)
 
-        def shade(sv: float) -> float:
-            sv = max(-1.0, min(1.0, sv))
-            return 0.36 + 0.72 * max(0.0, math.sqrt(1 - sv * sv) * ln + sv * lb)
+        def shade(sv: np.ndarray) -> np.ndarray:
+            sv = np.clip(sv, -1.0, 1.0)
+            return 0.36 + 0.72 * np.maximum(0.0, np.sqrt(1 - sv * sv) * ln[:, None] + sv * lb[:, None])
 
-        if max(r1, r2) < 2.0:
-            self._stroke(img, uv[0], uv[1], r1, r2, _scale(bgr, shade(peak * 0.5)))
-            return
-        levels = ((1.0, -0.8), (0.68, -0.2), (0.34, None))
-        for w, rep in levels:
-            c = peak * (1 - w)
-            k = shade(peak) + 0.05 if rep is None else shade(c + rep * w)
-            off = sd * c
-            self._stroke(img, uv[0] + off * r1, uv[1] + off * r2, r1 * w, r2 * w, _scale(bgr, k))
+        w = self._LEVELS_W
+        at = peak[:, None] * (1 - w)  # (T, 3): each stroke's offset across the width
+        k = shade(at + self._LEVELS_AT * w)
+        k[:, 2] = shade(peak[:, None])[:, 0] + 0.05
+        thin = np.max(rad, axis=1) < 2.0  # one stroke, unshifted, shaded halfway to the peak
+        at[thin, 0] = 0.0
+        k[thin, 0] = shade(peak[:, None] * 0.5)[thin, 0]
+        centre = uv[:, None, :, :] + (sd[:, None, None, :] * at[:, :, None, None]) * rad[:, None, :, None]  # (T,3,2,2)
+        r = rad[:, None, :] * w[None, :, None]  # (T, 3, 2)
+        d = centre[:, :, 1] - centre[:, :, 0]
+        length = np.hypot(d[..., 0], d[..., 1])
+        perp = np.stack([-d[..., 1], d[..., 0]], axis=-1) / np.maximum(length, 1e-6)[..., None]
+        u1, u2 = centre[:, :, 0], centre[:, :, 1]
+        p1, p2 = perp * r[..., 0:1], perp * r[..., 1:2]
+        quads = np.stack([u1 + p1, u2 + p2, u2 - p2, u1 - p1], axis=2)  # (T, 3, 4, 2)
+        fixed = np.round(np.clip(centre, -1e5, 1e5) * _ONE).astype(np.int64).tolist()
+        radii = (r * _ONE).astype(np.int64).tolist()
+        joined = (length > 1e-6).tolist()  # else a disc (the second disc and the quad would add nothing)
+        colours = np.clip(self._tube_bgr[:, None, :] * k[:, :, None], 0.0, 255.0).astype(np.int64).tolist()
+        quads = np.round(np.clip(quads, -1e5, 1e5) * _ONE).astype(np.int32)
+        drawn = (seen & np.all(np.isfinite(centre), axis=(1, 2, 3))).tolist()
+        return [[(tuple(fixed[j][m][0]), radii[j][m][0], tuple(fixed[j][m][1]), radii[j][m][1],
+                  quads[j, m] if joined[j][m] else None, tuple(colours[j][m])) for m in range(1 if thin[j] else 3)]
+                if drawn[j] else [] for j in range(len(c))]
+
+    _BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    # faces as corner indices (x, y, z bits) in a consistent winding; their outward normals are
+    # _BOX_SIGN * the box's axis _BOX_AXIS
+    _BOX_FACES = np.array([(0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3)])
+    _BOX_AXIS = np.array([0, 0, 1, 1, 2, 2])
+    _BOX_SIGN = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 
     def _box(self, img, R: np.ndarray, c: np.ndarray, hs: np.ndarray, bgr) -> None:
+        """A box of half sizes ``hs`` at rotation ``R`` and centre ``c``: its faces seen from the camera,
+        each flat-shaded by the light, with a darker outline."""
         cv2, cam, L = self.cv2, self.sim_cam, self.light
-        corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
-        wc = (corners * hs) @ R.T + c
+        wc = (self._BOX_CORNERS * hs) @ R.T + c
         uv, d = cam.project(wc)
         if not np.all(d > _NEAR):
             return
         fuv = _fix(uv)
-        # faces as corner indices (x, y, z bits) in a consistent winding, with their outward normal
-        faces = (
-            ((0, 1, 3, 2), -R[:, 0]), ((4, 6, 7, 5), R[:, 0]),
-            ((0, 4, 5, 1), -R[:, 1]), ((2, 3, 7, 6), R[:, 1]),
-            ((0, 2, 6, 4), -R[:, 2]), ((1, 5, 7, 3), R[:, 2]),
-        )
-        for idx, nrm in faces:
-            fc = wc[list(idx)].mean(axis=0)
-            if nrm @ (cam.eye - fc) <= 0:
-                continue
-            k = 0.36 + 0.72 * max(0.0, float(nrm @ L))
-            poly = fuv[list(idx)]
-            cv2.fillConvexPoly(img, poly, _scale(bgr, k), cv2.LINE_AA, _SHIFT)
-            cv2.polylines(img, [poly], True, _scale(bgr, 0.55), 1, cv2.LINE_AA, _SHIFT)
+        normals = R[:, self._BOX_AXIS].T * self._BOX_SIGN[:, None]  # (6, 3)
+        centres = wc[self._BOX_FACES].mean(axis=1)
+        seen = np.sum(normals * (cam.eye - centres), axis=1) > 0
+        k = 0.36 + 0.72 * np.maximum(0.0, normals @ L)
+        edge = _scale(bgr, 0.55)
+        for f in np.flatnonzero(seen).tolist():
+            poly = fuv[self._BOX_FACES[f]]
+            cv2.fillConvexPoly(img, poly, _scale(bgr, float(k[f])), cv2.LINE_AA, _SHIFT)
+            cv2.polylines(img, [poly], True, edge, 1, cv2.LINE_AA, _SHIFT)
 
     def _draw_sim_overlays(self, img, t: float) -> None:
         cv2, k = self.cv2, self.k
