@@ -662,9 +662,11 @@ def bench_export(cfg: Config, inputs: Sequence[str], *, models: str | None = Non
 
 def bench_video(cfg: Config, inputs: Sequence[str], *, models: str | None = None) -> dict[str, Any]:
     """The video's cost per frame on one core: per input (tracked first, without video, in a temporary
-    folder), the process CPU time per frame of drawing every frame alone (``draw_ms``), and of drawing and
-    encoding every file of ``video.formats`` (``total_ms``; ``encode_ms`` the difference), both in CPU time
-    summed over every thread (so, one core's work), with the files' sizes (MB) and the capture's duration."""
+    folder), the process CPU time per frame of drawing every frame alone (``draw_ms``, into one buffer as
+    the video does), of drawing and encoding every file of ``video.formats`` (``total_ms``; ``encode_ms``
+    the difference) and of drawing and encoding each file alone, less the drawing (``format_ms``: each
+    includes the conversion to yuv420p, which the files share), all in CPU time summed over every thread
+    (so, one core's work), with the files' sizes (MB) and the capture's duration."""
     import dataclasses
     import tempfile
 
@@ -687,18 +689,23 @@ def bench_video(cfg: Config, inputs: Sequence[str], *, models: str | None = None
             if m["status"] == "ok":
                 data = load_track(folder)
                 times = data.frame_times(cfg.video)
-                render_frame(data, cfg.video, float(times[0]))  # the renderer's set-up, outside the timing
+                n = len(times)
+                buffer = render_frame(data, cfg.video, float(times[0]))  # the renderer's set-up, outside the timing
                 c0 = time.process_time()
                 for t in times:
-                    render_frame(data, cfg.video, float(t))
+                    render_frame(data, cfg.video, float(t), out=buffer)
                 draw = time.process_time() - c0
+                each = {}
+                for f in cfg.video.formats:
+                    c0 = time.process_time()
+                    render_video(folder, dataclasses.replace(cfg.video, formats=(f,)))
+                    each[f] = 1000 * (time.process_time() - c0 - draw) / n
                 c0 = time.process_time()
                 out = render_video(folder, cfg.video)
                 total = time.process_time() - c0
-                n = len(times)
                 entry.update({"frames": n, "width": cfg.video.width, "height": cfg.video.height,
                               "formats": list(cfg.video.formats), "draw_ms": 1000 * draw / n,
-                              "total_ms": 1000 * total / n, "encode_ms": 1000 * (total - draw) / n,
+                              "total_ms": 1000 * total / n, "encode_ms": 1000 * (total - draw) / n, "format_ms": each,
                               "mb": {f: p.stat().st_size / 1e6 for f, p in out.items()}})
             results.append(entry)
     return {"benchmark": "video", "results": results, "machine": _machine()}

@@ -402,8 +402,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 print(f"{r['file']}: {r['status']}")
                 continue
             sizes = ", ".join(f"{f} {mb:.1f} MB" for f, mb in r["mb"].items())
+            alone = ", ".join(f"{f} {ms:.1f}" for f, ms in r["format_ms"].items())
             print(f"{r['file']} ({r['frames']} frames {r['width']}x{r['height']}): {r['total_ms']:.1f} ms CPU a frame "
-                  f"(drawing {r['draw_ms']:.1f}, encoding {r['encode_ms']:.1f}); {sizes}")
+                  f"(drawing {r['draw_ms']:.1f}, encoding {r['encode_ms']:.1f}; each file alone {alone}); {sizes}")
     elif args.bench == "track":
         result = bench.bench_track(cfg, args.inputs, models=args.models)
         for r in result["results"]:

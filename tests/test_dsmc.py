@@ -171,8 +171,8 @@ def test_bench_track_times_bare_stepping_beside_tracking(tmp_path):
 
 
 def test_bench_video_times_drawing_and_encoding_per_frame(tmp_path):
-    """``dsmc bench video`` on the short TRC sample: per frame the CPU time of drawing alone and of drawing
-    with both encoders, and the files' sizes."""
+    """``dsmc bench video`` on the short TRC sample: per frame the CPU time of drawing alone, of drawing
+    with both encoders and what each encoder alone adds, and the files' sizes."""
     from dsmc_testutil import SAMPLES
 
     out = tmp_path / "video.json"
@@ -187,5 +187,6 @@ def test_bench_video_times_drawing_and_encoding_per_frame(tmp_path):
     (r,) = json.loads(out.read_text())["results"]
     assert r["status"] == "ok" and r["frames"] == round(r["duration_s"] * 30) and (r["width"], r["height"]) == (320, 240)
     assert 0 < r["draw_ms"] < r["total_ms"] and r["encode_ms"] == pytest.approx(r["total_ms"] - r["draw_ms"])
+    assert set(r["format_ms"]) == {"webm", "mp4"}
     assert set(r["mb"]) == {"webm", "mp4"} and all(v > 0 for v in r["mb"].values())
     assert "ms CPU a frame" in proc.stdout

@@ -312,11 +312,16 @@ class _Renderer:
         self._shape_R = np.array([sh.transform[:3, :3] for sh in self.shapes]).reshape(-1, 3, 3)
         self._shape_t = np.array([sh.transform[:3, 3] for sh in self.shapes]).reshape(-1, 3)
         # The round shapes (everything but boxes) as tubes: half their length along the local z (0: a sphere),
-        # their radius and colour; _tube_of maps a shape to its tube (-1: a box).
+        # their radius and colour; the boxes' half sizes and colours. _tube_of maps a shape to its tube
+        # (j >= 0) or box (-1 - j).
         tubes = [i for i, sh in enumerate(self.shapes) if sh.kind != "box"]
-        self._tubes = np.array(tubes, dtype=int)
+        boxes = [i for i, sh in enumerate(self.shapes) if sh.kind == "box"]
+        self._tubes, self._boxes = np.array(tubes, dtype=int), np.array(boxes, dtype=int)
         self._tube_of = np.full(len(self.shapes), -1, dtype=int)
         self._tube_of[self._tubes] = np.arange(len(tubes))
+        self._tube_of[self._boxes] = -1 - np.arange(len(boxes))
+        self._box_half = np.array([self.shapes[i].size for i in boxes]).reshape(-1, 3) / 2
+        self._box_bgr = np.array([self.shapes[i].bgr for i in boxes]).reshape(-1, 3)
         self._tube_half = np.array([self.shapes[i].size[1] / 2 if self.shapes[i].kind in ("capsule", "cylinder")
                                     else 0.0 for i in tubes])
         self._tube_r = np.array([float(np.mean(self.shapes[i].size)) / 2 if self.shapes[i].kind == "ellipsoid"
@@ -350,15 +355,20 @@ class _Renderer:
         self.cap_heading = _heading(data)
         self.cap_cam = _Camera.framing(cpts, self.cap_w, self.panel_h, s, pad=0.06, heading=self.cap_heading)
 
-        # Static overlays, projected once.
+        # Static overlays, projected once, in cv2's fixed point with their points' finiteness.
         sc = self.sim_cam
-        self.cap_paths = [(t[::self._stride(t)], sc.project(p[::self._stride(t)])[0])
+        self.cap_paths = [(t[::self._stride(t)], _Path(sc.project(p[::self._stride(t)])[0]))
                           for segs in data.captured.values() for t, p in segs if len(p) > 1]
-        self.target_uv = [(t, sc.project(p)[0]) for segs in data.targets.values() for t, p in segs]
-        self.trails: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]] = {}
+        self.targets = []  # per segment: times, centres (fixed point) and whether each is drawn
+        for segs in data.targets.values():
+            for tt, p in segs:
+                uv = sc.project(p)[0]
+                self.targets.append((tt, [tuple(q) for q in _fix(uv).tolist()], np.isfinite(uv[:, 0]).tolist()))
+        self.trails: dict[str, tuple[np.ndarray, int, list[_Path]]] = {}
         for name in [s.method, *self.others]:
             mm = data.methods[name]
-            self.trails[name] = (mm["times"], {side: sc.project(e)[0] for side, e in mm["end"].items()})
+            self.trails[name] = (mm["times"], self._stride(mm["times"][:50]),
+                                 [_Path(sc.project(e)[0]) for e in mm["end"].values()])
         names = data.landmark_names
         # the stick figure's bones, and a neck from the shoulders' midpoint to the top of the trunk
         self.cap_bones = list(data.landmark_bones)
@@ -373,6 +383,9 @@ class _Renderer:
                 if nm in names:
                     self.cap_hands[side] = names.index(nm)
                     break
+        self.cap_stride = self._stride(data.capture_time[:50])
+        self.cap_hand_paths = [_Path(self.cap_cam.project(data.capture_landmarks[:, li])[0])
+                               for li in self.cap_hands.values()]
         self.background = self._background()
 
     def _shape_world(self, t: float) -> tuple[np.ndarray, np.ndarray]:
@@ -516,8 +529,14 @@ class _Renderer:
 
     # -- per frame ------------------------------------------------------------------------------
 
-    def frame(self, t: float) -> np.ndarray:
-        img = self.background.copy()
+    def frame(self, t: float, out: np.ndarray | None = None) -> np.ndarray:
+        """The frame at capture time ``t``, drawn into ``out`` (a frame-sized uint8 array) if given: a video
+        reuses one buffer rather than have every frame's 2.7 MB allocated and its pages faulted in."""
+        if out is None:
+            img = self.background.copy()
+        else:
+            img = out
+            np.copyto(img, self.background)
         sim = img[self.title_h:, :self.sim_w]
         cap = img[self.title_h:, self.sim_w:]
         self._draw_character(sim, t)
@@ -538,12 +557,15 @@ class _Renderer:
         SR, St = self._shape_world(t)
         depth = (St - cam.eye) @ cam.basis[2]
         strokes = self._tube_strokes(SR[self._tubes], St[self._tubes]) if len(self._tubes) else []
+        faces = self._box_faces(SR[self._boxes], St[self._boxes]) if len(self._boxes) else []
         for i in np.argsort(-depth).tolist():
             if not depth[i] > _NEAR:  # also NaN (a diverged run)
                 continue
             j = self._tube_of[i]
             if j < 0:
-                self._box(img, SR[i], St[i], np.asarray(self.shapes[i].size) / 2, self.shapes[i].bgr)
+                for quad, fill, edge in faces[-1 - j]:
+                    cv2.fillConvexPoly(img, quad, fill, cv2.LINE_AA, _SHIFT)
+                    cv2.polylines(img, [quad], True, edge, 1, cv2.LINE_AA, _SHIFT)
                 continue
             for c1, r1, c2, r2, quad, col in strokes[j]:
                 cv2.circle(img, c1, r1, col, -1, cv2.LINE_AA, _SHIFT)
@@ -629,49 +651,45 @@ class _Renderer:
     _BOX_AXIS = np.array([0, 0, 1, 1, 2, 2])
     _BOX_SIGN = np.array([-1.0, 1.0, -1.0, 1.0, -1.0, 1.0])
 
-    def _box(self, img, R: np.ndarray, c: np.ndarray, hs: np.ndarray, bgr) -> None:
-        """A box of half sizes ``hs`` at rotation ``R`` and centre ``c``: its faces seen from the camera,
-        each flat-shaded by the light, with a darker outline."""
-        cv2, cam, L = self.cv2, self.sim_cam, self.light
-        wc = (self._BOX_CORNERS * hs) @ R.T + c
+    def _box_faces(self, R: np.ndarray, c: np.ndarray) -> list[list[tuple[np.ndarray, tuple, tuple]]]:
+        """Every box's faces seen from the camera (B boxes at rotations ``R`` (B, 3, 3) and centres ``c``
+        (B, 3); none for a box with a corner behind the near plane), each ``(quad, fill bgr, edge bgr)``:
+        flat-shaded by the light, outlined darker."""
+        cam, L = self.sim_cam, self.light
+        wc = np.einsum("bkj,bij->bki", self._BOX_CORNERS * self._box_half[:, None, :], R) + c[:, None, :]  # (B, 8, 3)
         uv, d = cam.project(wc)
-        if not np.all(d > _NEAR):
-            return
         fuv = _fix(uv)
-        normals = R[:, self._BOX_AXIS].T * self._BOX_SIGN[:, None]  # (6, 3)
-        centres = wc[self._BOX_FACES].mean(axis=1)
-        seen = np.sum(normals * (cam.eye - centres), axis=1) > 0
-        k = 0.36 + 0.72 * np.maximum(0.0, normals @ L)
-        edge = _scale(bgr, 0.55)
-        for f in np.flatnonzero(seen).tolist():
-            poly = fuv[self._BOX_FACES[f]]
-            cv2.fillConvexPoly(img, poly, _scale(bgr, float(k[f])), cv2.LINE_AA, _SHIFT)
-            cv2.polylines(img, [poly], True, edge, 1, cv2.LINE_AA, _SHIFT)
+        normals = np.swapaxes(R[:, :, self._BOX_AXIS], 1, 2) * self._BOX_SIGN[:, None]  # (B, 6, 3)
+        seen = np.sum(normals * (cam.eye - wc[:, self._BOX_FACES].mean(axis=2)), axis=2) > 0
+        fill = np.clip(self._box_bgr[:, None, :] * (0.36 + 0.72 * np.maximum(0.0, normals @ L))[..., None], 0.0, 255.0)
+        fill = fill.astype(np.int64).tolist()
+        edge = np.clip(self._box_bgr * 0.55, 0.0, 255.0).astype(np.int64).tolist()
+        return [[(fuv[b, self._BOX_FACES[f]], tuple(fill[b][f]), tuple(edge[b])) for f in np.flatnonzero(seen[b]).tolist()]
+                if np.all(d[b] > _NEAR) else [] for b in range(len(c))]
 
     def _draw_sim_overlays(self, img, t: float) -> None:
         cv2, k = self.cv2, self.k
         # the captured path and the targets within t +- 1.5 s (the past darker)
         thin = max(1, int(round(1.3 * k)))
-        for tt, uv in self.cap_paths:
+        for tt, path in self.cap_paths:
             for lo, hi, col in ((t - _TRAIL_S, t, _CAPTURED), (t, t + _TRAIL_S, _CAPTURED_NEXT)):
-                i0, i1 = np.searchsorted(tt, lo), np.searchsorted(tt, hi, side="right")
-                i0, i1 = max(0, i0 - 1), min(len(tt), i1 + 1)
-                self._polyline(img, uv[i0:i1], col, thin)
-        rb = max(2.0, 3.2 * k)
-        for tt, uv in self.target_uv:
-            i0, i1 = np.searchsorted(tt, t - _TRAIL_S), np.searchsorted(tt, t + _TRAIL_S, side="right")
+                i0, i1 = int(np.searchsorted(tt, lo)), int(np.searchsorted(tt, hi, side="right"))
+                path.draw(cv2, img, max(0, i0 - 1), min(len(tt), i1 + 1), col, thin)
+        rb = int(max(2.0, 3.2 * k) * _ONE)
+        for tt, centres, drawn in self.targets:
+            i0, i1 = int(np.searchsorted(tt, t - _TRAIL_S)), int(np.searchsorted(tt, t + _TRAIL_S, side="right"))
+            now = int(np.searchsorted(tt, t))  # the first target at or after t
             for j in range(i0, i1):
-                if np.isfinite(uv[j, 0]):
-                    cv2.circle(img, _pt(uv[j]), int(rb * _ONE), _TARGET if tt[j] >= t else _TARGET_PAST, -1,
-                               cv2.LINE_AA, _SHIFT)
+                if drawn[j]:
+                    cv2.circle(img, centres[j], rb, _TARGET if j >= now else _TARGET_PAST, -1, cv2.LINE_AA, _SHIFT)
         # other methods first (thin), then the drawn method
         for name in [*self.others, self.s.method]:
-            times, ends = self.trails[name]
+            times, step, paths = self.trails[name]
             main = name == self.s.method
             colour = _TRAIL if main else _TRAIL_OTHER
             thick = max(1, int(round((2.6 if main else 1.2) * k)))
-            for uv in ends.values():
-                self._trail(img, times, uv, t, colour, thick, dot=main)
+            for path in paths:
+                self._trail(img, times, step, path, t, colour, thick, dot=main)
         # the capture's hand now, in the character's frame
         for segs in self.data.captured.values():
             for tt, p in segs:
@@ -682,45 +700,34 @@ class _Renderer:
                         cv2.circle(img, _pt(uv), int(max(4.0, 8 * k) * _ONE), _RING, max(1, int(round(2 * k))),
                                    cv2.LINE_AA, _SHIFT)
 
-    def _polyline(self, img, uv: np.ndarray, colour, thick: int) -> None:
-        """A polyline, broken where points are missing (NaN)."""
-        ok = np.isfinite(uv[:, 0])
-        if len(uv) < 2 or not ok.any():
-            return
-        runs = np.split(np.arange(len(uv)), np.flatnonzero(np.diff(ok.astype(np.int8))) + 1)
-        parts = [_fix(uv[r]) for r in runs if ok[r[0]] and len(r) >= 2]
-        if parts:
-            self.cv2.polylines(img, parts, False, colour, thick, self.cv2.LINE_AA, _SHIFT)
+    _FADE_CHUNKS = 6
 
-    def _trail(self, img, times: np.ndarray, uv: np.ndarray, t: float, colour, thick: int, dot: bool) -> None:
+    def _trail(self, img, times: np.ndarray, step: int, path: _Path, t: float, colour, thick: int, dot: bool) -> None:
+        """The last 1.5 s of an end point's path, every ``step``-th sample and the last, in six pieces
+        fading from the sky's colour (the oldest) to ``colour``; ``dot``: a dot where it is now."""
         cv2 = self.cv2
         if len(times) == 0 or t < times[0]:
             return
         i1 = int(np.searchsorted(times, t, side="right"))
         i0 = int(np.searchsorted(times, t - _TRAIL_S, side="left"))
-        step = self._stride(times[: min(len(times), 50)])
         idx = np.arange(i0, i1, step)
         if len(idx) == 0 or idx[-1] != i1 - 1:
             idx = np.append(idx, i1 - 1)
-        pts = uv[idx]
-        ok = np.isfinite(pts[:, 0])
-        pts, tt = pts[ok], times[idx][ok]
-        if len(pts) >= 2:
-            chunks = 6
-            edges = np.linspace(t - _TRAIL_S, t, chunks + 1)
-            fpts = _fix(pts)
-            for c in range(chunks):
-                sel = np.flatnonzero((tt >= edges[c]) & (tt <= edges[c + 1]))
-                if len(sel) == 0:
-                    continue
-                lo, hi = max(0, sel[0] - 1), sel[-1] + 1
-                if hi - lo < 2:
-                    continue
-                fade = (c + 1) / chunks
-                col = _mix(_SKY, colour, 0.25 + 0.75 * fade)
-                cv2.polylines(img, [fpts[lo:hi]], False, col, thick, cv2.LINE_AA, _SHIFT)
-        if dot and len(pts):
-            cv2.circle(img, _pt(pts[-1]), int(max(2.5, 4.5 * self.k) * _ONE), colour, -1, cv2.LINE_AA, _SHIFT)
+        idx = idx[path.finite[idx]]
+        if len(idx) >= 2:
+            tt, pts = times[idx], path.fixed[idx]
+            edges = np.linspace(t - _TRAIL_S, t, self._FADE_CHUNKS + 1)
+            # chunk c: the points with edges[c] <= time <= edges[c + 1], and the one before (to join it up)
+            first = np.searchsorted(tt, edges[:-1], side="left").tolist()
+            end = np.searchsorted(tt, edges[1:], side="right").tolist()
+            for c in range(self._FADE_CHUNKS):
+                lo, hi = max(0, first[c] - 1), end[c]
+                if end[c] > first[c] and hi - lo >= 2:
+                    col = _mix(_SKY, colour, 0.25 + 0.75 * (c + 1) / self._FADE_CHUNKS)
+                    cv2.polylines(img, [pts[lo:hi]], False, col, thick, cv2.LINE_AA, _SHIFT)
+        if dot and len(idx):
+            cv2.circle(img, tuple(path.fixed[idx[-1]].tolist()), int(max(2.5, 4.5 * self.k) * _ONE), colour, -1,
+                       cv2.LINE_AA, _SHIFT)
 
     def _draw_capture(self, img, t: float) -> None:
         cv2, k, d = self.cv2, self.k, self.data
@@ -733,40 +740,64 @@ class _Renderer:
         cam = self.cap_cam
         # hand trails (last 1.5 s)
         j0 = int(np.searchsorted(ct, ct[i] - _TRAIL_S))
-        step = self._stride(ct[: min(len(ct), 50)])
-        for li in self.cap_hands.values():
-            pts = cam.project(d.capture_landmarks[j0:i + 1:step, li])[0]
-            self._polyline(img, pts, _mix(_SKY, _RING, 0.55), max(1, int(round(1.5 * k))))
-        rm = int(max(1.5, 2.6 * k) * _ONE)
-        pts = cam.project(d.capture_points[i])[0]
-        ts = max(1, int(round(1.5 * k)))
-        for a, b in d.point_bones:
+        for path in self.cap_hand_paths:
+            path.draw(cv2, img, j0, i + 1, _mix(_SKY, _RING, 0.55), max(1, int(round(1.5 * k))), self.cap_stride)
+        uv = cam.project(d.capture_points[i])[0]
+        pts, ok = _fix(uv), np.isfinite(uv[:, 0])
+        if d.point_bones:
             # The whole skeleton (a BVH's every joint), thinner and paler than the landmarks' figure on it.
-            if np.isfinite(pts[a, 0]) and np.isfinite(pts[b, 0]):
-                cv2.line(img, _pt(pts[a]), _pt(pts[b]), _SKELETON, ts, cv2.LINE_AA, _SHIFT)
-        for uv in pts:
-            if np.isfinite(uv[0]):
-                cv2.circle(img, _pt(uv), rm, _MARKER, -1, cv2.LINE_AA, _SHIFT)
-        lm = cam.project(d.capture_landmarks[i])[0]
+            bones = np.asarray(d.point_bones)
+            bones = bones[ok[bones[:, 0]] & ok[bones[:, 1]]]
+            if len(bones):
+                cv2.polylines(img, pts[bones], False, _SKELETON, max(1, int(round(1.5 * k))), cv2.LINE_AA, _SHIFT)
+        rm = int(max(1.5, 2.6 * k) * _ONE)
+        for p in pts[ok].tolist():
+            cv2.circle(img, p, rm, _MARKER, -1, cv2.LINE_AA, _SHIFT)
+        w = d.capture_landmarks[i]
+        uv = cam.project(w)[0]
+        lm, ok = _fix(uv), np.isfinite(uv[:, 0])
         th = max(1, int(round(3 * k)))
-        for a, b in self.cap_bones:
-            if np.isfinite(lm[a, 0]) and np.isfinite(lm[b, 0]):
-                cv2.line(img, _pt(lm[a]), _pt(lm[b]), _BONE, th, cv2.LINE_AA, _SHIFT)
+        segs = [lm[[a, b]] for a, b in self.cap_bones if ok[a] and ok[b]]
         if self.cap_neck is not None:
             ls, rs, top = self.cap_neck
-            w = d.capture_landmarks[i]
             if np.all(np.isfinite(w[[ls, rs, top]])):
-                mid, _ = cam.project((w[ls] + w[rs]) / 2)
+                mid = cam.project((w[ls] + w[rs]) / 2)[0]
                 if np.all(np.isfinite(mid)):
-                    cv2.line(img, _pt(mid), _pt(lm[top]), _BONE, th, cv2.LINE_AA, _SHIFT)
+                    segs.append(np.stack([_fix(mid), lm[top]]))
+        if segs:
+            cv2.polylines(img, segs, False, _BONE, th, cv2.LINE_AA, _SHIFT)
         rj = int(max(2.0, 3.5 * k) * _ONE)
-        for uv in lm:
-            if np.isfinite(uv[0]):
-                cv2.circle(img, _pt(uv), rj, _BONE, -1, cv2.LINE_AA, _SHIFT)
+        for p in lm[ok].tolist():
+            cv2.circle(img, p, rj, _BONE, -1, cv2.LINE_AA, _SHIFT)
         for li in self.cap_hands.values():
-            if np.isfinite(lm[li, 0]):
-                cv2.circle(img, _pt(lm[li]), int(max(4.0, 8 * k) * _ONE), _RING, max(1, int(round(2 * k))),
+            if ok[li]:
+                cv2.circle(img, tuple(lm[li].tolist()), int(max(4.0, 8 * k) * _ONE), _RING, max(1, int(round(2 * k))),
                            cv2.LINE_AA, _SHIFT)
+
+
+class _Path:
+    """A projected path ``(N, 2)`` pixels (NaN where it is missing or behind the camera), kept in cv2's
+    fixed point with its points' finiteness, so that a frame draws a piece of it without converting it."""
+
+    def __init__(self, uv: np.ndarray):
+        self.finite = np.isfinite(uv[:, 0]) & np.isfinite(uv[:, 1])
+        self.fixed = _fix(uv)
+        self._bad = np.concatenate([[0], np.cumsum(~self.finite)])  # missing points before each index
+
+    def draw(self, cv2, img, i0: int, i1: int, colour, thick: int, step: int = 1) -> None:
+        """Points ``i0:i1:step`` as a polyline, broken where points are missing."""
+        if i1 - i0 < 2:
+            return
+        if self._bad[i1] == self._bad[i0]:  # none missing (the usual case)
+            parts = [np.ascontiguousarray(self.fixed[i0:i1:step])]
+        else:
+            ok = self.finite[i0:i1:step]
+            pts = self.fixed[i0:i1:step]
+            runs = np.split(np.arange(len(ok)), np.flatnonzero(np.diff(ok.astype(np.int8))) + 1)
+            parts = [pts[r] for r in runs if ok[r[0]]]
+        parts = [p for p in parts if len(p) >= 2]
+        if parts:
+            cv2.polylines(img, parts, False, colour, thick, cv2.LINE_AA, _SHIFT)
 
 
 def _renderer(data: TrackData, settings: VideoConfig) -> _Renderer:
@@ -776,9 +807,10 @@ def _renderer(data: TrackData, settings: VideoConfig) -> _Renderer:
     return r
 
 
-def render_frame(data: TrackData, settings: VideoConfig, t: float) -> np.ndarray:
-    """The video's frame at capture time ``t``: ``(height, width, 3)`` uint8, BGR."""
-    return _renderer(data, settings).frame(float(t))
+def render_frame(data: TrackData, settings: VideoConfig, t: float, out: np.ndarray | None = None) -> np.ndarray:
+    """The video's frame at capture time ``t``: ``(height, width, 3)`` uint8, BGR (drawn into ``out``, such
+    an array, if given)."""
+    return _renderer(data, settings).frame(float(t), out)
 
 
 def render_video(folder: str | Path, settings: VideoConfig | None = None,
@@ -808,8 +840,9 @@ def render_video(folder: str | Path, settings: VideoConfig | None = None,
         try:
             with VideoWriters(tmps, settings.fps, (settings.width, settings.height)) as writers:
                 total = len(times)
+                buffer = np.empty_like(renderer.background)
                 for k, t in enumerate(times):
-                    writers.write(renderer.frame(float(t)))
+                    writers.write(renderer.frame(float(t), buffer))
                     if progress is not None and ((k + 1) % 10 == 0 or k + 1 == total):
                         progress(k + 1, total)
         except RuntimeError as exc:
