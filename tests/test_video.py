@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from dsmc_testutil import SAMPLES, dsmc
 from pipeline.canonical import load_npz_safe
 from pipeline.config import VideoConfig
 from pipeline.errors import ConfigError, InputError
+from pipeline.viz.encode import to_yuv420p
 from pipeline.viz.video import load_track, render_frame, render_video
 
 SMALL = VideoConfig(width=640, height=360)
@@ -60,6 +62,9 @@ def test_render_video_writes_both_readable_files(capture_folder):
         assert path.is_file() and path.stat().st_size > 10_000, (fmt, path.stat().st_size)
         frames, cap = _read_all(path)
         assert abs(len(frames) - n) <= 1, (fmt, len(frames), n)
+        with av.open(str(path)) as f:  # BT.601, limited range, as converted
+            cc = f.streams.video[0].codec_context
+            assert (cc.colorspace, cc.color_range) == (6, 1), fmt
         assert int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == SMALL.width
         assert int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)) == SMALL.height
         assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(SMALL.fps, abs=0.5)
@@ -149,3 +154,24 @@ def test_the_capture_panel_draws_a_skeletons_bones(capture_folder):
     changed = np.abs(a[cap].astype(int) - b[cap].astype(int)).max(axis=2) > 30
     assert changed.sum() > 300
     assert (np.abs(b[cap].astype(int) - np.array(_SKELETON)).max(axis=2) < 12).sum() > 100
+
+
+def test_the_yuv420p_conversion_is_swscales_with_each_chroma_sample_the_mean_of_its_pixels(capture_folder):
+    """A drawn frame (and a height whose chroma planes do not fill whole rows of the I420 layout) as
+    FFmpeg's swscale converts it, within 2 levels; one red pixel in a white 2×2 block moves its chroma a
+    quarter of the way (OpenCV's own I420 conversion takes the block's top-left pixel's)."""
+    data = load_track(capture_folder)
+    frame = render_frame(data, VideoConfig(), float(data.frame_times(VideoConfig())[5]))
+    for bgr in (frame, np.ascontiguousarray(frame[:182, :320])):
+        h = bgr.shape[0]
+        ours = to_yuv420p(bgr).astype(int)
+        ffmpeg = av.VideoFrame.from_ndarray(bgr, format="bgr24").reformat(format="yuv420p").to_ndarray().astype(int)
+        assert ours.shape == ffmpeg.shape == (h * 3 // 2, bgr.shape[1])
+        assert np.abs(ours - ffmpeg).max() <= 2
+        assert np.abs(ours[h:] - ffmpeg[h:]).mean() < 0.3
+    white = np.full((4, 4, 3), 255, np.uint8)
+    for y, x in ((2, 2), (3, 3)):
+        one = white.copy()
+        one[y, x] = (0, 0, 255)
+        v = to_yuv420p(one)[4 + 1:].reshape(2, 2)[1, 1]  # V of the bottom-right block
+        assert abs(int(v) - (128 + (240 - 128) / 4)) <= 2

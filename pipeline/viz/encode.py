@@ -6,7 +6,9 @@ no speed setting. PyAV's wheels bundle FFmpeg with both encoders; this module is
 importer of ``av``.
 
 Frames are ``(height, width, 3)`` uint8 BGR (OpenCV's drawing order), converted once to yuv420p (the pixel
-format every browser decodes) and given to every file's encoder.
+format every browser decodes; BT.601, limited range, and the files say so) and given to every file's
+encoder. The conversion is OpenCV's (:func:`to_yuv420p`): FFmpeg's swscale took 3 to 3.5 ms a 1280×720
+frame, OpenCV about 1.5.
 """
 
 from __future__ import annotations
@@ -19,13 +21,47 @@ import numpy as np
 
 FORMATS = {
     # container -> (FFmpeg muxer, encoder, its options, the codec's name for messages)
-    "mp4": ("mp4", "libx264", {"preset": "superfast", "crf": "23", "tune": "animation"}, "H.264"),
-    "webm": ("webm", "libvpx-vp9", {"deadline": "realtime", "cpu-used": "8", "row-mt": "1", "crf": "36", "b": "0"},
-             "VP9"),
+    "mp4": ("mp4", "libx264", {"preset": "superfast", "crf": "28", "threads": "1",
+                               "x264-params": "mbtree=1:rc-lookahead=20"}, "H.264"),
+    "webm": ("webm", "libvpx-vp9", {"deadline": "realtime", "cpu-used": "8", "tune-content": "screen", "crf": "44",
+                                    "b": "0", "threads": "1", "tile-columns": "0"}, "VP9"),
 }
-"""Per container its encoder and settings, both at a constant quality. On one core a 1280×720 drawing takes
-x264 ``superfast`` about 7 ms (``veryfast`` 15 ms) and VP9's realtime mode about 7 ms; flat-shaded drawings
-compress well at these qualities."""
+"""Per container its encoder and settings, both at a constant quality, one thread each (``dsmc run`` renders
+captures in parallel processes, one a core; an encoder's own threads only add work). On one core a
+1280×720 frame of the wave takes x264 about 4.5 ms and VP9 about 6 ms. x264's macroblock tree over a
+20-frame look-ahead (``superfast`` has neither) spends the bits where later frames refer to them: at the
+same PSNR a third fewer. VP9's realtime mode at ``cpu-used=8`` leaves faint remnants where a thin line
+was; its screen-content tuning leaves a third fewer for the same bits. The qualities keep the six bundled
+samples' videos at about 15 MB (they were 37 MB at x264 CRF 23 and VP9 CRF 36) with no loss visible
+at 1× (data/bench/NOTES.md, "The video encoders")."""
+
+# BT.601 (the matrix of OpenCV's and swscale's YUV), limited range, sRGB's (BT.709's) primaries and curve,
+# as FFmpeg's AVColorSpace, AVColorRange, AVColorPrimaries, AVColorTransferCharacteristic.
+_COLOUR = {"colorspace": 6, "color_range": 1, "color_primaries": 1, "color_trc": 1}
+
+# Full-range (JPEG) chroma, which OpenCV's YCrCb gives, to limited range: 128 + (c - 128) * 224 / 255.
+_CHROMA_LUT = np.clip(np.round(128 + (np.arange(256) - 128) * (224 / 255)), 0, 255).astype(np.uint8)
+
+
+def to_yuv420p(bgr: np.ndarray, out: np.ndarray | None = None, half: np.ndarray | None = None) -> np.ndarray:
+    """A ``(h, w, 3)`` uint8 BGR frame (w, h even) as yuv420p: ``(h * 3 // 2, w)`` uint8, the Y plane then
+    U then V (BT.601, limited range), into ``out`` if given (``half``: a ``(h // 2, w // 2, 3)`` uint8
+    scratch buffer). Each chroma sample is that of its 2×2 pixels' mean, as swscale's (within 2 levels):
+    OpenCV's own I420 conversion takes the top-left pixel's, which makes a thin coloured line's colour
+    crawl as it moves."""
+    import cv2
+
+    h, w = bgr.shape[:2]
+    out = np.empty((h * 3 // 2, w), np.uint8) if out is None else out
+    half = np.empty((h // 2, w // 2, 3), np.uint8) if half is None else half
+    cv2.cvtColor(bgr, cv2.COLOR_BGR2YUV_I420, dst=out)  # its Y plane; the chroma planes are replaced below
+    cv2.resize(bgr, (w // 2, h // 2), dst=half, interpolation=cv2.INTER_AREA)  # the 2x2 means
+    cv2.cvtColor(half, cv2.COLOR_BGR2YCrCb, dst=half)
+    cv2.LUT(half, _CHROMA_LUT, dst=half)
+    flat, n = out.reshape(-1), (h // 2) * (w // 2)  # the chroma planes follow each other after the Y plane
+    cv2.extractChannel(half, 2, dst=flat[h * w:h * w + n].reshape(h // 2, w // 2))  # Cb: U
+    cv2.extractChannel(half, 1, dst=flat[h * w + n:].reshape(h // 2, w // 2))  # Cr: V
+    return out
 
 
 class VideoWriters:
@@ -49,6 +85,8 @@ class VideoWriters:
         if width % 2 or height % 2:
             raise ValueError(f"video size must be even for yuv420p, got {width}x{height}")
         self._size = (height, width)
+        self._yuv = np.empty((height * 3 // 2, width), np.uint8)
+        self._half = np.empty((height // 2, width // 2, 3), np.uint8)
         self._files: list[tuple[object, object]] = []
         self.frames = 0
         try:
@@ -64,6 +102,8 @@ class VideoWriters:
                 except (av.error.FFmpegError, ValueError) as exc:
                     raise RuntimeError(f"FFmpeg cannot open its {name} encoder ({codec}) for video.{fmt}: {exc}") from exc
                 stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+                for key, value in _COLOUR.items():
+                    setattr(stream.codec_context, key, value)
                 stream.options = dict(options)
                 self._files[-1] = (container, stream)
         except Exception:
@@ -76,7 +116,7 @@ class VideoWriters:
 
         if bgr.shape[:2] != self._size:
             raise ValueError(f"frame is {bgr.shape[1]}x{bgr.shape[0]}, the video {self._size[1]}x{self._size[0]}")
-        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(bgr), format="bgr24").reformat(format="yuv420p")
+        frame = av.VideoFrame.from_ndarray(to_yuv420p(bgr, self._yuv, self._half), format="yuv420p")
         for container, stream in self._files:
             for packet in stream.encode(frame):
                 container.mux(packet)

@@ -1,8 +1,8 @@
 """The per-capture video: the simulated character beside the captured figure, drawn from ``track.npz``.
 
 Everything is drawn from the stored arrays (no DART, no simulation), so ``dsmc report`` can draw it
-again later. This is the only module of the project that imports ``cv2`` (for drawing; the frames are
-encoded by :mod:`pipeline.viz.encode`).
+again later. It draws with ``cv2``, which only :mod:`pipeline.viz.encode` (converting the frames to
+yuv420p and encoding them) imports besides.
 
 A frame (``settings.width`` x ``settings.height``, BGR) holds:
 
