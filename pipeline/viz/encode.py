@@ -28,15 +28,16 @@ FORMATS = {
 }
 """Per container its encoder and settings, both at a constant quality, one thread each (``dsmc run`` renders
 captures in parallel processes, one a core; an encoder's own threads only add work). On one core a
-1280×720 frame of the wave takes x264 about 4.5 ms and VP9 about 6 ms. x264's macroblock tree over a
+1280×720 frame of the wave takes x264 about 4.5 ms and VP9 about 6 ms alone, some 2 ms more each between
+drawings (and 3.8 and 3.5 ms for a frame that did not change). x264's macroblock tree over a
 20-frame look-ahead (``superfast`` has neither) spends the bits where later frames refer to them: at the
 same PSNR a third fewer. VP9's realtime mode at ``cpu-used=8`` leaves faint remnants where a thin line
 was; its screen-content tuning leaves a third fewer for the same bits. The qualities keep the six bundled
 samples' videos at about 15 MB (they were 37 MB at x264 CRF 23 and VP9 CRF 36) with no loss visible
-at 1× (data/bench/NOTES.md, "The video encoders")."""
+at 1× (data/bench/NOTES.md, "The video's cost and bit rates")."""
 
-# BT.601 (the matrix of OpenCV's and swscale's YUV), limited range, sRGB's (BT.709's) primaries and curve,
-# as FFmpeg's AVColorSpace, AVColorRange, AVColorPrimaries, AVColorTransferCharacteristic.
+# BT.601 (the matrix of OpenCV's and swscale's YUV), limited range, BT.709's primaries (sRGB's, which the
+# drawing is in) and transfer curve: FFmpeg's AVColorSpace, AVColorRange, AVColorPrimaries, AVColorTransferCharacteristic.
 _COLOUR = {"colorspace": 6, "color_range": 1, "color_primaries": 1, "color_trc": 1}
 
 # Full-range (JPEG) chroma, which OpenCV's YCrCb gives, to limited range: 128 + (c - 128) * 224 / 255.
