@@ -242,10 +242,6 @@ def _pt(uv: np.ndarray) -> tuple[int, int]:
     return int(round(float(uv[0]) * _ONE)), int(round(float(uv[1]) * _ONE))
 
 
-def _scale(bgr: tuple[float, ...], k: float) -> tuple[int, int, int]:
-    return tuple(int(min(255.0, max(0.0, c * k))) for c in bgr)  # type: ignore[return-value]
-
-
 def _mix(a: tuple[int, ...], b: tuple[int, ...], t: float) -> tuple[int, int, int]:
     return tuple(int(round(x + (y - x) * t)) for x, y in zip(a, b, strict=True))  # type: ignore[return-value]
 
