@@ -130,21 +130,32 @@ def load_npz_safe(path: str | Path) -> dict[str, np.ndarray]:
 _BLOCK = 1 << 20
 
 
+def read_npy_header(fh: BinaryIO) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """An ``.npy`` stream's header, read up to its data: ``(shape, fortran order, dtype)``; ValueError for
+    a version other than 1.0 or 2.0 or a dtype that holds Python objects (it would need pickle). Nothing is
+    allocated: the caller checks the declared shape against the bytes the stream holds."""
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+    else:
+        raise ValueError(f".npy version {version} is not supported")
+    if dtype.hasobject:
+        raise ValueError(f"dtype {dtype} holds Python objects (it would need pickle)")
+    return shape, fortran, dtype
+
+
 def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> np.ndarray:
     """One ``.npy`` member as a read-only array (see :func:`load_npz_safe`)."""
     if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
         raise SchemaError(path, f"member {info.filename} is compressed with method {info.compress_type}, "
                                 "not deflate")
     with zf.open(info) as fh:
-        version = np.lib.format.read_magic(fh)
-        if version == (1, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
-        elif version == (2, 0):
-            shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
-        else:
-            raise SchemaError(path, f"member {info.filename} is .npy version {version}")
-        if dtype.hasobject:
-            raise SchemaError(path, f"member {info.filename} holds Python objects (it would need pickle)")
+        try:
+            shape, fortran, dtype = read_npy_header(fh)
+        except ValueError as exc:
+            raise SchemaError(path, f"member {info.filename}: {exc}") from None
         size = math.prod(shape) * dtype.itemsize
         if fh.tell() + size != info.file_size:
             raise SchemaError(path, f"member {info.filename}: its header's {shape} {dtype} is not the "

@@ -12,7 +12,15 @@ from typing import BinaryIO
 import numpy as np
 from mcap.records import Channel, Schema
 
-from pipeline.canonical import CAPTURE_SCHEMA, CAPTURE_SCHEMA_VERSION, Capture, Skeleton, Source, write_atomic
+from pipeline.canonical import (
+    CAPTURE_SCHEMA,
+    CAPTURE_SCHEMA_VERSION,
+    Capture,
+    Skeleton,
+    Source,
+    read_npy_header,
+    write_atomic,
+)
 from pipeline.config import IngestConfig
 from pipeline.errors import CaptureFormatError, SchemaError, one_line
 from pipeline.formats.mcapfile.decoders import number
@@ -210,14 +218,8 @@ def is_frame_channel(channel: Channel, schema: Schema | None) -> bool:
 def _load_npy(blob: bytes) -> np.ndarray:
     """An ``.npy`` attachment, its declared shape checked against its bytes before anything is allocated."""
     f = io.BytesIO(blob)
-    version = np.lib.format.read_magic(f)
-    if version == (1, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-    elif version == (2, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-    else:
-        raise ValueError(f"npy format version {version} is not supported")
-    if dtype.hasobject or dtype.kind not in "biuf":
+    shape, fortran, dtype = read_npy_header(f)
+    if dtype.kind not in "biuf":
         raise ValueError(f"npy dtype {dtype} is not numeric")
     count = math.prod(shape)
     if count * dtype.itemsize != len(blob) - f.tell():
