@@ -99,7 +99,7 @@ def run_job(job: Job) -> dict[str, Any]:
         m["seconds"] = seconds
         return m
     if not reason:
-        if code is None or code == _LOST:
+        if code == _LOST:
             reason = "its worker server ended before the capture did"
         else:
             reason = f"crashed ({signal.Signals(-code).name})" if code < 0 else f"worker exited with status {code}"
@@ -419,7 +419,7 @@ def run_batch(
     # The longest captures first (their tracking time is about proportional to their duration, to
     # run.max_duration_s): the last capture to start is then a short one, and the workers end together.
     limit = cfg.run.max_duration_s if cfg.run.max_duration_s is not None else math.inf
-    todo.sort(key=lambda item: -min(durations.get(Path(files[item[0]][0]), 0.0), limit))
+    todo.sort(key=lambda item: -min(durations.get(files[item[0]][0], 0.0), limit))
     bar = _Bar(len(files), len(rows), progress)
 
     def finished(i: int, m: dict[str, Any]) -> None:

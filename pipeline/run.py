@@ -377,6 +377,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
 
     render_capture(folder, cfg.video, record=record, timings=timings)
     applicable = applicable_channels(ch)
+    retargeted = rt.to_json()
     out = {
         "capture": name,
         "file": str(path),
@@ -390,12 +391,12 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
         "arm_length_m": {s: lengths[s] for s in plans},
         "results": results,
         "capture_movement": capture_movement,
-        "retarget": rt.to_json(),
+        "retarget": retargeted,
         "subsample": sub_stats,
         "landmarks": table.to_json(),
         "channels_applicable": applicable,
         "warnings": (list(ch.warnings) + list(capture.warnings) + list(table.warnings) + rt.warnings
-                     + _not_applicable(ch, applicable, rt.to_json().get("channels", {}))),
+                     + _not_applicable(ch, applicable, retargeted.get("channels", {}))),
         "simulation": {
             m: {"status": r.status, "error": r.error, "steps": r.steps, "seconds": r.seconds,
                 "real_time_factor": (r.steps * ch.dt) / r.seconds if r.seconds > 0 else None,

@@ -221,8 +221,8 @@ def track(
     pen_pair = [""] * n_rec
     body_times = np.empty(n_body)
     poses = np.empty((n_body, len(ch.body_names), 7))
-    # The bodies' transforms as DART gives them, turned into poses a block at a time (one conversion of
-    # a block's rotations instead of one per recorded instant: a tenth of the follower's time at 30 Hz).
+    # The bodies' transforms as DART gives them, turned into poses a block at a time: one scipy conversion
+    # per block instead of one per recorded instant (0.29 s of the wave's two runs, under the profiler).
     transforms = np.empty((min(n_body, POSE_BLOCK), len(ch.body_names), 4, 4))
     arms = {s: ArmRecord(s, task.records) for s, task in tasks.items()}
     if not planned:
