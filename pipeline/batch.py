@@ -229,7 +229,7 @@ class _Servers:
         self._lock = threading.Lock()
         self._idle: dict[tuple[str, str, str | None], list[_Server]] = {}
 
-    def start(self, job: Job, job_file: Path) -> _Lease:
+    def start(self, job: Job, job_file: Path) -> _Lease | _Spawned:
         import hashlib
 
         key = (job.config, hashlib.sha256(Path(job.config).read_bytes()).hexdigest(), job.models)
@@ -240,9 +240,12 @@ class _Servers:
         if server is not None and server.alive() and server.start(job_file):
             return _Lease(self, key, server)
         server = _Server(job.config, job.models)
-        lease = _Lease(self, key, server)
-        lease.lost = not server.start(job_file)
-        return lease
+        if server.start(job_file):
+            return _Lease(self, key, server)
+        # A fresh server that cannot start (its warm-up failed or hung): this capture's child starts afresh,
+        # so it runs, or fails with its own error, as it would without servers.
+        server.close()
+        return _Spawned(job_file)
 
     def give_back(self, key: tuple[str, str, str | None], server: _Server) -> None:
         with self._lock:

@@ -20,6 +20,8 @@ Every child starts from the same warm state: the server itself never runs a capt
 leave anything behind for the next.
 
 Exit status: 0 when the capture's ``metrics.json`` was written (whatever its status), 1 otherwise.
+A server whose warm-up fails says so in one line and exits with status 2; the batch then starts each
+capture afresh, which reports the error as its own.
 """
 
 from __future__ import annotations
@@ -67,8 +69,14 @@ def serve(config: str, models: str | None) -> int:
     from pipeline.config import load_config
     from pipeline.run import _Stages, warm_up
 
-    st = _Stages(load_config(config), models)
-    warm_up(st)
+    try:
+        st = _Stages(load_config(config), models)
+        warm_up(st)
+    except Exception as exc:  # noqa: BLE001 - the batch starts the capture afresh, which reports it
+        # One line, not a traceback: the capture's own child meets the same error and reports it properly.
+        print(f"dsmc worker server: warm-up failed ({type(exc).__name__}: {exc}); starting captures afresh",
+              file=sys.stderr)
+        return 2
     protocol = os.fdopen(os.dup(1), "w", buffering=1)
     # What a capture prints must never reach the protocol: fd 1 is /dev/null from here on.
     devnull = os.open(os.devnull, os.O_RDWR)

@@ -158,6 +158,28 @@ def test_batch_usage_errors(inputs, tmp_path):
         assert proc.returncode == 2 and key in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_a_server_that_cannot_warm_up_leaves_the_capture_its_own_error(sequential, capfd):
+    """A warm server whose warm-up fails (here: its models folder is a file) says so in one line, and the
+    capture starts afresh and fails with its own error: no traceback reaches the batch's output."""
+    from pipeline import batch
+
+    fields = json.loads((sequential / ".dsmc" / "still.job.json").read_text())
+    not_a_dir = sequential.parent / "models-is-a-file"
+    not_a_dir.write_text("x")
+    keep = ("input", "name", "config", "debug", "subject")
+    work = sequential.parent / "cold-work"  # its own job files: the module's batch keeps its own
+    work.mkdir()
+    job = batch.Job(**{k: fields[k] for k in keep}, models=str(not_a_dir), out_dir=str(sequential.parent / "cold"),
+                    time_limit_factor=10.0, time_limit_base_s=60.0, workdir=str(work))
+    try:
+        m = batch.run_job(job)
+    finally:
+        batch._SERVERS.close()
+    assert m["status"] == "failed" and "models-is-a-file" in m["error"], m
+    err = capfd.readouterr().err
+    assert "Traceback" not in err and "warm-up failed" in err
+
+
 def test_a_warm_server_outlives_a_capture_killed_on_its_time_limit(sequential):
     """The batch's warm server forks each capture: one killed on its time limit fails alone, and the next
     capture runs on the same server, with the same results as the batch's own."""
