@@ -14,7 +14,7 @@ import pytest
 from dsmc_testutil import ROOT, SAMPLES, corrupt_deflate, cut_member_short, dsmc
 
 from pipeline import learn
-from pipeline.canonical import TRACK_SCHEMA_VERSION, load_npz_safe
+from pipeline.canonical import TRACK_SCHEMA_VERSION, load_npz_safe, unpack_steps
 from pipeline.config import LearnConfig
 from pipeline.errors import InputError, SchemaError
 from pipeline.grnn import GRNNRegressor
@@ -72,8 +72,10 @@ def _caller(key, value):
 
 
 def _array(name, fn):
+    """``fn`` applied to a member's values (a packed member's unpacked, then stored as they come)."""
     def change(arrays, meta):
-        arrays[name] = fn(arrays[name])
+        how = meta.get("packed", {}).pop(name, None)
+        arrays[name] = fn(arrays[name] if how is None else unpack_steps(arrays[name], **how))
     return change
 
 
@@ -206,6 +208,19 @@ def _drop(name):
     return change
 
 
+def _member(name, fn):
+    """``fn`` applied to a member as stored."""
+    def change(arrays, meta):
+        arrays[name] = fn(arrays[name])
+    return change
+
+
+def _packed(name, key, value):
+    def change(arrays, meta):
+        meta["packed"][name][key] = value
+    return change
+
+
 def _nan_points(p):
     p = p.copy()
     p[1, 0] = np.nan
@@ -231,12 +246,19 @@ TRACK_TAMPERS = {
     "segments huge": lambda p: _rewrite(p, _set("segments", {"right": 10**9})),
     "segments a string": lambda p: _rewrite(p, _set("segments", "right")),
     "bad dof index": lambda p: _rewrite(p, _set("arm_dofs", {"right": [999]})),
+    "packed a list": lambda p: _rewrite(p, _set("packed", [])),
+    "packed shape": lambda p: _rewrite(p, _packed("dsmc/q", "shape", [3, 999])),
+    "packed step": lambda p: _rewrite(p, _packed("dsmc/q", "step", -1.0)),
+    "packed order": lambda p: _rewrite(p, _packed("dsmc/body_poses", "order", 9)),
+    "packed planes cut": lambda p: _rewrite(p, _member("dsmc/tau", lambda a: a[:, :, :-1])),
+    "packed planes float": lambda p: _rewrite(p, _member("dsmc/end_right", lambda a: a.astype(np.float32))),
 }
 # What the video reader (which draws bodies, not plots) also refuses.
 VIDEO_TOO = {"truncated", "bit flip", "not a zip", "meta not JSON", "meta a list", "schema version", "other schema",
              "corrupt deflate", "member cut short",
              "missing array", "flat points", "short end path", "string array", "methods a list", "segments huge",
-             "segments a string"}
+             "segments a string", "packed a list", "packed shape", "packed step", "packed order", "packed planes cut",
+             "packed planes float"}
 
 
 @pytest.mark.parametrize("how", sorted(TRACK_TAMPERS) + ["NaN points", "pickled"])
@@ -258,8 +280,8 @@ def test_a_tampered_track_npz_is_a_clean_input_error(how, run_dir, tmp_path):
         plot_capture(folder)
     assert e.value.where == str(folder) and e.value.reason.startswith("track.npz") and "\n" not in str(e.value)
     if how == "schema version":
-        assert e.value.reason.endswith(f"this code reads {TRACK_SCHEMA_VERSION}: an earlier release wrote it; "
-                                       "dsmc run makes it again)")
+        assert e.value.reason.endswith(f"this code reads 2 and {TRACK_SCHEMA_VERSION}: an earlier release wrote "
+                                       "it; dsmc run makes it again)")
     if how in VIDEO_TOO or how == "pickled":
         with pytest.raises(InputError) as e:
             load_track(folder)

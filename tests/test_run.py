@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from dsmc_testutil import SAMPLES, dsmc
 
-from pipeline.canonical import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, load_npz_safe, read_meta
+from pipeline.canonical import TRACK_SCHEMA, TRACK_SCHEMA_VERSION, TrackRecord, load_npz_safe, read_meta
 from pipeline.export.foxglove import read_track_mcap_summary
 from pipeline.viz.plots import PLOT_FILES
 
@@ -112,8 +112,9 @@ def test_run_manifest_and_artefacts(batch):
     arrays = load_npz_safe(folder / "track.npz")
     meta = read_meta(arrays, folder / "track.npz", TRACK_SCHEMA, TRACK_SCHEMA_VERSION)
     assert set(meta["methods"]) == {"dsmc", "jacobian"}
-    q = arrays["dsmc/q"]
+    q = TrackRecord.load(folder).methods["dsmc"].q
     assert q.shape[1] == len(meta["methods"]["dsmc"]["dof_names"]) and np.isfinite(q).all()
+    assert arrays["dsmc/q"].dtype == np.uint8 and meta["packed"]["dsmc/q"]["shape"] == list(q.shape)
     summary = read_track_mcap_summary(folder / "track.mcap")
     assert summary["schemas"]["/tf"] == "foxglove.FrameTransforms"
     assert summary["schemas"]["/paths"] == "foxglove.SceneUpdate"

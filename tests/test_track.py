@@ -328,41 +328,89 @@ def test_track_npz_carries_the_penetration_and_reads_records_without_it(tmp_path
         dc.replace(rec, methods={"dsmc": dc.replace(m, penetration_pair=pairs[:2])}).save(tmp_path / "bad.npz")
 
 
-def test_track_npz_keeps_times_as_float64_and_values_as_float32_where_they_fit(tmp_path):
-    """What track.npz stores: times exactly; joint states, poses and points rounded to float32 (6e-8
-    relative), except an array with a value beyond float32's range (a diverged simulation's torques);
-    the record loads back as float64."""
+def test_track_npz_keeps_times_exactly_and_values_to_their_steps(tmp_path):
+    """What track.npz stores: times exactly; joint states, poses and points as whole multiples of their
+    steps (within half a step, and exactly those multiples back), as plain uint8 arrays np.load reads;
+    an array with a gap's NaN as float32 and one beyond float32's range (a diverged simulation's torques)
+    as float64; quaternions kept on one hemisphere. The record loads back as float64."""
     import zipfile
 
     from pipeline.canonical import CaptureFigure, MethodTrack, TrackRecord, load_npz_safe
+    from pipeline.canonical.tracking import ANGLE_STEP, LENGTH_STEP, QUATERNION_STEP
 
     rng = np.random.default_rng(3)
     S, sides = 40, ("left", "right")
     t = 1000.0 + np.arange(S) / 200.0 + 1e-9  # float32 would put these on a 61 µs grid
-    poses = np.concatenate([rng.normal(size=(S, 2, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (S, 2, 1))], axis=-1)
-    q, tau = rng.normal(size=(S, 3)), rng.normal(size=(S, 3))
+    quat = rng.normal(size=(S, 2, 4))
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    poses = np.concatenate([rng.normal(size=(S, 2, 3)), quat], axis=-1)
+    q, tau = np.cumsum(rng.normal(size=(S, 3)), axis=0), rng.normal(size=(S, 3))
     tau[5, 1] = 1e39
     m = MethodTrack("failed", "diverged", ("torso", "hand"), ("a", "b", "c"), t, q, tau,
                     {s: rng.normal(size=(S, 3)) for s in sides}, t[::4].copy(), poses[::4])
     segs = {s: [(t.copy(), rng.normal(size=(S, 3)))] for s in sides}
-    fig = CaptureFigure(t, rng.normal(size=(S, 2, 3)), rng.normal(size=(S, 1, 3)), ("p", "r"), ("l",), (), 200.0)
+    points = rng.normal(size=(S, 2, 3))
+    points[7, 1] = np.nan
+    fig = CaptureFigure(t, points, rng.normal(size=(S, 1, 3)), ("p", "r"), ("l",), (), 200.0)
     rec = TrackRecord("c", "default", {"dsmc": m}, segs, segs, fig, {s: 0.6 for s in sides},
                       {s: [0.0, 0.0, 1.4] for s in sides}, {s: [0] for s in sides}, {s: [10.0] for s in sides})
     path = rec.save(tmp_path / "track.npz")
     with zipfile.ZipFile(path) as zf:
         assert {i.compress_type for i in zf.infolist()} == {zipfile.ZIP_DEFLATED}
     stored = load_npz_safe(path)
+    with np.load(path, allow_pickle=False) as z:  # plain arrays, as numpy reads them
+        assert all(np.array_equal(z[k], stored[k], equal_nan=z[k].dtype.kind == "f") for k in z.files)
     dtypes = {k: a.dtype for k, a in stored.items() if k != "meta"}
     times = {"dsmc/times", "dsmc/body_times", "capture/time", "captured/left/0/times", "captured/right/0/times",
              "targets/left/0/times", "targets/right/0/times"}
     assert {k for k, d in dtypes.items() if d == np.float64} == times | {"dsmc/tau"}
-    assert {k for k, d in dtypes.items() if d == np.float32} == set(dtypes) - times - {"dsmc/tau"}
+    assert {k for k, d in dtypes.items() if d == np.float32} == {"capture/points"}
+    assert {k for k, d in dtypes.items() if d == np.uint8} == set(dtypes) - times - {"dsmc/tau", "capture/points"}
     back = TrackRecord.load(tmp_path)
     b = back.methods["dsmc"]
     assert b.times.dtype == b.q.dtype == np.float64 and np.array_equal(b.times, t) and np.array_equal(b.tau, tau)
-    np.testing.assert_array_equal(b.q, q.astype(np.float32))
-    np.testing.assert_allclose(b.body_poses, poses[::4], rtol=6e-8, atol=0)
-    np.testing.assert_array_equal(back.figure.points, fig.points.astype(np.float32))
+    np.testing.assert_array_equal(b.q, np.rint(q / ANGLE_STEP) * ANGLE_STEP)
+    assert np.abs(b.q - q).max() <= ANGLE_STEP / 2
+    np.testing.assert_allclose(b.body_poses[..., :3], poses[::4, :, :3], rtol=0, atol=LENGTH_STEP / 2)
+    qb, qa = b.body_poses[..., 3:], poses[::4, :, 3:]
+    assert (np.sum(qb[1:] * qb[:-1], axis=-1) >= 0).all()  # one hemisphere from sample to sample
+    sign = np.sign(np.sum(qb * qa, axis=-1))[..., None]
+    assert np.abs(qb - sign * qa).max() <= QUATERNION_STEP / 2
+    np.testing.assert_array_equal(back.figure.points, points.astype(np.float32))
+    np.testing.assert_allclose(back.figure.landmarks, fig.landmarks, rtol=0, atol=LENGTH_STEP / 2)
+
+
+def test_track_npz_of_schema_2_reads_as_it_was_written(tmp_path):
+    """A track.npz of the release before (schema 2: float32 members, nothing packed) still loads, its values
+    as they were stored."""
+    import json
+
+    from pipeline.canonical import CaptureFigure, MethodTrack, TrackRecord, load_npz_safe
+    from pipeline.canonical.files import save_npz_atomic, unpack_steps
+
+    rng = np.random.default_rng(4)
+    S = 12
+    t = np.arange(S) / 200.0
+    poses = np.tile(np.array([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0]), (S, 1, 1))
+    m = MethodTrack("ok", "", ("torso",), ("a", "b"), t, rng.normal(size=(S, 2)), rng.normal(size=(S, 2)),
+                    {"right": rng.normal(size=(S, 3))}, t.copy(), poses)
+    segs = {"right": [(t.copy(), rng.normal(size=(S, 3)))]}
+    fig = CaptureFigure(t, rng.normal(size=(S, 1, 3)), rng.normal(size=(S, 1, 3)), ("p",), ("l",), (), 200.0)
+    rec = TrackRecord("c", "default", {"dsmc": m}, segs, segs, fig, {"right": 0.6}, {"right": [0.0, 0.0, 1.4]},
+                      {"right": [0]}, {"right": [10.0]})
+    rec.save(tmp_path / "track.npz")
+    arrays = dict(load_npz_safe(tmp_path / "track.npz"))
+    meta = json.loads(bytes(arrays["meta"]).decode())
+    old = {k: (unpack_steps(a, **meta["packed"][k]) + rng.normal(size=meta["packed"][k]["shape"]) * 1e-3
+               ).astype(np.float32) if k in meta["packed"] else a for k, a in arrays.items()}
+    del meta["packed"]
+    meta["schema_version"] = 2
+    old["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    save_npz_atomic(tmp_path / "v2" / "track.npz", old)
+    back = TrackRecord.load(tmp_path / "v2")
+    np.testing.assert_array_equal(back.methods["dsmc"].q, old["dsmc/q"])
+    np.testing.assert_array_equal(back.methods["dsmc"].body_poses, old["dsmc/body_poses"])
+    np.testing.assert_array_equal(back.figure.points, old["capture/points"])
 
 
 def test_saturated_torques_give_the_free_joints_their_accelerations(default):

@@ -18,8 +18,10 @@ from pipeline.canonical import (
     Skeleton,
     Source,
     load_npz_safe,
+    pack_steps,
     save_npz_atomic,
     unique_names,
+    unpack_steps,
 )
 from pipeline.errors import SchemaError
 
@@ -200,3 +202,33 @@ def test_unique_names():
     names, notes = unique_names(["A", "A", "", "B", "A_2", " "])
     assert len(set(names)) == 6 and names[0] == "A" and names[4] == "A_2"
     assert len(notes) == 3
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1.0, 300.0, 1e5])
+def test_packed_steps_give_back_the_rounded_values_exactly(scale):
+    """pack_steps / unpack_steps: every order, every byte width (the scale sets how large the differences
+    are), negative values too: exactly the nearest multiples of the step, per last-axis entry where asked."""
+    rng = np.random.default_rng(5)
+    x = np.cumsum(rng.normal(size=(200, 3, 2)), axis=0) * scale
+    for order in range(4):
+        for step in (1e-7, [1e-7, 1e-8]):
+            planes = pack_steps(x, step, order)
+            assert planes.dtype == np.uint8 and planes.shape[1:] == (6, 200) and planes.shape[0] in (1, 2, 4, 8)
+            back = unpack_steps(planes, list(x.shape), step if isinstance(step, float) else list(step), order)
+            steps = np.asarray(step, dtype=np.float64)
+            np.testing.assert_array_equal(back, np.rint(x / steps) * steps)
+    widths = {pack_steps(x, 1e-7, 2).shape[0] for x in (np.zeros((5, 1)), np.full((5, 1), 3e-5), np.full((5, 1), 1e-2),
+                                                         np.full((5, 1), 1e2), np.array([[0.0], [4e8]]))}
+    assert widths == {1, 2, 4, 8}
+
+
+def test_packed_steps_refuse_what_they_cannot_hold():
+    assert pack_steps(np.array([0.0, np.nan]), 1e-7) is None and pack_steps(np.array([0.0, 1e12]), 1e-7) is None
+    assert pack_steps(np.zeros(0), 1e-7) is None
+    planes = pack_steps(np.arange(12.0).reshape(4, 3), 1e-7)
+    for args, match in (((planes, [4, 4], 1e-7, 2), "do not hold"), ((planes, [4, 3], 0.0, 2), "step"),
+                        ((planes, [4, 3], 1e-7, 5), "order"), ((planes, "4x3", 1e-7, 2), "shape"),
+                        ((planes.astype(np.int16), [4, 3], 1e-7, 2), "do not hold"),
+                        ((planes, [4, 3], [1e-7, 1e-7], 2), "step")):
+        with pytest.raises(ValueError, match=match):
+            unpack_steps(*args)

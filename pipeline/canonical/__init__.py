@@ -52,11 +52,13 @@ from pipeline.canonical.files import (
     MAX_NPZ_BYTES,
     finite_json,
     load_npz_safe,
+    pack_steps,
     read_meta,
     read_npy_header,
     readonly,
     save_npz_atomic,
     to_float32,
+    unpack_steps,
     write_atomic,
     write_bytes_atomic,
 )
@@ -77,6 +79,6 @@ __all__ = [
     "LANDMARKS", "PELVIS", "THORAX", "MAX_NPZ_BYTES", "METHOD_NAME",
     "RESERVED_SOURCES", "SIDES", "TORSO", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION", "ArmChannels", "BodyChannels", "FINGERS", "FINGER_JOINTS", "FINGER_POINTS", "FingerChannels", "FingerPoints", "GLOVE",
     "BodyTree", "Capture", "CaptureFigure", "LandmarkTable", "MethodTrack", "Segments", "Skeleton", "Source",
-    "TrackRecord", "finite_json", "load_npz_safe", "read_meta", "read_npy_header", "readonly", "save_npz_atomic", "to_float32", "unique_names",
+    "TrackRecord", "finite_json", "load_npz_safe", "pack_steps", "read_meta", "read_npy_header", "readonly", "save_npz_atomic", "to_float32", "unique_names", "unpack_steps",
     "write_atomic", "write_bytes_atomic",
 ]

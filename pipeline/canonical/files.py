@@ -8,7 +8,7 @@ import os
 import tempfile
 import zipfile
 import zlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -36,6 +36,61 @@ def to_float32(a: Any) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
     finite = a[np.isfinite(a)]
     return a if finite.size and np.abs(finite).max() > _F32_MAX else a.astype(np.float32)
+
+
+#: Largest integer a fixed-step code may hold: beyond 2**52 steps, float64 no longer holds every multiple.
+_MAX_STEPS = float(1 << 52)
+
+
+def pack_steps(a: Any, step: float | Sequence[float], order: int = 2) -> np.ndarray | None:
+    """``a`` ``(N, ...)`` (N samples in time order) as whole multiples of ``step`` (one number, or one per
+    entry of the last axis: a pose's position and quaternion), differenced ``order`` times
+    along the samples, as ``(nbytes, M, N)`` uint8 byte planes (M the values per sample); None where a value is
+    not finite or lies beyond 2**52 steps (the caller then stores the values themselves).
+
+    The rounding (at most ``step / 2``) is the only loss: the integers are exact, so :func:`unpack_steps`
+    gives back exactly ``k * step``. Smooth signals at a high rate have small differences of second order,
+    and deflate packs small integers best with each one zigzagged (the sign in its lowest bit, so that
+    -1 is 1, not 0xFF..) and with the same byte of every value side by side, each value's own column of
+    samples contiguous: 31% smaller than deflated int32 differences, 47% smaller than float32 on a
+    simulation's joint positions (``data/bench/NOTES.md``).
+    """
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim == 0 or not len(a):
+        return None
+    k = a / np.asarray(step, dtype=np.float64)
+    if not np.isfinite(k).all() or np.abs(k).max(initial=0.0) > _MAX_STEPS:
+        return None
+    d = np.rint(k).astype(np.int64).reshape(len(a), -1).T  # (M, N): each value's samples contiguous
+    for _ in range(order):
+        d = np.diff(d, axis=1, prepend=0)
+    z = ((d << 1) ^ (d >> 63)).view(np.uint64)
+    top = int(z.max(initial=0))
+    nbytes = next(n for n in (1, 2, 4, 8) if top < 1 << (8 * n))
+    z = np.ascontiguousarray(z.astype(f"<u{nbytes}"))
+    return np.ascontiguousarray(np.moveaxis(z.view(np.uint8).reshape(*z.shape, nbytes), -1, 0))
+
+
+def unpack_steps(planes: np.ndarray, shape: Any, step: Any, order: Any) -> np.ndarray:
+    """The float64 array of shape ``shape`` that :func:`pack_steps` packed into ``planes`` at ``step`` and
+    ``order``: ``k * step`` exactly. ValueError where the planes or the parameters cannot be that."""
+    if not (isinstance(shape, list) and shape and all(isinstance(n, int) and n >= 0 for n in shape)):
+        raise ValueError(f"shape {shape!r} is not a list of sizes")
+    steps = step if isinstance(step, list) and len(step) == shape[-1] else [step]
+    if not all(isinstance(x, float) and math.isfinite(x) and x > 0 for x in steps):
+        raise ValueError(f"step {step!r} is not a positive number (or one per entry of the last axis)")
+    if not (isinstance(order, int) and 0 <= order <= 3):
+        raise ValueError(f"order {order!r} is not 0 to 3")
+    n, m = shape[0], math.prod(shape[1:])
+    if planes.dtype != np.uint8 or planes.ndim != 3 or planes.shape[0] not in (1, 2, 4, 8) or planes.shape[1:] != (m, n):
+        raise ValueError(f"{planes.dtype} planes of shape {planes.shape} do not hold {shape} values")
+    if n * m > MAX_NPZ_BYTES // 8:  # the float64 values, against a small deflated member that declares huge planes
+        raise ValueError(f"{shape} values are more than this code reads")
+    z = np.ascontiguousarray(np.moveaxis(planes, 0, -1)).view(f"<u{planes.shape[0]}")[..., 0].astype(np.uint64)
+    d = (z >> np.uint64(1)).view(np.int64) ^ -(z & np.uint64(1)).view(np.int64)
+    for _ in range(order):
+        d = np.cumsum(d, axis=1)
+    return (d.T.reshape(shape) * np.asarray(steps, dtype=np.float64))
 
 
 def _read_umask() -> int:
@@ -173,9 +228,10 @@ def _read_member(zf: zipfile.ZipFile, info: zipfile.ZipInfo, path: Path) -> np.n
 
 
 def read_meta(arrays: Mapping[str, np.ndarray], path: str | Path, schema: str, version: int,
-              older: str = "") -> dict[str, Any]:
-    """The JSON header of an artefact's ``meta`` member, checked to be ``schema`` at ``version``;
-    ``older``: what to do about a file of an earlier version (said in the error)."""
+              older: str = "", also: Sequence[int] = ()) -> dict[str, Any]:
+    """The JSON header of an artefact's ``meta`` member, checked to be ``schema`` at ``version`` (or at one
+    of the earlier versions ``also``, which the caller still reads); ``older``: what to do about a file of
+    an earlier version that it does not (said in the error)."""
     if "meta" not in arrays:
         raise SchemaError(path, "no metadata header; not a pipeline artefact")
     try:
@@ -185,9 +241,10 @@ def read_meta(arrays: Mapping[str, np.ndarray], path: str | Path, schema: str, v
     if not isinstance(meta, dict) or meta.get("schema") != schema:
         raise SchemaError(path, f"not a {schema} artefact")
     got = meta.get("schema_version")
-    if got != version:
+    if got != version and (isinstance(got, bool) or got not in also):
         hint = f": an earlier release wrote it; {older}" if older and isinstance(got, int) and got < version else ""
-        raise SchemaError(path, f"schema version {got!r} is not supported (this code reads {version}{hint})")
+        reads = " and ".join(str(v) for v in sorted({*also, version}))
+        raise SchemaError(path, f"schema version {got!r} is not supported (this code reads {reads}{hint})")
     return meta
 
 

@@ -12,7 +12,15 @@ from typing import Any
 import numpy as np
 
 from pipeline.canonical.capture import SIDES
-from pipeline.canonical.files import finite_json, load_npz_safe, read_meta, save_npz_atomic, to_float32
+from pipeline.canonical.files import (
+    finite_json,
+    load_npz_safe,
+    pack_steps,
+    read_meta,
+    save_npz_atomic,
+    to_float32,
+    unpack_steps,
+)
 
 # ---------------------------------------------------------------------------------------------
 # The character's skeleton, as the exporters see it
@@ -74,9 +82,18 @@ class BodyTree:
 
 TRACK_SCHEMA = "dsmc.track"
 """Schema of a capture's ``track.npz`` (what ``dsmc run`` recorded; plots, videos, exports and reports read it)."""
-TRACK_SCHEMA_VERSION = 2
-"""2: deflate-compressed, values float32 (:meth:`TrackRecord.save`), no joint velocities; 1 was uncompressed
-float64."""
+TRACK_SCHEMA_VERSION = 3
+"""3: values as whole multiples of a stated step, differenced in time (:meth:`TrackRecord.save`); 2 (read too):
+deflate-compressed float32 values, no joint velocities; 1 (refused) was uncompressed float64."""
+_READ_ALSO = (2,)
+
+#: The steps :meth:`TrackRecord.save` rounds to: angles 1e-7 rad (6e-6 degrees; the exports print 1e-4) and
+#: lengths 0.1 µm (they print 1 µm), both finer than float32 was at pi rad or 4 m; torques 1e-6 N·m;
+#: a quaternion's components 1e-8 (a rotation within 2e-8 rad).
+ANGLE_STEP = LENGTH_STEP = 1e-7
+TORQUE_STEP = 1e-6
+QUATERNION_STEP = 1e-8
+_POSE_STEPS = [LENGTH_STEP] * 3 + [QUATERNION_STEP] * 4
 
 Segments = Sequence[tuple[np.ndarray, np.ndarray]]
 """Path segments: ``(times (N,) s, points (N, 3) m)`` each, in time order."""
@@ -266,16 +283,32 @@ class TrackRecord:
     def save(self, path: str | Path) -> Path:
         """Write ``path`` atomically (schema :data:`TRACK_SCHEMA`), deflate-compressed.
 
-        Times stay float64: they are the clock of every export frame and MCAP stamp (float32 would put
-        a 25 s capture's samples on a 2 µs grid). Every other array is stored as float32
-        (:func:`~pipeline.canonical.files.to_float32`): its rounding, at most 6e-8 relative, is 1e-5
-        degrees on a joint angle of pi (the exports print
-        1e-4) and 0.25 µm on a position within 4 m (they print 1 µm); the metrics are computed before,
-        from the simulation's own float64 values. :meth:`load` hands them back as float64.
+        Times stay float64: they are the clock of every export frame and MCAP stamp. Every other array is
+        stored as whole multiples of a step (:data:`ANGLE_STEP`, :data:`LENGTH_STEP`, :data:`TORQUE_STEP`,
+        :data:`QUATERNION_STEP`; joint positions mix angles and a free root's lengths, both 1e-7), differenced
+        twice in time (:func:`~pipeline.canonical.files.pack_steps`, the header's ``packed`` entry says how):
+        the rounding, at most half a step, is the only loss, finer than the float32 of schema 2 on joint
+        angles and on positions within 4 m. An array that cannot be so packed (a gap's NaN, a diverged
+        simulation's torques) is stored as float32, or float64 beyond float32's range; penetration depths
+        (NaN without self-collision) always are. Body quaternions are stored on one hemisphere from sample
+        to sample (q and -q are one rotation), which keeps their differences small. The metrics are
+        computed before, from the simulation's own values; :meth:`load` hands the stored ones back as float64.
         """
         f = self.figure
-        arrays: dict[str, np.ndarray] = {"capture/time": f.time, "capture/points": to_float32(f.points),
-                                         "capture/landmarks": to_float32(f.landmarks)}
+        arrays: dict[str, np.ndarray] = {}
+        packed: dict[str, dict[str, Any]] = {}
+
+        def put(key: str, a: np.ndarray, step: float | list[float]) -> None:
+            planes = pack_steps(a, step)
+            if planes is None:
+                arrays[key] = to_float32(a)
+            else:
+                arrays[key] = planes
+                packed[key] = {"shape": list(np.shape(a)), "step": step, "order": 2}
+
+        arrays["capture/time"] = f.time
+        put("capture/points", f.points, LENGTH_STEP)
+        put("capture/landmarks", f.landmarks, LENGTH_STEP)
         meta: dict[str, Any] = {
             "schema": TRACK_SCHEMA, "schema_version": TRACK_SCHEMA_VERSION, "capture": self.capture, "methods": {},
             "character": self.character,
@@ -289,10 +322,12 @@ class TrackRecord:
         for m, r in self.methods.items():
             meta["methods"][m] = {"status": r.status, "error": r.error, "bodies": list(r.bodies),
                                   "dof_names": list(r.dof_names), "sides": r.sides, "targets": dict(r.targets)}
-            arrays.update({f"{m}/times": r.times, f"{m}/q": to_float32(r.q), f"{m}/tau": to_float32(r.tau),
-                           f"{m}/body_times": r.body_times, f"{m}/body_poses": to_float32(r.body_poses)})
+            arrays.update({f"{m}/times": r.times, f"{m}/body_times": r.body_times})
+            put(f"{m}/q", r.q, ANGLE_STEP)
+            put(f"{m}/tau", r.tau, TORQUE_STEP)
+            put(f"{m}/body_poses", _one_hemisphere(r.body_poses), _POSE_STEPS)
             for s, e in r.end_points.items():
-                arrays[f"{m}/end_{s}"] = to_float32(e)
+                put(f"{m}/end_{s}", e, LENGTH_STEP)
             if r.penetration_m is not None:
                 # The pairs as indices into a list of names in the header (-1: no contact).
                 pairs = sorted({x for x in r.penetration_pair if x})
@@ -304,8 +339,9 @@ class TrackRecord:
             for s, segs in paths.items():
                 for j, (t, p) in enumerate(segs):
                     arrays[f"{kind}/{s}/{j}/times"] = t
-                    arrays[f"{kind}/{s}/{j}/points"] = to_float32(p)
+                    put(f"{kind}/{s}/{j}/points", p, LENGTH_STEP)
         meta["segments"] = {s: len(v) for s, v in self.captured.items()}
+        meta["packed"] = packed
         arrays["meta"] = np.frombuffer(json.dumps(finite_json(meta)).encode(), dtype=np.uint8)
         return save_npz_atomic(path, arrays)
 
@@ -319,7 +355,8 @@ class TrackRecord:
         path = folder / "track.npz"
         try:
             arrays = load_npz_safe(path)
-            meta = read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION, older="dsmc run makes it again")
+            meta = read_meta(arrays, path, TRACK_SCHEMA, TRACK_SCHEMA_VERSION, older="dsmc run makes it again",
+                             also=_READ_ALSO)
         except InputError as exc:
             raise InputError(folder, f"track.npz: {exc.reason}") from None
         try:
@@ -331,8 +368,15 @@ class TrackRecord:
 def _track_from(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> TrackRecord:
     """A record from a ``track.npz``'s arrays and header (the record checks itself)."""
 
+    packed = meta.get("packed", {})  # schema 2 packed nothing
+    if not isinstance(packed, dict):
+        raise TypeError("packed is not a mapping")
+
     def num(key: str) -> np.ndarray:
         a = arrays[key]
+        if key in packed:
+            how = packed[key]
+            return unpack_steps(a, how["shape"], how["step"], how["order"])
         if a.dtype.kind not in "fiu":
             raise ValueError(f"{key} holds {a.dtype} values, not numbers")
         return np.asarray(a, dtype=np.float64)
@@ -382,3 +426,13 @@ def _track_from(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Tr
         arm_dofs=dict(meta["arm_dofs"]), torque_limits=dict(meta.get("torque_limits", {})), shapes=shapes)
 
 
+def _one_hemisphere(poses: np.ndarray) -> np.ndarray:
+    """``poses`` ``(F, B, 7)`` with each body's quaternion negated where that keeps it on the previous
+    sample's hemisphere (q and -q are one rotation)."""
+    poses = np.array(poses, dtype=np.float64)
+    if len(poses) > 1:
+        q = poses[..., 3:]
+        flip = np.sum(q[1:] * q[:-1], axis=-1) < 0
+        sign = np.concatenate([np.ones((1, q.shape[1])), np.cumprod(np.where(flip, -1.0, 1.0), axis=0)])
+        poses[..., 3:] = q * sign[..., None]
+    return poses
