@@ -9,6 +9,26 @@ from typing import Any
 from pipeline.canonical import TrackRecord, write_atomic
 
 
+def save_png(fig: Any, path: Path) -> Path:
+    """Write ``fig`` atomically as a 256-colour (palette) PNG: a third of the size of matplotlib's RGBA one.
+
+    Our figures are lines, dots and text on white: a few thousand distinct colours, nearly all of them the
+    anti-aliased edges of a dozen. Pillow's maximum-coverage quantiser keeps each pixel within 20 levels
+    of the RGBA drawing (0.4-2.4 on average, white stays white; its fast octree greys the white and the
+    3-D panes); without dithering, so flat areas stay flat. Opaque: the figures are drawn on white.
+    """
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    buf.seek(0)
+    with Image.open(buf) as im:
+        palette = im.convert("RGB").quantize(256, method=Image.Quantize.MAXCOVERAGE, dither=Image.Dither.NONE)
+    return write_atomic(path, lambda fh: palette.save(fh, format="PNG"))
+
+
 def plot_reach(results: Mapping[str, Any] | Sequence[Mapping[str, Any]], path: Path) -> Path:
     """Failure rate (%) against map size p (log axis) with Wilson 95% intervals, one line per
     learner, and the analytic baseline as a shaded floor (the paper's Figure 3, dsmc.md 6.1).
@@ -57,7 +77,7 @@ def plot_reach(results: Mapping[str, Any] | Sequence[Mapping[str, Any]], path: P
     ax.legend()
     fig.tight_layout()
     path = Path(path)
-    write_atomic(path, lambda fh: fig.savefig(fh, format="png"))
+    save_png(fig, path)
     plt.close(fig)
     return path
 
@@ -130,7 +150,7 @@ def _plot_capture(folder: Path, record: TrackRecord, plt: Any, np: Any) -> list[
 
     def save(fig, name: str) -> None:
         path = out_dir / name
-        write_atomic(path, lambda fh: fig.savefig(fh, format="png"))
+        save_png(fig, path)
         plt.close(fig)
         written.append(path)
 
