@@ -129,7 +129,7 @@ video:  # Stage 6: the rendered video of each capture (drawn from the recorded b
   formats: [webm, mp4]  # Containers written: webm (VP9) and mp4 (H.264); both play in browsers.
 
 export:  # Stage 6: the simulated motion as files for other tools, per capture and method in ``<capture>/export/``.
-  enabled: true  # Export every method's motion in dsmc run (dsmc export RUN_DIR does it again later).
+  enabled: false  # Export every method's motion in dsmc run as well; off, dsmc export RUN_DIR writes the same files later from track.npz, without simulating (they are a third of a run's output).
   formats: [bvh, csv, mot]  # Files written: bvh (the character's skeleton and motion, for animation tools), csv (time and one column per DoF), mot (the same table as an OpenSim Storage file).
   up_axis: y  # The BVH's up axis: y, as animation tools expect (x stays forward), or z (the pipeline's own frame).
   units: cm  # The BVH's length unit.

@@ -503,7 +503,8 @@ class ExportConfig(Section):
     """Stage 6: the simulated motion as files for other tools, per capture and method in ``<capture>/export/``."""
 
     PATH = "export"
-    enabled: bool = key(True, "Export every method's motion in dsmc run (dsmc export RUN_DIR does it again later).")
+    enabled: bool = key(False, "Export every method's motion in dsmc run as well; off, dsmc export RUN_DIR writes the "
+                               "same files later from track.npz, without simulating (they are a third of a run's output).")
     formats: tuple[str, ...] = key(EXPORT_FORMATS, "Files written: bvh (the character's skeleton and motion, for "
                                                    "animation tools), csv (time and one column per DoF), mot "
                                                    "(the same table as an OpenSim Storage file).",

@@ -30,9 +30,10 @@ HALF_DEGREE_PLACE = 0.5 * 10.0**-DEGREE_PLACES + 1e-9
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory) -> Path:
-    """``dsmc run`` on every bundled sample (their first 2.5 s), exports on (the default)."""
+    """``dsmc run`` on every bundled sample (their first 2.5 s), exporting as it goes (``export.enabled``)."""
     tmp = tmp_path_factory.mktemp("export")
-    proc = dsmc("run", str(SAMPLES), "--out", str(tmp / "out"), "--models", str(tmp / "models"), *RUN)
+    proc = dsmc("run", str(SAMPLES), "--out", str(tmp / "out"), "--models", str(tmp / "models"), *RUN,
+                "--set", "export.enabled=true")
     assert proc.returncode == 0, proc.stderr
     return tmp / "out"
 
@@ -199,16 +200,21 @@ def test_rows_print_each_column_to_its_places_in_the_fewest_characters():
 def test_export_settings(tmp_path):
     out = tmp_path / "out"
     proc = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(out), "--models", str(tmp_path / "m"), *RUN,
-                "--set", "export.formats=[csv]", "--set", "export.angles=rad", "--set", "export.rate_hz=50",
+                "--set", "export.enabled=true", "--set", "export.formats=[csv]", "--set", "export.angles=rad", "--set", "export.rate_hz=50",
                 "--set", "run.methods=[jacobian]")
     assert proc.returncode == 0, proc.stderr
     exported = out / "pyomeca_markers" / "export"
     assert sorted(p.name for p in exported.iterdir()) == ["jacobian.json", "jacobian_angles.csv"]
     table = np.loadtxt(exported.joinpath("jacobian_angles.csv").read_text().splitlines()[1:], delimiter=",", ndmin=2)
     assert np.allclose(np.diff(table[:, 0]), 0.02) and np.abs(table[:, 1:]).max() < 2 * np.pi  # radians
-    proc = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(tmp_path / "off"), "--models",
-                str(tmp_path / "m"), *RUN, "--set", "export.enabled=false")
-    assert proc.returncode == 0 and not (tmp_path / "off" / "pyomeca_markers" / "export").exists()
+    # By default dsmc run exports nothing; dsmc export writes every method's files from track.npz.
+    off = tmp_path / "off"
+    proc = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), "--out", str(off), "--models", str(tmp_path / "m"), *RUN)
+    assert proc.returncode == 0 and not (off / "pyomeca_markers" / "export").exists()
+    proc = dsmc("export", str(off), "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    assert sorted(p.name for p in (off / "pyomeca_markers" / "export").iterdir()) == sorted(
+        f"{m}{ext}" for m in METHODS for ext in (".bvh", ".json", "_angles.csv", ".mot"))
     with pytest.raises(Exception, match="export.formats"):
         ExportConfig(formats=("fbx",))
 

@@ -73,7 +73,7 @@ def run_dir(tmp_path_factory) -> Path:
     proc = dsmc("run", str(SAMPLES / "pyomeca_markers.trc"), str(SAMPLES / "cmu_12_01_walk.bvh"),
                 str(inputs / "broken.bvh"), str(inputs / f"{ODD}.trc"), "--out", str(out), "--models",
                 str(tmp / "models"), "--set", "learn.samples=1500", "--set", "run.max_duration_s=2", *extra,
-                "--no-progress")
+                "--set", "export.enabled=true", "--no-progress")
     assert proc.returncode == 3, proc.stdout + proc.stderr  # one bad input
     walk = out / "cmu_12_01_walk"
     for name in ("path3d.png", "error.png"):

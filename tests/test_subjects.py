@@ -27,8 +27,8 @@ FRAMES = 100  # 2 s at 50 Hz
 RATE = 50.0
 SUBJECTS = {"Derrick": 0.0, "Viktor": 1.5}  # subject -> x shift, m
 FORMATS = ("c3d", "trc", "csv", "mcap")
-RUN = ["--set", "video.enabled=false", "--set", "run.max_duration_s=1", "--set", "run.methods=[jacobian]",
-       "--no-progress", "--jobs", "2"]
+RUN = ["--set", "video.enabled=false", "--set", "export.enabled=true", "--set", "run.max_duration_s=1",
+       "--set", "run.methods=[jacobian]", "--no-progress", "--jobs", "2"]
 
 
 def _serve() -> tuple[list[str], np.ndarray]:
