@@ -286,7 +286,8 @@ class TrackRecord:
         Times stay float64: they are the clock of every export frame and MCAP stamp. Every other array is
         stored as whole multiples of a step (:data:`ANGLE_STEP`, :data:`LENGTH_STEP`, :data:`TORQUE_STEP`,
         :data:`QUATERNION_STEP`; joint positions mix angles and a free root's lengths, both 1e-7), differenced
-        twice in time (:func:`~pipeline.canonical.files.pack_steps`, the header's ``packed`` entry says how):
+        in time (:func:`~pipeline.canonical.files.pack_steps`, the header's ``packed`` entry says how): three
+        times for the smooth 200 Hz joint positions and end points (13% smaller than twice), twice for the rest;
         the rounding, at most half a step, is the only loss, finer than the float32 of schema 2 on joint
         angles and on positions within 4 m. An array that cannot be so packed (a gap's NaN, a diverged
         simulation's torques) is stored as float32, or float64 beyond float32's range; penetration depths
@@ -298,13 +299,13 @@ class TrackRecord:
         arrays: dict[str, np.ndarray] = {}
         packed: dict[str, dict[str, Any]] = {}
 
-        def put(key: str, a: np.ndarray, step: float | list[float]) -> None:
-            planes = pack_steps(a, step)
+        def put(key: str, a: np.ndarray, step: float | list[float], order: int = 2) -> None:
+            planes = pack_steps(a, step, order)
             if planes is None:
                 arrays[key] = to_float32(a)
             else:
                 arrays[key] = planes
-                packed[key] = {"shape": list(np.shape(a)), "step": step, "order": 2}
+                packed[key] = {"shape": list(np.shape(a)), "step": step, "order": order}
 
         arrays["capture/time"] = f.time
         put("capture/points", f.points, LENGTH_STEP)
@@ -323,11 +324,11 @@ class TrackRecord:
             meta["methods"][m] = {"status": r.status, "error": r.error, "bodies": list(r.bodies),
                                   "dof_names": list(r.dof_names), "sides": r.sides, "targets": dict(r.targets)}
             arrays.update({f"{m}/times": r.times, f"{m}/body_times": r.body_times})
-            put(f"{m}/q", r.q, ANGLE_STEP)
+            put(f"{m}/q", r.q, ANGLE_STEP, 3)
             put(f"{m}/tau", r.tau, TORQUE_STEP)
             put(f"{m}/body_poses", _one_hemisphere(r.body_poses), _POSE_STEPS)
             for s, e in r.end_points.items():
-                put(f"{m}/end_{s}", e, LENGTH_STEP)
+                put(f"{m}/end_{s}", e, LENGTH_STEP, 3)
             if r.penetration_m is not None:
                 # The pairs as indices into a list of names in the header (-1: no contact).
                 pairs = sorted({x for x in r.penetration_pair if x})
