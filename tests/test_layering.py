@@ -47,6 +47,7 @@ OWNERS = {
     "cv2": "viz",
     "av": "viz",
     "matplotlib": "viz",
+    "PIL": "viz",
     "dask": "batch",
     "distributed": "batch",
     "ezc3d": "formats",
