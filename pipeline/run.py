@@ -360,7 +360,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
     capture_movement = {side: metrics.path_movement(captured[side]) for side in plans}
 
     t = time.perf_counter()
-    # The MCAP, the exports and the plots are drawn from what track.npz holds (float32 values), so that
+    # The MCAP, the exports and the plots are drawn from what track.npz holds (its rounded values), so that
     # dsmc export and dsmc report, which read it later, make the same files.
     _record(capture, table, tracks, captured, plans, ch).save(folder / "track.npz")
     record = TrackRecord.load(folder)

@@ -49,11 +49,11 @@ def pack_steps(a: Any, step: float | Sequence[float], order: int = 2) -> np.ndar
     not finite or lies beyond 2**52 steps (the caller then stores the values themselves).
 
     The rounding (at most ``step / 2``) is the only loss: the integers are exact, so :func:`unpack_steps`
-    gives back exactly ``k * step``. Smooth signals at a high rate have small differences of second order,
-    and deflate packs small integers best with each one zigzagged (the sign in its lowest bit, so that
-    -1 is 1, not 0xFF..) and with the same byte of every value side by side, each value's own column of
-    samples contiguous: 31% smaller than deflated int32 differences, 47% smaller than float32 on a
-    simulation's joint positions (``data/bench/NOTES.md``).
+    gives back exactly ``k * step``. Smooth signals at a high rate have small differences of second or
+    third order, and deflate packs small integers best with each one zigzagged (the sign in its lowest bit,
+    so that -1 is 1, not 0xFF..) and with the same byte of every value side by side, each value's own column
+    of samples contiguous: on the wave's joint positions (second differences) 30% smaller than deflated
+    int32 differences and 59% smaller than float32 (``data/bench/NOTES.md``).
     """
     a = np.asarray(a, dtype=np.float64)
     if a.ndim == 0 or not len(a):

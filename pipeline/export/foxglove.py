@@ -154,7 +154,7 @@ def _encodable(record: TrackRecord) -> CheckedTrack:
     quaternions normalised, each arm's segments joined; methods with no body sample are left out.
 
     Every position and quaternion is rounded to float32 (:func:`pipeline.canonical.to_float32`: 0.25 µm
-    within 4 m; what ``track.npz`` keeps): the messages hold doubles, and zstd packs the zero low bits
+    within 4 m; ``track.npz`` keeps 0.1 µm): the messages hold doubles, and zstd packs the zero low bits
     of such values, which makes the file 40% smaller."""
     sides = record.sides
     methods = [_method(n, m, sides) for n, m in record.methods.items() if len(m.body_times)]

@@ -12,7 +12,7 @@ import numpy as np
 from pipeline.canonical import write_bytes_atomic
 
 #: Decimal places the exports print: angles to 1e-4 degrees or 1e-6 radians (6e-5 degrees), time to 0.1 µs.
-#: Finer would be noise: track.npz keeps joint positions as float32 (1e-5 degrees at pi).
+#: Finer would be noise: track.npz keeps joint angles to 1e-7 rad (6e-6 degrees) and lengths to 0.1 µm.
 DEGREE_PLACES, RADIAN_PLACES, SECOND_PLACES = 4, 6, 7
 
 
