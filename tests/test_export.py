@@ -185,7 +185,7 @@ def test_export_again_skips_failed_and_damaged_captures(run_dir, tmp_path):
         "jacobian.bvh", "jacobian.json", "jacobian_angles.csv"]
     assert proc.stdout.strip().endswith(f"{len(names) - 2} of {len(names)} captures exported")
     # Exported again from track.npz, the files are the run's own, byte for byte: the run drew them from
-    # what it stored (float32 values), not from the simulation's float64 ones.
+    # what it stored (its rounded values), not from the simulation's own ones.
     for name in ("jacobian.bvh", "jacobian_angles.csv"):  # (its .json records the command's own config)
         assert (copy / names[2] / "export" / name).read_bytes() == (run_dir / names[2] / "export" / name).read_bytes()
 
