@@ -28,6 +28,7 @@ setup: $(STAMP)  ## Create .venv and install the project with its dev and dask e
 demo: $(STAMP)  ## Run the whole pipeline on the bundled sample captures and print where the results are
 	$(DSMC) run $(SAMPLES) --out $(OUT)/demo
 	@echo "demo report: $(OUT)/demo/report.html (per capture: metrics.json, plots, video.webm, track.mcap for Foxglove)"
+	@echo "motion exports (BVH, CSV, OpenSim .mot): $(DSMC) export $(OUT)/demo"
 
 test: $(STAMP)  ## Run the test suite (its files in 2 worker processes)
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
