@@ -78,6 +78,7 @@ track:  # Stage 5: the simulation and the control loops shared by the DSMC and t
   dsmc:  # The DSMC's direction provider: the learned map (section learn) queried in the Jacobian's place.
     search_eps: 0.5  # Map queries: approximate kd-tree search, the K-th neighbour within (1 + eps) of the true one (0 is exact; 0.5 halves a controller's query and leaves its pointing as exact, ``dsmc bench map``).
     local_neighbors: 60  # Hand orientation and swivel tasks: the explored postures nearest the current one whose sensed hand frame and swivel are regressed into a local Jacobian (pipeline/sim/body_schema.py).
+    refine: false  # Turn each map answer's hand motion onto the asked direction with the body schema's learned position Jacobian (a local regression on the explored end points; no analytic Jacobian): a robot whose gain differs much between directions (README, robots).
 
 learn:  # How the sensory-motor map is learned by exploring the character's own arm (dsmc.md section 4).
   learner: active  # naive: the paper's joint-space novelty test (section 4.1); active: the sensory-space novelty test (section 4.2 A) with joint-limit-aware exploration.

@@ -332,6 +332,9 @@ class DSMCConfig(Section):
     local_neighbors: int = key(60, "Hand orientation and swivel tasks: the explored postures nearest the current one "
                                    "whose sensed hand frame and swivel are regressed into a local Jacobian "
                                    "(pipeline/sim/body_schema.py).", Rule(lambda v: 10 <= v <= 10_000, "must be in [10, 10000]"))
+    refine: bool = key(False, "Turn each map answer's hand motion onto the asked direction with the body schema's learned "
+                              "position Jacobian (a local regression on the explored end points; no analytic Jacobian): a "
+                              "robot whose gain differs much between directions (README, robots).")
 
 
 FOLLOW_CHANNELS = ("hand_orientation", "swivel", "torso", "head", "fingers")

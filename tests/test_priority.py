@@ -206,6 +206,44 @@ def test_the_learned_jacobians_approach_the_analytic_ones_on_both_arms_mirrored(
             assert np.median(rel_wrong, axis=0).min() > 1.0, np.median(rel_wrong, axis=0)
 
 
+def test_refined_answers_move_the_hand_closer_to_the_asked_direction_on_both_arms(default, small_map, monkeypatch):
+    """``track.dsmc.refine``: the body schema's position Jacobian is :meth:`BodySchema.jacobians`' position part;
+    the refined answers move the hand (exact kinematics, the check's only Jacobian) closer to the asked
+    direction than the map's own on both arms (the left one mirrored), without the DSMC taking a Jacobian."""
+    from pipeline.config import DSMCConfig
+    from pipeline.sim.kinematics import ArmSensors
+
+    ch = default.clone()
+    raw = make_provider("dsmc", model=small_map, model_side="right")
+    refined = make_provider("dsmc", model=small_map, model_side="right", dsmc=DSMCConfig(refine=True))
+    assert refined.refine and not raw.refine
+    rng = np.random.default_rng(4)
+    for side in ("right", "left"):
+        arm, sensors = ch.arms[side], arm_sensors(ch, side)
+        signs = None if side == "right" else np.asarray(ch.mirror_signs, float)
+        before, after = [], []
+        for q in rng.uniform(arm.lower + 0.2, arm.upper - 0.2, (60, arm.n)):
+            d = rng.standard_normal(3)
+            d /= np.linalg.norm(d)
+            ch.set_arm_positions(side, q)
+            _, R, sw = sensors.sense()
+            np.testing.assert_allclose(refined.schema.position_jacobian(side, q, signs=signs),
+                                       refined.schema.jacobians(side, q, R, sw, signs=signs)[0], atol=1e-9)
+            J = ch.jacobian(side)
+            with monkeypatch.context() as m:
+                m.setattr(Character, "jacobian", _no_jacobian)
+                m.setattr(ArmSensors, "jacobians", _no_jacobian)
+                u0 = raw.direction(ch, arm, q, d)[0]
+                u1 = refined.direction(ch, arm, q, d)[0]
+            for u, out in ((u0, before), (u1, after)):
+                v = J @ u
+                out.append(np.degrees(np.arccos(np.clip(v @ d / np.linalg.norm(v), -1.0, 1.0))))
+        # 3000 samples of the default character: 21.5 -> 9.5 deg (right), 26.0 -> 10.2 (left)
+        assert np.median(after) < 0.6 * np.median(before), (side, np.median(before), np.median(after))
+    with pytest.raises(ValueError, match="body schema"):
+        type(refined)(small_map, refine=True)
+
+
 def test_empty_secondary_targets_change_nothing(paper):
     tc = Config().track
     t, pts, rot, sw, q0 = _task(paper, "right")

@@ -131,6 +131,28 @@ class BodySchema:
                 J_sw = None if J_sw is None else J_sw * signs
         return J_pos, J_rot, J_sw
 
+    def position_jacobian(self, side: str, q: np.ndarray, *, signs: np.ndarray | None = None) -> np.ndarray:
+        """The learned Jacobian of the ``side`` arm's hand position at posture ``q`` ``(n,)`` rad: ``(3, n)``
+        m/rad, the slopes of :meth:`jacobians`' position part (the same neighbours, weights and fit), without
+        the hand frame and swivel it needs no sensing for; the other arm mirrored as there."""
+        mirrored = side != self.side
+        if mirrored and signs is not None:
+            q = q * signs
+        k = min(self.n_neighbors, len(self.Q))
+        d, idx = self._tree.query(q, k=k)
+        d2 = np.atleast_1d(d) ** 2
+        idx = np.atleast_1d(idx)
+        w = np.exp(d2 * (-self.taper / max(float(d2[-1]), 1e-12)))
+        A = np.empty((k, self.Q.shape[1] + 1))
+        A[:, 0] = 1.0
+        np.subtract(self.Q[idx], q, out=A[:, 1:])
+        J = self._fit(A, w, self._P[idx])
+        if mirrored:
+            J = MIRROR[:, None] * J
+            if signs is not None:
+                J = J * signs
+        return J
+
     @staticmethod
     def _fit(A: np.ndarray, w: np.ndarray, Y: np.ndarray) -> np.ndarray:
         """The slopes ``(m, n)`` of the weighted least squares ``Y ~ A [b; J^T]`` (intercept b)."""

@@ -661,5 +661,6 @@ def make_provider(
         senses = getattr(model, "extra_", {}).get("senses")
         schema = None if senses is None else BodySchema(np.asarray(model.X_[:, : model.n_state_]), senses, model_side,
                                                          n_neighbors=d.local_neighbors)
-        return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=d.search_eps, schema=schema)
+        return DSMCDirection(model, side=model_side, use_map_gain=map_gain, search_eps=d.search_eps, schema=schema,
+                             refine=d.refine)
     raise ValueError(f"unknown controller {method!r}")

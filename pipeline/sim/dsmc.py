@@ -10,6 +10,7 @@ not), the answer's joint direction mirrored back by the same signs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -21,6 +22,10 @@ from pipeline.grnn import GRNNRegressor
 from pipeline.sim.body_schema import BodySchema
 from pipeline.sim.character import Arm, Character
 from pipeline.sim.kinematics import arm_sensors
+
+REFINE_DAMPING = 0.075
+"""Damping of :meth:`DSMCDirection.refined`'s correction, m/rad per metre of arm length: on the H1-2's reach
+benchmark (100 targets) 0.03, 0.075 and none at all fail alike (17, 14, 15 of 100; 42 without the correction)."""
 
 MIRROR = np.array([1.0, -1.0, 1.0])
 """The sagittal (x-z plane) mirror, diagonal: a direction seen by one arm is ``MIRROR * d`` for the other."""
@@ -86,6 +91,8 @@ class DSMCDirection:
             along the map's answer (about 0.2 against 0.55 m/rad on paper6dof): steps come out too
             large and the hand oscillates around the target.
         search_eps: approximate neighbour search (see :meth:`GRNNRegressor.predict_full`); 0 is exact.
+        refine: correct each answer's hand motion with the body schema's learned position Jacobian
+            (:meth:`refined`, ``track.dsmc.refine``); off, the map's answer is used as it is.
     """
 
     model: GRNNRegressor
@@ -96,7 +103,12 @@ class DSMCDirection:
     use_map_gain: bool = False
     search_eps: float = 0.0
     schema: BodySchema | None = None
+    refine: bool = False
     _previous: dict = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.refine and self.schema is None:
+            raise ValueError("track.dsmc.refine needs the map's body schema (a map learned with its senses)")
 
     def reset(self) -> None:
         self._previous.clear()
@@ -144,6 +156,27 @@ class DSMCDirection:
                 self.low_confidence += 1
                 u = self._previous.get(arm.side, u)
             self._previous[arm.side] = u
+            if self.refine:
+                u = self.refined(character, arm, q_arms[i], dss[i], u)
             g = None if gain is None else float(gain[i])
             out.append((u, g if g is not None and np.isfinite(g) and g > 0 else None))
         return out
+
+    def refined(self, character: Character, arm: Arm, q_arm: np.ndarray, ds: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The map's answer ``u`` ``(n,)`` with its hand motion turned onto ``ds`` (unit, world) by the body schema.
+
+        The map's answer averages the unit joint steps of its K neighbours, whose postures and hand
+        directions spread around the query; where the arm's gain differs much between directions (the H1-2
+        is within 0.06 m/rad of a singular posture in half of its central postures) that average moves the
+        hand tens of degrees off ``ds``. The body schema's learned Jacobian ``J`` (a local regression on the
+        end points sensed at the explored postures nearest ``q_arm``, :meth:`BodySchema.position_jacobian`;
+        no analytic Jacobian) predicts the motion ``v = J u``; the least change of ``u`` that turns it onto
+        ``ds`` at the same speed, ``J^T (J J^T + lambda^2 I)^-1 (|v| ds - v)`` with ``lambda`` =
+        :data:`REFINE_DAMPING` times the arm length, is added. What the map's answer does in ``J``'s null
+        space (the active learner's keeping away from the limits) stays.
+        """
+        signs = None if arm.side == self.schema.side else mirror_coordinates(character, arm.side, self.schema.side)
+        J = self.schema.position_jacobian(arm.side, q_arm, signs=signs)
+        v = J @ u
+        lam = REFINE_DAMPING * arm.length
+        return u + J.T @ np.linalg.solve(J @ J.T + lam * lam * np.eye(3), math.sqrt(float(v @ v)) * ds - v)
