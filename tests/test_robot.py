@@ -240,3 +240,23 @@ def test_a_model_turned_away_is_turned_back_to_face_x(robot, tmp_path):
     assert c.mirror_signs is not None
     kept = Character.load(_robot_yaml(tmp_path, base_rpy_deg=[0, 0, 90], face_forward=False))
     assert kept.shoulder_point("left")[0] < -0.15  # its left now towards -X
+
+
+def test_a_second_robot_loads_from_its_preset_with_nothing_changed_for_it():
+    """The Unitree G1 (data/robots, BSD-3) from its preset: another robot's URDF, its legs and 3-DoF waist held,
+    its arms' anatomy, limits and mirror from the model, a reachable end point within its measured reach."""
+    c = Character.load(ROOT / "configs" / "characters" / "unitree_g1.yaml")
+    held = [c.dof_names[i] for i in c.held_dofs]
+    assert len(held) == 15 and {"waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint"} <= set(held)
+    assert c.skeleton.getRootJoint().getType() == "WeldJoint"
+    # The URDF's 25 N·m shoulders and elbows, 5 N·m wrist pitch and yaw; 37 and 22 rad/s.
+    for side in c.sides:
+        arm = c.arms[side]
+        assert arm.torque_limits.tolist() == [25, 25, 25, 25, 25, 5, 5]
+        assert arm.velocity_limits.tolist() == [37, 37, 37, 37, 37, 22, 22]
+        assert 0.45 < arm.length < 0.55
+        Q = np.random.default_rng(0).uniform(arm.lower, arm.upper, size=(2000, arm.n))
+        assert np.linalg.norm(c.fk_many(side, Q) - c.shoulder_point(side), axis=1).max() <= arm.length + 1e-9
+    # The URDF places the left shoulder 0.01 mm further out than the right (y 0.10022 against -0.10021 m).
+    np.testing.assert_allclose(c.shoulder_point("left") * [1, -1, 1], c.shoulder_point("right"), atol=2e-5)
+    assert c.mirror_signs.tolist() == [1, -1, -1, 1, -1, 1, -1]
