@@ -171,7 +171,8 @@ class DSMCDirection:
         hand tens of degrees off ``ds``. The body schema's learned Jacobian ``J`` (a local regression on the
         end points sensed at the explored postures nearest ``q_arm``, :meth:`BodySchema.position_jacobian`;
         no analytic Jacobian) predicts the motion ``v = J u``; the least change of ``u`` that turns it onto
-        ``ds`` at the same speed, ``J^T (J J^T + lambda^2 I)^-1 (|v| ds - v)`` with ``lambda`` =
+        ``ds`` at the same speed, weighted by each joint's distance from its limits as the active learner's
+        exploration is (``H = diag(h)``), ``H J^T (J H J^T + lambda^2 I)^-1 (|v| ds - v)`` with ``lambda`` =
         :data:`REFINE_DAMPING` times the arm length, is added. What the map's answer does in ``J``'s null
         space (the active learner's keeping away from the limits) stays.
         """
@@ -179,4 +180,9 @@ class DSMCDirection:
         J = self.schema.position_jacobian(arm.side, q_arm, signs=signs)
         v = J @ u
         lam = REFINE_DAMPING * arm.length
-        return u + J.T @ np.linalg.solve(J @ J.T + lam * lam * np.eye(3), math.sqrt(float(v @ v)) * ds - v)
+        # Joint-limit-aware, as the active learner's exploration (dsmc.md 4.2): a joint near a limit takes less
+        # of the correction (an unlimited one its full share). Without it the serve's right arm ends 47.7% off.
+        span = arm.upper - arm.lower
+        h = np.where(np.isfinite(span), np.minimum(q_arm - arm.lower, arm.upper - q_arm) / (0.5 * span), 1.0) + 0.05
+        JW = J * h
+        return u + JW.T @ np.linalg.solve(JW @ J.T + lam * lam * np.eye(3), math.sqrt(float(v @ v)) * ds - v)
