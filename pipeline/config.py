@@ -354,6 +354,13 @@ class TrackConfig(Section):
         "planned", "Tracking a capture: planned runs the outer loop ahead on the character's kinematics (an internal "
                    "model) and the body follows the smoothed joint path by computed torque; sensory is the paper's "
                    "loop, the map queried at the measured posture through the dynamics (see pipeline/sim/plan.py).")
+    dynamics: Literal["model", "learned", "pid"] = key(
+        "model", "What the controllers know of the body's dynamics, in both loops: model is DART's (computed torque "
+                 "with its mass matrix, Coriolis and gravity forces in the planned loop; PID gains from the mass "
+                 "matrix's diagonal and DART's gravity torques in the sensory loop); learned is a feed-forward learned "
+                 "from the character's own motor babbling (static torque, inertia) plus PIDs whose gains come from the "
+                 "identified inertias; pid is those PIDs alone, the paper's inversion of the dynamics (see "
+                 "pipeline/sim/dynamics.py and the README's ablation).")
     follow: tuple[str, ...] = key(
         FOLLOW_CHANNELS, "Retargeted channels the character follows besides the hand paths, where the capture has "
                          "them: hand_orientation, swivel (the arms' lower-priority tasks), torso, head (the waist and "

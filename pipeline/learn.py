@@ -562,3 +562,71 @@ def _sidecar_differs(sidecar: Path, meta: dict[str, Any]) -> bool:
 
 def _write_sidecar(path: Path, meta: dict[str, Any]) -> None:
     write_bytes_atomic(path, (json.dumps(meta, indent=2, allow_nan=False) + "\n").encode("utf-8"))
+
+
+# ---------------------------------------------------------------------------------------------
+# The learned dynamics (track.dynamics = learned | pid), cached like the map
+# ---------------------------------------------------------------------------------------------
+
+DYNAMICS_SOURCES = ("learn.py", "canonical", "sim", "characters")
+"""The package files that shape a learned dynamics model (the babbling and its regression live in sim/)."""
+
+
+def dynamics_key(character: Character) -> str:
+    """16 hex digits of sha256 over the character's identity, the babbling's settings and the code version of
+    :data:`DYNAMICS_SOURCES`: the learned dynamics' cache key."""
+    from pipeline.sim.dynamics import babbling_settings
+
+    payload = {"character": character_identity(character), "babbling": babbling_settings(),
+               "code_version": code_version(DYNAMICS_SOURCES)}
+    blob = json.dumps(payload, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def dynamics_path(character: Character, models_dir: str | Path | None = None) -> Path:
+    """``<dir>/<character>-dynamics-<key>.npz`` (the JSON sidecar: the same with .json)."""
+    d = Path(models_dir) if models_dir is not None else default_models_dir()
+    return d / f"{character.name}-dynamics-{dynamics_key(character)}.npz"
+
+
+def load_or_learn_dynamics(character: Character, models_dir: str | Path | None = None, force: bool = False,
+                           progress: Progress | None = None):
+    """The character's learned dynamics (:mod:`pipeline.sim.dynamics`): from the cache if it holds them, else
+    babbled, learned and cached (``.npz`` + JSON sidecar, written atomically), as :func:`load_or_learn` does
+    the map: a cached file of another key or character, or a damaged one, is refused with a warning and
+    relearned into place; ``force`` relearns.
+
+    Returns ``(model, info)``; info: ``path``, ``key``, ``cached``, ``learn_seconds`` (spent in this call: 0 when
+    cached; process CPU time), ``original_learn_seconds``, ``stats`` (:func:`pipeline.sim.dynamics.babble`'s)
+    and ``warnings``.
+    """
+    from pipeline.sim.dynamics import LearnedDynamics, babble
+
+    path = dynamics_path(character, models_dir)
+    key = path.stem.rsplit("-", 1)[1]
+    sidecar = path.with_suffix(".json")
+    warnings: list[str] = []
+    if path.exists() and not force:
+        try:
+            model = LearnedDynamics.load(path, expect={"key": key, "character": character.name})
+            if model.n_dofs != character.n_dofs or not isinstance(model.meta.get("stats", {}).get("seconds"), (int, float)):
+                raise SchemaError(path, f"made for {model.n_dofs} DoFs (this character has {character.n_dofs}) or without stats")
+        except SchemaError as exc:
+            warnings.append(f"{path.name}: refused the cached dynamics ({exc.reason}); relearning them")
+        else:
+            if _sidecar_differs(sidecar, model.meta):
+                _write_sidecar(sidecar, model.meta)
+            stats = model.meta["stats"]
+            return model, {"path": str(path), "key": key, "cached": True, "learn_seconds": 0.0,
+                           "original_learn_seconds": float(stats["seconds"]), "stats": stats, "warnings": warnings}
+    model, stats = babble(character, progress=progress)
+    model.meta = {"key": key, "character": character.name, "release": pipeline.__version__,
+                  "code_version": code_version(DYNAMICS_SOURCES), "stats": _jsonable(stats)}
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        model.save(path)
+        _write_sidecar(sidecar, model.meta)
+    except OSError as exc:
+        raise InputError(path.parent, f"cannot write the learned dynamics ({exc})") from None
+    return model, {"path": str(path), "key": key, "cached": False, "learn_seconds": float(stats["seconds"]),
+                   "original_learn_seconds": float(stats["seconds"]), "stats": model.meta["stats"], "warnings": warnings}

@@ -134,6 +134,7 @@ class _Stages:
         self.progress_file: str | None = None
         self.character = Character.load(cfg.character.name, dt=cfg.track.dt, height_m=cfg.character.height_m)
         self._model = None
+        self._dynamics = None
         self._tree = None
         self._figure: FigureSpec | None = None
         self.learn_info: dict[str, Any] = {}
@@ -156,6 +157,16 @@ class _Stages:
 
             self._model, self.learn_info = load_or_learn(self.character, self.cfg.learn, models_dir=self.models)
         return self._model
+
+    def dynamics(self):
+        """The character's learned dynamics where ``track.dynamics`` needs them (learned once, cached), else None."""
+        if self.cfg.track.dynamics == "model":
+            return None
+        if self._dynamics is None:
+            from pipeline.learn import load_or_learn_dynamics
+
+            self._dynamics, self.dynamics_info = load_or_learn_dynamics(self.character, models_dir=self.models)
+        return self._dynamics
 
     def provider(self, method: str):
         from pipeline.sim.control import make_provider
@@ -334,7 +345,7 @@ def run_one(path: Path, name: str, out_dir: Path, st: _Stages, subject: str | No
             timings["learn_s"] = time.perf_counter() - t
             t = time.perf_counter()
         res = track(ch, provider, plans, cfg, method, body=followed_body(pr.body, cfg.track.follow),
-                    fingers=rt.fingers if "fingers" in cfg.track.follow else None)
+                    fingers=rt.fingers if "fingers" in cfg.track.follow else None, dynamics=st.dynamics())
         timings[f"track_{method}_s"] = time.perf_counter() - t
         tracks[method] = res
         if res.status != "ok":

@@ -9,7 +9,9 @@ its first target, each arm is placed there kinematically (inverse kinematics) at
 
 With ``track.loop = "planned"`` (the default) that outer loop runs first on the character's kinematics
 and the body follows the joint path it makes by computed torque (pipeline/sim/plan.py); with
-``"sensory"`` it runs through the dynamics, on the measured posture, as in the paper. Either way each
+``"sensory"`` it runs through the dynamics, on the measured posture, as in the paper. ``track.dynamics``
+says what either loop knows of the body's dynamics: DART's model, or what the character learned by
+babbling (pipeline/sim/dynamics.py). Either way each
 target is scored the same: the end point's closest approach while the target is active (the via-point
 task, pipeline/sim/tasks.py: its schedule, switching rule and scoring).
 
@@ -40,6 +42,7 @@ from pipeline.config import Config
 from pipeline.errors import SimulationDiverged
 from pipeline.sim.character import Character
 from pipeline.sim.control import Controller, DirectionProvider
+from pipeline.sim.dynamics import LearnedDynamics, for_variant
 from pipeline.sim.hands import finger_drive
 from pipeline.sim.plan import JointPath, PathFollower, plan_arm
 from pipeline.sim.tasks import ViaPoints
@@ -136,6 +139,7 @@ def track(
     body: BodyChannels | None = None,
     fingers: Mapping[str, FingerChannels] | None = None,
     progress: Callable[[float], None] | None = None,
+    dynamics: LearnedDynamics | None = None,
 ) -> TrackResult:
     """Simulate ``character`` (a fresh clone is used) following ``plans`` with ``provider``.
 
@@ -152,9 +156,12 @@ def track(
             loop (smoothed at ``track.finger_cutoff_hz``); the other hands' fingers (and every finger in the
             sensory loop) stay passive springs.
         progress: optional callback with the fraction simulated, in [0, 1].
+        dynamics: the character's learned dynamics (``pipeline.learn.load_or_learn_dynamics``), which
+            ``track.dynamics = learned | pid`` needs (ignored for ``model``).
     """
     tc, rc = cfg.track, cfg.run
     tk = tc.tracking
+    body_dynamics = for_variant(dynamics, tc.dynamics)
     ch = character.clone()
     ch.reset()
     dt = ch.dt
@@ -200,9 +207,10 @@ def track(
         ch.set_velocities(np.zeros(ch.n_dofs))
         ctl: Controller | PathFollower = PathFollower(
             ch, paths, t0, n_steps, bandwidth_hz=tk.bandwidth_hz,
-            max_joint_velocity=tc.max_joint_velocity, body=trunk, fingers=drive)
+            max_joint_velocity=tc.max_joint_velocity, body=trunk, fingers=drive, dynamics=body_dynamics)
     else:
-        ctl = Controller(ch, provider, tk, tc.pid, kin_every=tc.kin_every, max_joint_velocity=tc.max_joint_velocity)
+        ctl = Controller(ch, provider, tk, tc.pid, kin_every=tc.kin_every, max_joint_velocity=tc.max_joint_velocity,
+                         dynamics=body_dynamics)
         ctl.reset(q)
         if trunk is not None:
             ctl.set_body_path(trunk[0])

@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
 from pipeline.sim.character import Arm, Character, check_state
+from pipeline.sim.dynamics import LearnedDynamics
 from pipeline.sim.kinematics import arm_sensors
 
 
@@ -344,11 +345,18 @@ class Controller:
         pid: the PID design.
         kin_every: physics steps per kinematic tick.
         max_joint_velocity: rad/s beyond which the simulation counts as diverged.
+        dynamics: None for DART's model (gains from the mass matrix's diagonal, DART's gravity torques), or the
+            learned dynamics of ``track.dynamics = learned | pid`` (:func:`pipeline.sim.dynamics.for_variant`):
+            gains from the identified inertias, and the learned static torque (``learned``) or none (``pid``)
+            in place of DART's gravity.
     """
 
     def __init__(self, character: Character, provider: DirectionProvider, loop: LoopSettings, pid: PIDConfig,
-                 *, kin_every: int, max_joint_velocity: float):
+                 *, kin_every: int, max_joint_velocity: float, dynamics: LearnedDynamics | None = None):
         self.ch = character
+        self.dynamics = dynamics
+        # Whether a feed-forward torque is added at all: pid has none, whatever track.pid.gravity_compensation says.
+        self._compensate = pid.gravity_compensation and (dynamics is None or dynamics.static_torque_on)
         self._fast = character.fast
         self.loop = loop
         self.pid_cfg = pid
@@ -427,7 +435,10 @@ class Controller:
     def _gains_here(self, tau_max: np.ndarray) -> PIDGains:
         """PID gains for the current posture: the triple-pole design on the mass matrix's diagonal,
         zero outside the arms (``tau_max == 0``)."""
-        inertia = np.diag(self.ch.mass_matrix())
+        if self.dynamics is None:
+            inertia = np.diag(self.ch.mass_matrix())
+        else:
+            inertia = self.dynamics.inertia_diagonal(self._fast.positions())
         gains = PIDGains.from_inertia(inertia, self.loop.bandwidth_hz, tau_max, self.pid_cfg.inertia_floor)
         off = tau_max == 0.0
         gains.kp[off] = gains.kd[off] = gains.ki[off] = 0.0
@@ -477,9 +488,12 @@ class Controller:
         return self.k * self.ch.dt
 
     def _update_gravity(self) -> None:
-        if self.pid_cfg.gravity_compensation:
+        if self._compensate:
             # Only the arms are servoed: the rest of the body gets no compensation either.
-            self._grav = self._fast.gravity_forces() * self._actuated
+            if self.dynamics is None:
+                self._grav = self._fast.gravity_forces() * self._actuated
+            else:
+                self._grav = self.dynamics.static_torque(self._fast.positions()) * self._actuated
 
     # -- the loop ----------------------------------------------------------------------------------
     def _tick(self, q_all: np.ndarray) -> None:
@@ -612,7 +626,7 @@ class Controller:
         rf0 = self._q_d
         self._q_step = (rf1 - rf0) / self._kin_every
         self._qd_ref = (rf1 - rf0) / dt_k
-        self._bias = self._grav if self.pid_cfg.gravity_compensation else None
+        self._bias = self._grav if self._compensate else None
         ff = self.pid.gains.kd * self._qd_ref
         if self._bias is not None:
             ff += self._bias

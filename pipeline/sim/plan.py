@@ -45,6 +45,7 @@ from pipeline.config import PlanConfig, TrackingConfig
 from pipeline.signal_filters import zero_phase_lowpass
 from pipeline.sim.character import Character, check_state
 from pipeline.sim.control import triple_pole_gains
+from pipeline.sim.dynamics import LearnedDynamics, path_feedforward
 from pipeline.sim.hands import FingerDrive
 from pipeline.sim.kinematics import arm_sensors
 from pipeline.sim.priority import PriorityStep, rotation_error, wrap
@@ -456,6 +457,7 @@ class PathFollower:
         bandwidth_hz: float, max_joint_velocity: float,
         body: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
         fingers: FingerDrive | None = None,
+        dynamics: LearnedDynamics | None = None,
     ):
         self.ch = character
         self._fast = character.fast
@@ -499,9 +501,25 @@ class PathFollower:
         self._acc = np.zeros(character.n_dofs)
         self.tau = np.zeros(character.n_dofs)
         self.k = 0
+        self._learned = None
+        if dynamics is not None:
+            Q = np.broadcast_to(q_now, (len(t), character.n_dofs)).copy()
+            QDD = np.zeros_like(Q)
+            Q[:, self.dofs], QDD[:, self.dofs] = self._q_d, self._qdd_d
+            ff, m, inertia, at, w = path_feedforward(dynamics, Q, QDD)
+            where = {int(d): i for i, d in enumerate(self.dofs)}
+            # Per step: the feed-forward (N·m) and the identified inertia diagonal (kg·m^2) of every driven DoF;
+            # at the feed-forward's own instants (``at``, ``w`` the share of the next one at each step), the learned
+            # inertia matrix over the DoFs it covers, the feedback's gain matrix (``pos``: those DoFs in self.dofs).
+            pos = np.array([where.get(int(d), -1) for d in dynamics.block_dofs], dtype=np.int64)
+            keep = pos >= 0
+            self._learned = (ff[:, self.dofs], m[:, self.dofs], inertia[:, keep][:, :, keep], pos[keep], at, w)
 
     def step(self) -> None:
-        """One physics step: the computed torques, clipped, then DART's step."""
+        """One physics step: the computed torques (or the learned variants' PID), clipped, then DART's step."""
+        if self._learned is not None:
+            self._step_learned()
+            return
         ch, k, fast = self.ch, self.k, self._fast
         q_all = fast.positions()
         qd_all = fast.velocities()
@@ -536,3 +554,33 @@ class PathFollower:
         fast.step()
         self.k += 1
 
+
+    def _step_learned(self) -> None:
+        """One physics step of ``track.dynamics = learned | pid``: per-joint PID on the identified inertias plus
+        the learned feed-forward (see the class doc); no DART dynamics is called."""
+        ch, k, fast = self.ch, self.k, self._fast
+        q_all = fast.positions()
+        qd_all = fast.velocities()
+        check_state(q_all, qd_all * ch.speed_watched, self.max_joint_velocity, ch.dof_names)
+        dofs = self.dofs
+        e = self._q_d[k] - q_all[dofs]
+        ed = self._qd_d[k] - qd_all[dofs]
+        self._integral += e * ch.dt
+        np.minimum(self._integral, self._i_bound, out=self._integral)
+        np.maximum(self._integral, -self._i_bound, out=self._integral)
+        ff, m, inertia, pos, at, w = self._learned
+        acc = self._kd * ed + self._kp * e + self._ki * self._integral
+        tau_a = ff[k] + m[k] * acc
+        j, wk = at[k], w[k]
+        block = inertia[j] if wk == 0.0 else (1.0 - wk) * inertia[j] + wk * inertia[j + 1]
+        tau_a[pos] = ff[k][pos] + block @ acc[pos]
+        np.clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
+        sat = np.abs(tau_a) >= self._tau_max
+        if sat.any():
+            self._integral[sat] -= e[sat] * ch.dt  # conditional integration, as in step()
+        tau = np.zeros(ch.n_dofs)
+        tau[dofs] = tau_a
+        self.tau = tau
+        fast.set_forces(tau)
+        fast.step()
+        self.k += 1
