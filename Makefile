@@ -10,7 +10,7 @@ OUT    ?= out
 SAMPLES := data/samples
 DSMC   := $(BIN)/dsmc
 
-.PHONY: help setup demo test tools bench bench-fig3 fuzz lint ingest subsample inspect report learn clean
+.PHONY: help setup demo test tools bench bench-fig3 bench-ablation fuzz lint ingest subsample inspect report learn clean
 
 help:  ## Show this help
 	@awk 'BEGIN {FS = ":.*## "} /^[a-zA-Z0-9_-]+:.*## / {printf "  \033[1m%-11s\033[0m %s\n", $$1, $$2}' $(MAKEFILE_LIST)
@@ -62,6 +62,10 @@ bench-fig3: $(STAMP)  ## Figure 3: DSMC reach failures against map size, both le
 	$(DSMC) bench reach --controller dsmc --learner naive --character paper6dof --protocol full --samples 20000,80000 --targets 1000 --json $(OUT)/bench/fig3_naive_full.json
 	$(DSMC) bench reach --controller dsmc --learner active --character paper6dof --protocol full --samples 20000,80000 --targets 1000 --json $(OUT)/bench/fig3_active_full.json
 	$(DSMC) bench plot $(OUT)/bench/fig3_naive_central.json $(OUT)/bench/fig3_active_central.json --out $(OUT)/bench/fig3.png
+
+bench-ablation: $(STAMP)  ## The DSMC in each loop x body dynamics (model, learned, pid) on the samples and the reach benchmark (about ABLATION_HOURS on 2 cores)
+	$(DSMC) bench dynamics --json $(OUT)/bench/dynamics.json
+	$(DSMC) bench ablation $(SAMPLES) --targets 1000 --json $(OUT)/bench/ablation.json
 
 fuzz: $(STAMP)  ## Fuzz every reader with mutated sample files for FUZZ_SECONDS (default 180); bug inputs kept in out/fuzz
 	$(BIN)/python -m pipeline.fuzz --seconds $(or $(FUZZ_SECONDS),180) --json $(OUT)/fuzz/fuzz.json --keep $(OUT)/fuzz

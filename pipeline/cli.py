@@ -154,6 +154,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--executor", choices=("local", "dask"), default="local")
     b.add_argument("--models", metavar="DIR", help="where learned maps are cached")
     b.add_argument("--json", metavar="FILE", help="write the results here")
+    b = bsub.add_parser("ablation", parents=[common], help="the DSMC in each loop x body dynamics, on the samples and the reach benchmark")
+    b.add_argument("inputs", nargs="*", metavar="INPUT", help="files or folders (default: data/samples)")
+    b.add_argument("--targets", type=int, default=1000, help="reach problems per protocol")
+    b.add_argument("--protocols", default="central,full", metavar="P[,P...]")
+    b.add_argument("--loops", default="planned,sensory", metavar="L[,L...]")
+    b.add_argument("--dynamics", default="model,learned,pid", metavar="D[,D...]")
+    b.add_argument("--parts", default="samples,reach", metavar="samples,reach")
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--models", metavar="DIR", help="where the learned map and dynamics are cached")
+    b.add_argument("--json", metavar="FILE", help="write the results here")
+    b = bsub.add_parser("dynamics", parents=[common], help="learned dynamics: learning time, memory, query latency, error")
+    b.add_argument("--character", metavar="NAME")
+    b.add_argument("--json", metavar="FILE", help="write the results here")
     b = bsub.add_parser("map", parents=[common], help="learned map: query latency, learning throughput, memory")
     b.add_argument("--character", metavar="NAME")
     b.add_argument(
@@ -442,8 +455,36 @@ def cmd_bench(args: argparse.Namespace) -> int:
             )
         for r in result["synthetic"]["insert"]:
             print(f"GRNN alone, growing a synthetic map in chunks of {r['chunk']}: {r['points_per_s']:.0f} samples/s")
+    elif args.bench == "ablation":
+        from pipeline import ablation
+
+        choices = {"--loops": (args.loops, ablation.LOOPS), "--dynamics": (args.dynamics, ablation.DYNAMICS),
+                   "--protocols": (args.protocols, ("central", "full")), "--parts": (args.parts, ("samples", "reach"))}
+        picked = {}
+        for flag, (value, allowed) in choices.items():
+            picked[flag] = [x.strip() for x in value.split(",") if x.strip()]
+            if not picked[flag] or any(x not in allowed for x in picked[flag]):
+                raise UsageError(flag, f"{value!r}: expected names from {', '.join(allowed)}")
+        if args.targets < 1:
+            raise UsageError("--targets", "must be at least 1")
+        result = ablation.bench_ablation(
+            cfg, args.inputs or [samples_dir], loops=picked["--loops"], dynamics=picked["--dynamics"],
+            protocols=picked["--protocols"], parts=picked["--parts"], targets=args.targets, seed=args.seed,
+            models=args.models, progress=_progress(not args.no_progress, "bench ablation"), log=print)
+    elif args.bench == "dynamics":
+        from pipeline import ablation
+
+        result = ablation.bench_dynamics(cfg, character=args.character)
+        q = result["query_us"]
+        print(f"{result['character']}: learned in {result['learn_cpu_seconds']:.1f} s CPU ({result['postures']} postures, "
+              f"{result['probes']} probes), {result['memory_bytes'] / 1e6:.1f} MB; query: static torque {q['static_torque']:.0f} us, "
+              f"inertias {q['inertia_diagonal']:.0f} us, {q['path_row']:.0f} us per path row")
+        for s, e in result["errors"].items():
+            print(f"  {s}: static torque RMS error {', '.join(f'{x:.3f}' for x in e['static_rms_error_nm'])} N·m "
+                  f"(gravity RMS {', '.join(f'{x:.2f}' for x in e['gravity_rms_nm'])}); inertia median error "
+                  f"{', '.join(f'{100 * x:.1f}%' for x in e['inertia_rel_error_median'])}")
     else:
-        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track, export, batch")
+        raise UsageError("dsmc bench", "choose a benchmark: ingest, reach, plot, step, map, track, export, batch, ablation, dynamics")
     if args.json:
         from pipeline.canonical import write_bytes_atomic
 

@@ -25,7 +25,7 @@ ROOT = Path(pipeline.__file__).resolve().parent
 
 BASE = {"errors", "canonical", "provenance", "config", "neighbours", "grnn", "mcap_common", "signal_filters", "anatomy"}
 STAGES = {"ingest", "retarget", "subsample", "learn", "track", "report"}
-ORCHESTRATION = {"run", "batch", "worker", "bench", "fuzz", "cli", "__main__"}
+ORCHESTRATION = {"run", "batch", "worker", "bench", "ablation", "fuzz", "cli", "__main__"}
 LIBRARY_PACKAGES = {"formats", "sim", "viz", "export"}
 
 #: What each base module may import of the package (besides itself).

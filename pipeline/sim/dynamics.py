@@ -520,7 +520,14 @@ def path_feedforward(model: LearnedDynamics, Q: np.ndarray, QDD: np.ndarray):
     one's share at that row, for the caller to interpolate the matrix where it needs it)."""
     T = len(Q)
     rows = np.unique(np.append(np.arange(0, T, FEEDFORWARD_EVERY), T - 1))
-    tau_s, m_s, inertia = model.query(Q[rows], QDD[rows])
+    # A held posture (after a reach's path, between a capture's segments) is queried once.
+    same = np.zeros(len(rows), dtype=bool)
+    same[1:] = (Q[rows[1:]] == Q[rows[:-1]]).all(axis=1) & (QDD[rows[1:]] == QDD[rows[:-1]]).all(axis=1)
+    new = np.flatnonzero(~same)
+    first = np.maximum.accumulate(np.where(same, 0, np.arange(len(rows))))
+    tau_u, m_u, inertia_u = model.query(Q[rows[new]], QDD[rows[new]])
+    back = np.searchsorted(new, first)
+    tau_s, m_s, inertia = tau_u[back], m_u[back], inertia_u[back]
     if len(rows) == 1:
         return np.repeat(tau_s, T, axis=0), np.repeat(m_s, T, axis=0), inertia, np.zeros(T, np.int64), np.zeros(T)
     j = np.clip(np.searchsorted(rows, np.arange(T), side="right") - 1, 0, len(rows) - 2)
