@@ -245,9 +245,6 @@ class LearnedDynamics:
                         tau[sl, g.cols[n:]] += s[:, n:] - s_mean
                 if on:
                     tau[sl, g.dofs] += s[:, :n]
-            for g in self.groups:
-                r = self._at[g.name][0]
-                diag[sl, g.dofs] = np.maximum(np.einsum("mii->mi", full[sl][:, r[:, None], r[None, :]]), g.floor)
         if len(self.block_dofs):
             # A regression of a positive definite matrix need not be one between its samples: its eigenvalues are
             # kept at least the smallest joint's floor, so that the feedback through it never pushes the wrong way.
@@ -255,6 +252,9 @@ class LearnedDynamics:
             low = lam < self._eig_floor
             if low.any():
                 full = np.einsum("mij,mj,mkj->mik", vec, np.maximum(lam, self._eig_floor), vec)
+            for g in self.groups:
+                r = self._at[g.name][0]
+                diag[:, g.dofs] = np.maximum(np.einsum("mii->mi", full[:, r[:, None], r[None, :]]), g.floor)
         if on and qdd is not None:
             tau[:, self.block_dofs] += np.einsum("mij,mj->mi", full, qdd[:, self.block_dofs])
         if self.finger_dofs.size:
@@ -407,18 +407,23 @@ def probe(character: Character, q: np.ndarray, dofs: np.ndarray, delta: float = 
     return inertia, -inertia @ acc[0]
 
 
-def babble(character: Character, *, arm_postures: int = ARM_POSTURES, body_postures: int = BODY_POSTURES,
-           seed: int = BABBLE_SEED, progress=None) -> tuple[LearnedDynamics, dict[str, Any]]:
+def babble(character: Character, *, arm_postures: int | None = None, body_postures: int | None = None,
+           seed: int | None = None, progress=None) -> tuple[LearnedDynamics, dict[str, Any]]:
     """Learn the character's dynamics from probes at babbled postures (see the module doc).
 
     Postures are drawn uniform within each arm's and finger's limits (less :data:`LIMIT_MARGIN`), the trunk
     upright for the first ``arm_postures`` and drawn near neutral (:data:`BODY_SPREAD`) for the next
     ``body_postures``; a posture in which two of the character's bodies touch is redrawn (contact forces would
     enter its probes). A reset clone is babbled; ``progress(done, total)`` is called every 100 postures.
+    The counts and seed default to the module's :data:`ARM_POSTURES`, :data:`BODY_POSTURES`, :data:`BABBLE_SEED`
+    as they are at the call (what :func:`babbling_settings` reports into the cache key).
 
     Returns ``(model, stats)``: stats ``postures``, ``rejected`` (in contact), ``probes`` (physics steps),
     ``seconds`` (process CPU time), ``cpu_seconds_per_posture``.
     """
+    arm_postures = ARM_POSTURES if arm_postures is None else arm_postures
+    body_postures = BODY_POSTURES if body_postures is None else body_postures
+    seed = BABBLE_SEED if seed is None else seed
     ch = character.clone()
     ch.reset()
     D = np.setdiff1d(np.arange(ch.n_dofs), ch.root_dofs)  # a free root floats: its DoFs are left unprobed
