@@ -46,6 +46,7 @@ FIG3_SAMPLES := 1000,2000,5000,10000,20000,40000,60000,80000
 bench: $(STAMP)  ## Run the benchmarks (about 2 hours on 2 cores) and write JSON results under out/bench
 	$(DSMC) bench ingest $(SAMPLES) --json $(OUT)/bench/ingest.json
 	$(DSMC) bench map --json $(OUT)/bench/map.json
+	$(DSMC) bench dynamics --json $(OUT)/bench/dynamics.json
 	$(DSMC) bench step --json $(OUT)/bench/step.json
 	$(DSMC) bench step --character paper6dof --json $(OUT)/bench/step_paper6dof.json
 	$(DSMC) bench track $(SAMPLES)/cmu_13_26_direct_traffic_wave.bvh --json $(OUT)/bench/track.json

@@ -198,6 +198,7 @@ def bench_dynamics(cfg: Config, *, character: str | None = None, queries: int = 
     loop's per-tick static torque and gain inertias, the planned loop's path rows), and their error against
     DART's gravity torque and mass-matrix diagonal at ``queries`` fresh postures (both arms drawn from the
     middle 90% of their ranges, the trunk upright, the fingers at rest)."""
+    from pipeline.bench import _machine
     from pipeline.sim.character import Character
     from pipeline.sim.dynamics import babble
 
@@ -219,17 +220,18 @@ def bench_dynamics(cfg: Config, *, character: str | None = None, queries: int = 
         Md.append(np.diag(body.mass_matrix()))
     Q, G, Md = np.array(Q), np.array(G), np.array(Md)
 
+    # Process CPU time: this shared machine's wall clock runs at a half to a quarter of its speed under load.
     def timed(fn, n: int) -> float:
         ts = []
         for i in range(n):
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             fn(Q[i % len(Q)])
-            ts.append(time.perf_counter() - t0)
+            ts.append(time.process_time() - t0)
         return statistics.median(ts) * 1e6
 
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     tau, m, _ = model.query(Q)
-    path_us = (time.perf_counter() - t0) / len(Q) * 1e6
+    path_us = (time.process_time() - t0) / len(Q) * 1e6
     errors = {}
     for s in ch.sides:
         d = ch.arms[s].dofs
@@ -245,5 +247,5 @@ def bench_dynamics(cfg: Config, *, character: str | None = None, queries: int = 
         "memory_bytes": model.nbytes(),
         "query_us": {"static_torque": timed(model.static_torque, queries),
                      "inertia_diagonal": timed(model.inertia_diagonal, queries), "path_row": path_us},
-        "errors": errors, "fits": stats["groups"], "machine": __import__("pipeline.bench", fromlist=["_machine"])._machine(),
+        "errors": errors, "fits": stats["groups"], "machine": _machine(),
     }

@@ -172,3 +172,11 @@ def test_every_dynamics_variant_tracks_a_circle_without_diverging(paper, small_d
     cfg = dataclasses.replace(base, track=dataclasses.replace(base.track, loop=loop, dynamics="learned"))
     with pytest.raises(ValueError, match="learned dynamics"):
         track(paper, provider, plans, cfg, "jacobian")
+
+
+def test_the_ablation_refuses_an_unknown_cell_in_one_line(capsys):
+    from pipeline.cli import main
+
+    assert main(["bench", "ablation", "--loops", "planned,open", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--loops" in err[0] and "planned, sensory" in err[0], err
