@@ -64,7 +64,7 @@ bench-fig3: $(STAMP)  ## Figure 3: DSMC reach failures against map size, both le
 	$(DSMC) bench reach --controller dsmc --learner active --character paper6dof --protocol full --samples 20000,80000 --targets 1000 --json $(OUT)/bench/fig3_active_full.json
 	$(DSMC) bench plot $(OUT)/bench/fig3_naive_central.json $(OUT)/bench/fig3_active_central.json --out $(OUT)/bench/fig3.png
 
-bench-ablation: $(STAMP)  ## The DSMC in each loop x body dynamics (model, learned, pid) on the samples and the reach benchmark (about ABLATION_HOURS on 2 cores)
+bench-ablation: $(STAMP)  ## The DSMC in each loop x body dynamics (model, learned, pid) on the samples and the reach benchmark (about 1.5 h of CPU on one core, 2-3 h wall on 2 shared cores)
 	$(DSMC) bench dynamics --json $(OUT)/bench/dynamics.json
 	$(DSMC) bench ablation $(SAMPLES) --targets 1000 --json $(OUT)/bench/ablation.json
 

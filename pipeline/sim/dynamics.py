@@ -77,10 +77,11 @@ regression may undershoot between postures; a PID gain must stay positive)."""
 @dataclass(frozen=True)
 class _Group:
     """One learned group: its DoFs ``dofs`` ``(n,)``; kernel ridge regression over the babbled postures ``X``
-    ``(N, n)`` rad with weights ``alpha`` ``(N, n + n c)`` on centred outputs (mean ``mu``), Gaussian length
-    scale ``ell`` rad: outputs the static torque ``(n,)`` N·m then the inertia rows ``(n, c)`` kg·m^2 over the
-    DoFs ``cols`` (its own first, then those it is coupled to: an arm's, the trunk's), row-major; ``floor``
-    ``(n,)`` kg·m^2 the least inertia diagonal it answers."""
+    ``(N, n)`` rad with weights ``alpha`` ``(N, c + n c + e^2)`` on centred outputs (mean ``mu``), Gaussian length
+    scale ``ell`` rad. Outputs, row-major: the static torque ``(c,)`` N·m over the DoFs ``cols`` (its own first,
+    then those it is coupled to: an arm's, the trunk's, ``e = c - n`` of them), its inertia rows ``(n, c)``
+    kg·m^2, and its share of the coupled DoFs' own inertia ``(e, e)`` (:meth:`predict`, :meth:`shares`);
+    ``floor`` ``(n,)`` kg·m^2 the least inertia diagonal it answers."""
 
     name: str
     dofs: np.ndarray
