@@ -13,7 +13,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from pipeline.canonical import load_npz_safe, read_meta, save_npz_atomic
+from pipeline.canonical import load_npz_safe, read_caller, read_meta, save_npz_atomic
 from pipeline.errors import SchemaError
 from pipeline.neighbours import IncrementalKNN, Rows
 
@@ -600,15 +600,7 @@ class GRNNRegressor:
         """
         arrays = load_npz_safe(path)
         header = read_meta(arrays, path, GRNN_SCHEMA, GRNN_SCHEMA_VERSION)
-        caller = header.get("caller")
-        if not isinstance(caller, dict):
-            raise SchemaError(path, "not a valid GRNN model (no caller metadata)")
-        for key, want in (expect or {}).items():
-            want = json.loads(json.dumps(want))  # compare as JSON (tuples are lists there)
-            if key not in caller:
-                raise SchemaError(path, f"metadata has no {key!r} (expected {want!r})")
-            if caller[key] != want:
-                raise SchemaError(path, f"metadata {key!r} is {caller[key]!r}, expected {want!r}")
+        caller = read_caller(header, path, "GRNN model", expect)
         try:
             params = header["params"]
             if not isinstance(params, dict) or set(params) != set(PARAM_NAMES):

@@ -53,6 +53,7 @@ from pipeline.canonical.files import (
     finite_json,
     load_npz_safe,
     pack_steps,
+    read_caller,
     read_meta,
     read_npy_header,
     readonly,
@@ -79,6 +80,6 @@ __all__ = [
     "LANDMARKS", "PELVIS", "THORAX", "MAX_NPZ_BYTES", "METHOD_NAME",
     "RESERVED_SOURCES", "SIDES", "TORSO", "TRACK_SCHEMA", "TRACK_SCHEMA_VERSION", "ArmChannels", "BodyChannels", "FINGERS", "FINGER_JOINTS", "FINGER_POINTS", "FingerChannels", "FingerPoints", "GLOVE",
     "BodyTree", "Capture", "CaptureFigure", "LandmarkTable", "MethodTrack", "Segments", "Skeleton", "Source",
-    "TrackRecord", "finite_json", "load_npz_safe", "pack_steps", "read_meta", "read_npy_header", "readonly", "save_npz_atomic", "to_float32", "unique_names", "unpack_steps",
+    "TrackRecord", "finite_json", "load_npz_safe", "pack_steps", "read_caller", "read_meta", "read_npy_header", "readonly", "save_npz_atomic", "to_float32", "unique_names", "unpack_steps",
     "write_atomic", "write_bytes_atomic",
 ]

@@ -248,6 +248,23 @@ def read_meta(arrays: Mapping[str, np.ndarray], path: str | Path, schema: str, v
     return meta
 
 
+def read_caller(header: Mapping[str, Any], path: str | Path, what: str,
+                expect: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The ``caller`` metadata of an artefact's header (:func:`read_meta`), checked to hold each key of
+    ``expect`` with the same value, compared as JSON (tuples are lists there); :class:`SchemaError` names
+    the missing or different key (``what``: the artefact's name in the message, e.g. "GRNN model")."""
+    caller = header.get("caller")
+    if not isinstance(caller, dict):
+        raise SchemaError(path, f"not a valid {what} (no caller metadata)")
+    for key, want in (expect or {}).items():
+        want = json.loads(json.dumps(want))
+        if key not in caller:
+            raise SchemaError(path, f"metadata has no {key!r} (expected {want!r})")
+        if caller[key] != want:
+            raise SchemaError(path, f"metadata {key!r} is {caller[key]!r}, expected {want!r}")
+    return caller
+
+
 def finite_json(v: Any) -> Any:
     """``v`` with every NaN and infinity made None: JSON has neither."""
     if isinstance(v, float):

@@ -97,15 +97,8 @@ class BodySchema:
             sw = -sw
             if signs is not None:
                 q = q * signs
-        k = min(self.n_neighbors, len(self.Q))
-        d, idx = self._tree.query(q, k=k)
-        d2 = np.atleast_1d(d) ** 2
-        idx = np.atleast_1d(idx)
-        w = np.exp(d2 * (-self.taper / max(float(d2[-1]), 1e-12)))
-        A = np.empty((k, self.Q.shape[1] + 1))
-        A[:, 0] = 1.0
-        np.subtract(self.Q[idx], q, out=A[:, 1:])
-        Y = np.empty((k, 7))
+        idx, w, A = self._neighbourhood(q)
+        Y = np.empty((len(idx), 7))
         Y[:, :3] = self._P[idx]
         Y[:, 3:6], th = _log(self._R[idx] @ R.T)
         dsw = self._SW[idx] - sw
@@ -138,6 +131,18 @@ class BodySchema:
         mirrored = side != self.side
         if mirrored and signs is not None:
             q = q * signs
+        idx, w, A = self._neighbourhood(q)
+        J = self._fit(A, w, self._P[idx])
+        if mirrored:
+            J = MIRROR[:, None] * J
+            if signs is not None:
+                J = J * signs
+        return J
+
+    def _neighbourhood(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The regression's ground around posture ``q`` ``(n,)`` rad (already mirrored for the schema's arm): the
+        K nearest stored postures' indices ``(K,)``, their kernel weights ``(K,)`` and the design matrix
+        ``(K, n + 1)`` (an intercept column, then ``q_i - q``)."""
         k = min(self.n_neighbors, len(self.Q))
         d, idx = self._tree.query(q, k=k)
         d2 = np.atleast_1d(d) ** 2
@@ -146,12 +151,7 @@ class BodySchema:
         A = np.empty((k, self.Q.shape[1] + 1))
         A[:, 0] = 1.0
         np.subtract(self.Q[idx], q, out=A[:, 1:])
-        J = self._fit(A, w, self._P[idx])
-        if mirrored:
-            J = MIRROR[:, None] * J
-            if signs is not None:
-                J = J * signs
-        return J
+        return idx, w, A
 
     @staticmethod
     def _fit(A: np.ndarray, w: np.ndarray, Y: np.ndarray) -> np.ndarray:

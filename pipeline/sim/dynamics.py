@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.canonical.files import load_npz_safe, read_meta, save_npz_atomic
+from pipeline.canonical.files import load_npz_safe, read_caller, read_meta, save_npz_atomic
 from pipeline.errors import SchemaError
 from pipeline.sim.character import Character
 
@@ -330,12 +330,7 @@ class LearnedDynamics:
         its caller metadata differs from ``expect``)."""
         arrays = load_npz_safe(path)
         header = read_meta(arrays, path, DYNAMICS_SCHEMA, DYNAMICS_SCHEMA_VERSION)
-        caller = header.get("caller")
-        if not isinstance(caller, dict):
-            raise SchemaError(path, "not a learned dynamics model (no caller metadata)")
-        for key, want in (expect or {}).items():
-            if caller.get(key) != json.loads(json.dumps(want)):
-                raise SchemaError(path, f"metadata {key!r} is {caller.get(key)!r}, expected {want!r}")
+        caller = read_caller(header, path, "learned dynamics model", expect)
         try:
             n_dofs = int(header["n_dofs"])
             groups = []

@@ -515,21 +515,37 @@ class PathFollower:
             keep = pos >= 0
             self._learned = (ff[:, self.dofs], m[:, self.dofs], inertia[:, keep][:, :, keep], pos[keep], at, w)
 
+    def _errors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The state (checked), then the driven DoFs' position and velocity errors on this step's desired state
+        (rad, rad/s), with the integral advanced and bounded: ``(q (n_dofs,), qd (n_dofs,), e, ed)``."""
+        ch, k, fast = self.ch, self.k, self._fast
+        q_all = fast.positions()
+        qd_all = fast.velocities()
+        check_state(q_all, qd_all * ch.speed_watched, self.max_joint_velocity, ch.dof_names)
+        e = self._q_d[k] - q_all[self.dofs]
+        ed = self._qd_d[k] - qd_all[self.dofs]
+        self._integral += e * ch.dt
+        np.minimum(self._integral, self._i_bound, out=self._integral)
+        np.maximum(self._integral, -self._i_bound, out=self._integral)
+        return q_all, qd_all, e, ed
+
+    def _apply(self, tau_a: np.ndarray) -> None:
+        """Apply the driven DoFs' torques ``tau_a`` (N·m; zero on the others) and take DART's step."""
+        tau = np.zeros(self.ch.n_dofs)
+        tau[self.dofs] = tau_a
+        self.tau = tau
+        self._fast.set_forces(tau)
+        self._fast.step()
+        self.k += 1
+
     def step(self) -> None:
         """One physics step: the computed torques (or the learned variants' PID), clipped, then DART's step."""
         if self._learned is not None:
             self._step_learned()
             return
         ch, k, fast = self.ch, self.k, self._fast
-        q_all = fast.positions()
-        qd_all = fast.velocities()
-        check_state(q_all, qd_all * ch.speed_watched, self.max_joint_velocity, ch.dof_names)
+        q_all, qd_all, e, ed = self._errors()
         dofs = self.dofs
-        e = self._q_d[k] - q_all[dofs]
-        ed = self._qd_d[k] - qd_all[dofs]
-        self._integral += e * ch.dt
-        np.minimum(self._integral, self._i_bound, out=self._integral)
-        np.maximum(self._integral, -self._i_bound, out=self._integral)
         acc = self._qdd_d[k] + self._kd * ed + self._kp * e + self._ki * self._integral
         # One recursive Newton-Euler pass gives M acc + h for the driven joints (the others' accelerations
         # zero: the fingers are passive springs); the mass matrix is built only where a joint saturates.
@@ -547,27 +563,13 @@ class PathFollower:
             sat = np.abs(tau_a) >= self._tau_max
             if sat.any():
                 self._integral[sat] -= e[sat] * ch.dt
-        tau = np.zeros(ch.n_dofs)
-        tau[dofs] = tau_a
-        self.tau = tau
-        fast.set_forces(tau)
-        fast.step()
-        self.k += 1
-
+        self._apply(tau_a)
 
     def _step_learned(self) -> None:
         """One physics step of ``track.dynamics = learned | pid``: per-joint PID on the identified inertias plus
         the learned feed-forward (see the class doc); no DART dynamics is called."""
-        ch, k, fast = self.ch, self.k, self._fast
-        q_all = fast.positions()
-        qd_all = fast.velocities()
-        check_state(q_all, qd_all * ch.speed_watched, self.max_joint_velocity, ch.dof_names)
-        dofs = self.dofs
-        e = self._q_d[k] - q_all[dofs]
-        ed = self._qd_d[k] - qd_all[dofs]
-        self._integral += e * ch.dt
-        np.minimum(self._integral, self._i_bound, out=self._integral)
-        np.maximum(self._integral, -self._i_bound, out=self._integral)
+        ch, k = self.ch, self.k
+        _, _, e, ed = self._errors()
         ff, m, inertia, pos, at, w = self._learned
         acc = self._kd * ed + self._kp * e + self._ki * self._integral
         tau_a = ff[k] + m[k] * acc
@@ -578,9 +580,4 @@ class PathFollower:
         sat = np.abs(tau_a) >= self._tau_max
         if sat.any():
             self._integral[sat] -= e[sat] * ch.dt  # conditional integration, as in step()
-        tau = np.zeros(ch.n_dofs)
-        tau[dofs] = tau_a
-        self.tau = tau
-        fast.set_forces(tau)
-        fast.step()
-        self.k += 1
+        self._apply(tau_a)
