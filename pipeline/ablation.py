@@ -79,7 +79,7 @@ def _planned_reach(ch, provider, side: str, q: np.ndarray, target: np.ndarray, c
     ``success_tol``, else the time limit or stagnation)."""
     from pipeline.errors import SimulationDiverged
     from pipeline.sim.plan import PathFollower, plan_arm
-    from pipeline.sim.tasks import ReachResult, _at_limits
+    from pipeline.sim.tasks import ReachResult, joints_at_limits
 
     rc, tc = cfg.track.reach, cfg.track
     arm = ch.arms[side]
@@ -107,7 +107,7 @@ def _planned_reach(ch, provider, side: str, q: np.ndarray, target: np.ndarray, c
                 e = target - fast.end_point(side)
                 r = math.sqrt(float(e @ e))
                 if r < tol:
-                    return ReachResult(True, (k + 1) * ch.dt, r, "", _at_limits(ch, arm), ticks)
+                    return ReachResult(True, (k + 1) * ch.dt, r, "", joints_at_limits(ch, arm), ticks)
                 history.append(r)
                 if len(history) > window and history[-window - 1] - r < rc.stagnation_frac * L:
                     reason = "stagnation"
@@ -115,7 +115,7 @@ def _planned_reach(ch, provider, side: str, q: np.ndarray, target: np.ndarray, c
     except SimulationDiverged as exc:
         reason = f"diverged: {exc}"
     r = float(np.linalg.norm(target - ch.end_point(side))) if "diverged" not in reason else float("nan")
-    return ReachResult(False, ctl.k * ch.dt, r, reason, _at_limits(ch, arm), ticks)
+    return ReachResult(False, ctl.k * ch.dt, r, reason, joints_at_limits(ch, arm), ticks)
 
 
 def _reach_cell(cfg: Config, ch, model, dynamics_model, problems, side: str, progress) -> dict[str, Any]:

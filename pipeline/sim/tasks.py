@@ -68,7 +68,7 @@ def reach(
             if controller.k % kin_every == 1 or kin_every == 1:
                 r = controller.loops[side].distance
                 if r < tol:
-                    return ReachResult(True, controller.k * ch.dt, r, "", _at_limits(ch, arm), controller.ticks)
+                    return ReachResult(True, controller.k * ch.dt, r, "", joints_at_limits(ch, arm), controller.ticks)
                 history.append(r)
                 if len(history) > window and history[-window - 1] - r < cfg.stagnation_frac * arm.length:
                     reason = "stagnation"
@@ -76,10 +76,12 @@ def reach(
     except SimulationDiverged as exc:
         reason = f"diverged: {exc}"
     r = float(np.linalg.norm(target - ch.end_point(side))) if "diverged" not in reason else float("nan")
-    return ReachResult(False, controller.k * ch.dt, r, reason, _at_limits(ch, arm), controller.ticks)
+    return ReachResult(False, controller.k * ch.dt, r, reason, joints_at_limits(ch, arm), controller.ticks)
 
 
-def _at_limits(ch: Character, arm: Arm, margin: float = 0.02) -> int:
+def joints_at_limits(ch: Character, arm: Arm, margin: float = 0.02) -> int:
+    """How many of ``arm``'s joints lie within ``margin`` rad of a limit in ``ch``'s current posture (a failed
+    reach's diagnosis: a joint-limit trap)."""
     q = ch.positions()[arm.dofs]
     return int(np.sum((q <= arm.lower + margin) | (q >= arm.upper - margin)))
 
