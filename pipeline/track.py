@@ -40,6 +40,7 @@ import numpy as np
 from pipeline.canonical import BodyChannels, FingerChannels
 from pipeline.config import Config
 from pipeline.errors import SimulationDiverged
+from pipeline.sim.bodies import world_transforms
 from pipeline.sim.character import Character
 from pipeline.sim.control import Controller, DirectionProvider
 from pipeline.sim.dynamics import LearnedDynamics, for_variant
@@ -229,9 +230,10 @@ def track(
     pen_pair = [""] * n_rec
     body_times = np.empty(n_body)
     poses = np.empty((n_body, len(ch.body_names), 7))
-    # The bodies' transforms as DART gives them, turned into poses a block at a time: one scipy conversion
-    # per block instead of one per recorded instant (0.29 s of the wave's two runs, under the profiler).
-    transforms = np.empty((min(n_body, POSE_BLOCK), len(ch.body_names), 4, 4))
+    # Only the postures are kept at the body instants; the bodies are posed after the run, batched in numpy
+    # (sim.bodies.world_transforms): reading every body's transform from DART took 0.38 ms an instant, 0.3 s
+    # of the wave's 25 s under the profiler.
+    QB = np.empty((n_body, n))
     arms = {s: ArmRecord(s, task.records) for s, task in tasks.items()}
     if not planned:
         for task in tasks.values():
@@ -259,9 +261,7 @@ def track(
                 i_rec += 1
             if k % body_every == 0:
                 body_times[i_body] = t
-                transforms[i_body % POSE_BLOCK] = ch.body_transforms()
-                if i_body % POSE_BLOCK == POSE_BLOCK - 1:
-                    poses[i_body + 1 - POSE_BLOCK:i_body + 1] = _poses(transforms)
+                QB[i_body] = fast.positions()
                 i_body += 1
             if k == n_steps:
                 break
@@ -270,8 +270,10 @@ def track(
                 progress(k / n_steps)
     except SimulationDiverged as exc:
         status, error = "failed", f"{method}: simulation diverged at t = {t0 + k * dt:.3f} s: {exc}"
-    done = i_body - i_body % POSE_BLOCK
-    poses[done:i_body] = _poses(transforms[:i_body - done])
+    every_body = range(len(ch.body_names))
+    for a in range(0, i_body, POSE_BLOCK):
+        b = min(i_body, a + POSE_BLOCK)
+        poses[a:b] = _poses(world_transforms(ch, every_body, QB[a:b]))
     if planned:
         for side, task in tasks.items():
             task.score_windows(times[:i_rec], ends[side][:i_rec])
@@ -290,7 +292,7 @@ def track(
 
 
 POSE_BLOCK = 256
-"""Recorded instants whose body transforms are turned into poses at once."""
+"""Recorded instants whose bodies are posed at once (bounds the transforms held: 256 x bodies x 4 x 4)."""
 
 
 def _poses(T: np.ndarray) -> np.ndarray:

@@ -143,24 +143,27 @@ def test_plan_reaches_every_sample_kinematically_inside_the_limits(paper):
 
 
 @pytest.mark.parametrize("method", ["dsmc", "jacobian"])
-def test_warm_start_and_sensed_rescaling_save_steps_not_accuracy(paper, small_map, method):
-    """The planner's warm start (``track.plan.warm_start``) and its sensed rescaling of each step take fewer
-    provider steps for the same path: without the warm start more, and every sample still within the
-    tolerance where it was reachable."""
-    from pipeline.sim.plan import plan_arm
+def test_warm_start_secant_and_rescaling_save_steps_not_accuracy(paper, small_map, method, monkeypatch):
+    """The planner's warm start (``track.plan.warm_start``), its secant correction from the last steps' sensed
+    motions and its sensed rescaling of each step take fewer provider steps for the same path: without the
+    warm start and the secant more, and every sample still within the tolerance where it was reachable."""
+    import pipeline.sim.plan as plan_mod
 
     tc = Config().track
     t, p = _fast_circle(paper, "right", duration=1.0)
     q0 = paper.ik("right", p[0])
     L = paper.arms["right"].length
     paths = {}
-    for warm in (0.0, tc.plan.warm_start):
+    for name, warm, secant in (("cold", 0.0, False), ("warm", tc.plan.warm_start, False),
+                               ("secant", tc.plan.warm_start, True)):
+        monkeypatch.setattr(plan_mod, "SECANT_STEPS", 4 if secant else 0)
         plan = dataclasses.replace(tc.plan, warm_start=warm, cutoff_hz=0.0)
-        paths[warm] = plan_arm(paper.clone(), make_provider(method, model=small_map), "right", t[::6], p[::6], q0,
-                               plan, tc.tracking, tc.kin_every)
-    cold, warm = paths[0.0], paths[tc.plan.warm_start]
-    assert tc.plan.warm_start == 0.8 and warm.iterations < 0.95 * cold.iterations, (warm.iterations, cold.iterations)
-    for path in (cold, warm):
+        paths[name] = plan_mod.plan_arm(paper.clone(), make_provider(method, model=small_map), "right", t[::6],
+                                        p[::6], q0, plan, tc.tracking, tc.kin_every)
+    steps = {k: v.iterations for k, v in paths.items()}
+    assert tc.plan.warm_start == 0.8 and steps["warm"] < 0.95 * steps["cold"], steps
+    assert steps["secant"] < 0.8 * steps["warm"], steps
+    for path in paths.values():
         assert np.median(path.error_m) <= tc.plan.tol_rel * L + 1e-12 and path.error_m.max() < 0.01 * L
 
 

@@ -77,7 +77,8 @@ def _find_clip():
     return lambda a, lo, hi, out: np.maximum(np.minimum(a, hi, out=out), lo, out=out)
 
 
-_clip = _find_clip()
+clip = _find_clip()
+"""``clip(a, lo, hi[, out])``: numpy's clip ufunc, for the loops at the physics and planning rates."""
 
 
 def _inv3(a: np.ndarray) -> np.ndarray:
@@ -218,7 +219,7 @@ class PID:
         tau = np.multiply(g.kp, e, out=self._tau)
         tau -= np.multiply(g.kd, qd, out=self._tmp)
         tau += s
-        return _clip(tau, self._neg_tau, g.tau_max, out=tau)
+        return clip(tau, self._neg_tau, g.tau_max, out=tau)
 
     def end_tick(self) -> None:
         """Take the integral back out of ``Ki I + ff`` (before the next :meth:`set_feedforward`)."""

@@ -44,7 +44,7 @@ import numpy as np
 from pipeline.config import PlanConfig, TrackingConfig
 from pipeline.signal_filters import zero_phase_lowpass
 from pipeline.sim.character import Character, check_state
-from pipeline.sim.control import triple_pole_gains
+from pipeline.sim.control import clip, triple_pole_gains
 from pipeline.sim.dynamics import LearnedDynamics, path_feedforward
 from pipeline.sim.hands import FingerDrive
 from pipeline.sim.kinematics import arm_sensors
@@ -54,12 +54,25 @@ PATH_FILTER_ORDER = 2
 """Butterworth order of the planned joint path's zero-phase low-pass (``track.plan.cutoff_hz``)."""
 
 
-JACOBIAN_REFRESH_RAD = 0.2
-"""rad: the planner takes the task Jacobians afresh once the posture has moved this far from where they were taken."""
+JACOBIAN_REFRESH_RAD = 0.4
+"""rad: the planner takes the task Jacobians afresh once the posture has moved this far from where they were taken.
+The position's own steps take back what a stale null space leaks (:func:`_prioritised`): on the bundled wave
+0.4 rad leaves the plan's hand orientation and swivel errors as 0.2 rad does, with half the DSMC's local
+regressions."""
 
 POSITION_ONLY_ITERS = 3
-"""The last iterations of a sample with lower tasks are the hand position's alone: it takes back what the
-lower tasks' steps leaked into it through a stale or learned null space."""
+"""The last iterations of a sample with lower tasks are the hand position's alone: no lower-task step starts
+in them."""
+
+LOWER_TASK_PATIENCE = 2
+"""A sample gives up its hand orientation and swivel targets after this many rounds in which they gain under a
+tenth of a tolerance (out of reach, or at the limits)."""
+
+SECANT_STEPS = 4
+"""The planner's secant correction (:meth:`_Moves.step`) combines the last this many steps' sensed motions (0: none)."""
+
+SECANT_DAMPING = 0.1
+"""... with a ridge of this share of their mean squared hand motion (a near-degenerate set stays bounded)."""
 
 FIRST_SAMPLE_ITERS_FACTOR = 10
 """The first sample with lower tasks may take this many times ``track.plan.iters`` iterations."""
@@ -120,14 +133,13 @@ SENSED_SCALE_DEADBAND = 0.2
 
 
 def _sensed_rescale(fast, side: str, box: tuple[np.ndarray, np.ndarray], e: np.ndarray, moved: np.ndarray,
-                    q_from: np.ndarray, step: np.ndarray, q_new: np.ndarray, target: np.ndarray, s_new: np.ndarray, read):
+                    q_from: np.ndarray, step: np.ndarray, q_new: np.ndarray, target: np.ndarray, s_new: np.ndarray):
     """The step law's gain, measured on the step just taken and used at once (dsmc.md 2.2 step 5's online
     estimate, for this one step): where the end point moved ``moved`` ``(3,)`` m for the error ``e`` ``(3,)`` m
     it was asked to correct, the length along it that fits best is ``a = e . moved / |moved|^2`` times
     the step's. The posture ``q_from + a step`` ``(n_arm,)`` rad (clipped to ``box``, the sample's joint
-    bounds ``(lower, upper)``) is sensed (``read()`` returns what the arm
-    senses where it is, the end point first) and kept if it is closer to ``target`` than ``s_new``, the end
-    point after the step to ``q_new``: then ``(q, read())``, else None, and the arm is put back at ``q_new``.
+    bounds ``(lower, upper)``) is sensed and kept if its end point is closer to ``target`` than ``s_new``, the
+    end point after the step to ``q_new``: then ``(q, end point)``, else None, and the arm is put back at ``q_new``.
 
     The map's gain (or the online estimate) is that of a neighbourhood of explored postures and is often
     off by half or twice for this posture and direction: the correction takes a sensing instead of the
@@ -139,10 +151,10 @@ def _sensed_rescale(fast, side: str, box: tuple[np.ndarray, np.ndarray], e: np.n
     a = float(e @ moved) / dd
     if a <= 0.0 or abs(a - 1.0) < SENSED_SCALE_DEADBAND:
         return None
-    q_c = np.clip(q_from + min(max(a, SENSED_SCALE_RANGE[0]), SENSED_SCALE_RANGE[1]) * step, box[0], box[1])
+    q_c = clip(q_from + min(max(a, SENSED_SCALE_RANGE[0]), SENSED_SCALE_RANGE[1]) * step, box[0], box[1])
     fast.set_arm_positions(side, q_c)
-    sensed = read()
-    d = target - sensed[0]
+    sensed = fast.end_point(side)
+    d = target - sensed
     if float(d @ d) < float((target - s_new) @ (target - s_new)):
         return q_c, sensed
     fast.set_arm_positions(side, q_new)
@@ -169,7 +181,9 @@ def plan_arm(
     position (the provider's direction, as without them), then the orientation, then the swivel, each in
     the null space of those above (the provider's ``task_jacobians``, :mod:`pipeline.sim.priority`); the
     sample is done when all three are within their tolerances (``track.plan``), or when the position is
-    and the others stop improving (a target out of the arm's reach or limits).
+    and the others stop improving (a target out of the arm's reach or limits) (:func:`_prioritised`). The
+    position's steps begin with a secant correction from the last provider steps' sensed motions
+    (:meth:`_Moves.step`): with the warm start it leaves most samples one map query from their tolerance.
 
     Args:
         character: a character whose arm posture this may change (pass a clone); its other DoFs are the
@@ -225,6 +239,7 @@ def plan_arm(
     gain = 0.5 * L
     Q = np.empty((n, arm.n))
     steps = 0
+    moves = _Moves(arm.n)
     # Only this arm moves while it is planned: the torso-fixed frame the sensors read is read once.
     with sensors.torso_still() if sensors is not None else nullcontext():
         for i in range(n):
@@ -236,12 +251,12 @@ def plan_arm(
                 # The pull resolves the redundancy that the tasks leave; with both lower tasks the 7-DoF arm
                 # has none left, and the pull would only be undone by them.
                 grad = -2.0 * (q - mid) * inv_half2
-                q = np.clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), box[0], box[1])
+                q = clip(q + plan.posture_k * grad / max(1.0, math.sqrt(grad @ grad)), box[0], box[1])
             s = end_point(q)
             if plan.warm_start > 0.0 and i >= 2:
                 # The last sample's step, once more (a share of it): the path's motion goes on from sample to
                 # sample, and the first map query then starts from a few millimetres instead of the step.
-                q_ws = np.clip(q + plan.warm_start * (Q[i - 1] - Q[i - 2]), box[0], box[1])
+                q_ws = clip(q + plan.warm_start * (Q[i - 1] - Q[i - 2]), box[0], box[1])
                 s_ws = end_point(q_ws)
                 if float((ref[i] - s_ws) @ (ref[i] - s_ws)) < float((ref[i] - s) @ (ref[i] - s)):
                     q, s = q_ws, s_ws
@@ -252,32 +267,11 @@ def plan_arm(
                 # sample may take longer to meet them, so that the path does not begin with a swing.
                 iters = plan.iters * (FIRST_SAMPLE_ITERS_FACTOR if i == 0 else 1)
                 q, gain, k = _prioritised(character, provider, sensors, q, s, ref[i], R_t, sw_t, gain, tol, g_floor,
-                                          plan, loop, jac_cache, iters, box)
-                steps += k
-                Q[i] = q
-                continue
-            for _ in range(plan.iters):
-                e = ref[i] - s
-                r = math.sqrt(e @ e)
-                if r <= tol:
-                    break
-                u, g = provider.direction(character, arm, q, e / r)
-                steps += 1
-                nu = math.sqrt(u @ u)
-                if nu < 1e-12:
-                    break
-                eta = min(loop.eta_max, r / max(g if g is not None else gain, g_floor))
-                q_new = np.clip(q + (eta / nu) * u, box[0], box[1])
-                s_new = end_point(q_new)
-                better = _sensed_rescale(fast, side, box, e, s_new - s, q, q_new - q, q_new, ref[i], s_new,
-                                         lambda: (fast.end_point(side),))
-                if better is not None:
-                    q_new, s_new = better[0], better[1][0]
-                dq = math.sqrt(float((q_new - q) @ (q_new - q)))
-                if g is None and dq > 1e-9:
-                    # The step law's online gain estimate (dsmc.md 2.2 step 5), from the motion just sensed.
-                    gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / dq
-                q, s = q_new, s_new
+                                          plan, loop, jac_cache, iters, box, moves)
+            else:
+                q, _, gain, k, _ = _position_steps(character, provider, arm, q, s, ref[i], gain, tol, g_floor, loop,
+                                                   box, moves, plan.iters)
+            steps += k
             Q[i] = q
         Q, smoothed = zero_phase_lowpass(Q, rate, plan.cutoff_hz, PATH_FILTER_ORDER)
         if smoothed:
@@ -297,41 +291,131 @@ def plan_arm(
                      sw_err if sw_ref is not None else np.empty(0))
 
 
+class _Moves:
+    """The provider's last :data:`SECANT_STEPS` steps, their joint motions ``D`` ``(n, m)`` rad and the hand
+    motions sensed for them ``S`` ``(3, m)`` m (columns in no particular order): the secant correction's ground."""
+
+    def __init__(self, n: int):
+        self.m = SECANT_STEPS
+        self.D = np.zeros((n, self.m))
+        self.S = np.zeros((3, self.m))
+        self.count = 0
+        self._eye = np.eye(self.m)
+
+    def add(self, dq: np.ndarray, ds: np.ndarray) -> None:
+        if self.m == 0:
+            return
+        j = self.count % self.m
+        self.D[:, j] = dq
+        self.S[:, j] = ds
+        self.count += 1
+
+    def step(self, e: np.ndarray) -> np.ndarray | None:
+        """The joint step ``(n,)`` rad that the last steps' motions suggest for the hand error ``e`` ``(3,)`` m:
+        ``D c``, where ``c`` fits ``S c = e`` (ridge: :data:`SECANT_DAMPING`); None until ``m`` steps are known.
+
+        A secant model of the arm learned from its own last movements (Broyden's idea, restricted to what the
+        provider chose): the step stays in the span of the provider's recent answers, so it keeps their
+        redundancy resolution, and it costs one forward-kinematics reading where a map query costs a search.
+        """
+        if self.m == 0 or self.count < self.m:
+            return None
+        S = self.S
+        StS = S.T @ S
+        ridge = SECANT_DAMPING**2 * float(StS.trace()) / self.m
+        return self.D @ np.linalg.solve(StS + ridge * self._eye, S.T @ e)
+
+
+def _position_steps(character, provider, arm, q, s, target, gain, tol, g_floor, loop, box, moves, budget):
+    """The hand position's steps towards ``target`` ``(3,)`` m from the posture ``q`` ``(n,)`` rad, whose end point is
+    ``s`` ``(3,)``: ``(q, s, gain, provider steps, iterations)``, within ``budget`` iterations, until the hand is
+    within ``tol`` m. ``box`` bounds the postures ``(lower, upper)``; ``gain`` is the step law's online
+    estimate (m/rad), carried on; ``moves`` collects the provider's steps for :meth:`_Moves.step`.
+
+    The secant correction is tried first, once: kept where it brings the hand closer (one end-point reading);
+    then each iteration is one provider step, rescaled on what it moved (:func:`_sensed_rescale`). Tried again
+    after every provider step, it saves a fifth more of the DSMC's map queries on the bundled wave, but its
+    steps' null-space share turns the hand away from its orientation target (the pyomeca TRC's DSMC plan 15°
+    off instead of 1.6°), and holding the lower tasks against it costs more queries than it saves.
+    """
+    fast, side = character.fast, arm.side
+    steps = its = 0
+    first = True
+    while its < budget:
+        e = target - s
+        r = math.sqrt(e @ e)
+        if r <= tol:
+            break
+        if first:
+            first = False
+            dq = moves.step(e)
+            if dq is not None:
+                q_c = clip(q + dq, box[0], box[1])
+                fast.set_arm_positions(side, q_c)
+                s_c = fast.end_point(side)
+                if float((target - s_c) @ (target - s_c)) < r * r:
+                    q, s = q_c, s_c
+                    continue
+                fast.set_arm_positions(side, q)
+        u, g = provider.direction(character, arm, q, e / r)
+        steps += 1
+        its += 1
+        nu = math.sqrt(u @ u)
+        if nu < 1e-12:
+            break
+        eta = min(loop.eta_max, r / max(g if g is not None else gain, g_floor))
+        q_new = clip(q + (eta / nu) * u, box[0], box[1])
+        fast.set_arm_positions(side, q_new)
+        s_new = fast.end_point(side)
+        better = _sensed_rescale(fast, side, box, e, s_new - s, q, q_new - q, q_new, target, s_new)
+        if better is not None:
+            q_new, s_new = better
+        dq = math.sqrt(float((q_new - q) @ (q_new - q)))
+        if dq > 1e-9:
+            moves.add(q_new - q, s_new - s)
+            if g is None:
+                # The step law's online gain estimate (dsmc.md 2.2 step 5), from the motion just sensed.
+                gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / dq
+        q, s = q_new, s_new
+    return q, s, gain, steps, its
+
+
 def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, tol, g_floor, plan, loop, cache, iters,
-                 box):
+                 box, moves):
     """One sample of :func:`plan_arm` with a hand orientation target ``R_t`` ``(3, 3)`` and/or a swivel
     target ``sw_t`` rad (None: none): ``(q, gain, provider steps)``. ``cache``: the task Jacobians
     ``[posture, (J_pos, J_rot, J_swivel), {tasks: PriorityStep}]`` carried from sample to sample; ``box`` the
-    sample's joint bounds ``(lower, upper)`` (the limits, within the joint speeds of the last sample).
+    sample's joint bounds ``(lower, upper)`` (the limits, within the joint speeds of the last sample);
+    ``moves`` the provider's recent steps (:meth:`_Moves.step`).
+
+    Rounds of two phases: the lower tasks' step, in the null space of the hand position's Jacobian (at most
+    ``track.plan.secondary_max_step``), then the hand position's steps (:func:`_position_steps`), which take
+    back what that step leaked into the hand through a stale or learned null space (the DSMC's learned
+    position Jacobian is within about 20% of the true one: a 0.05 rad step moves the hand a few
+    tolerances). The rounds go on while the lower tasks are out of their tolerances, until
+    :data:`LOWER_TASK_PATIENCE` rounds without a tenth of a tolerance's gain, for at most ``iters``
+    iterations, no lower-task step in the last :data:`POSITION_ONLY_ITERS`. Stepping both in one iteration,
+    as the recursion is usually written, let every iteration's leak undo the position's progress: on the
+    bundled wave the DSMC's hand reached its tolerance in 3.6 map queries a sample (a third of them in
+    samples that ran out of iterations), 1.2 this way (with :meth:`_Moves.step`).
 
     The provider's task Jacobians are taken afresh only once the posture has moved
-    :data:`JACOBIAN_REFRESH_RAD` from where they were (the primary, which senses the hand, takes back
-    what a slightly stale null space lets the lower tasks move it, alone in the last
-    :data:`POSITION_ONLY_ITERS` iterations); the lower tasks' step is at most ``track.plan.secondary_max_step``;
-    a task within its tolerance asks for no change, which holds it while the others move.
+    :data:`JACOBIAN_REFRESH_RAD` from where they were; a task within its tolerance asks for no change.
     """
     arm = character.arms[sensors.arm.side]
     rot_tol, sw_tol = math.radians(plan.orientation_tol_deg), math.radians(plan.swivel_tol_deg)
     zero = np.zeros(arm.n)
-    prio = None
-    steps = 0
-    best = math.inf
     fast = character.fast
+    steps = its = 0
+    best = math.inf
+    stalls = 0
     _, R, sw = sensors.sense()
-    for it in range(iters):
-        if prio is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
-            if cache[0] is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
-                cache[:] = [q, provider.task_jacobians(character, arm, q), {}]
-            J1, J_rot, J_sw = cache[1]
-            if sw_t is not None and (J_sw is None or not np.isfinite(J_sw).all()):
-                sw_t = None  # a straight arm has no swivel
-            which = (R_t is not None, sw_t is not None)
-            if which not in cache[2]:
-                cache[2][which] = PriorityStep(J1, [J for J, on in zip((J_rot, J_sw), which, strict=True) if on],
-                                               plan.secondary_lambda)
-            prio = cache[2][which]
-        e = target - s
-        r = math.sqrt(e @ e)
+    while its < iters:
+        if cache[0] is None or float((q - cache[0]) @ (q - cache[0])) > JACOBIAN_REFRESH_RAD**2:
+            cache[:] = [q, provider.task_jacobians(character, arm, q), {}]
+        J1, J_rot, J_sw = cache[1]
+        if sw_t is not None and (J_sw is None or not np.isfinite(J_sw).all()):
+            sw_t = None  # a straight arm has no swivel
         w = []
         left = 0.0  # the lower tasks' errors, in tolerances
         if R_t is not None:
@@ -343,30 +427,27 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
             d = 0.0 if math.isnan(sw) else wrap(sw_t - sw)
             w.append(np.array([plan.swivel_gain * d if abs(d) > sw_tol else 0.0]))
             left = max(left, abs(d) / sw_tol) if abs(d) > sw_tol else left
-        if r <= tol and (left == 0.0 or left > best - 0.1):
+        if left < best - 0.1:
+            best, stalls = left, 0
+        elif left > 0.0:
+            stalls += 1
+        which = (R_t is not None, sw_t is not None)
+        if which not in cache[2]:
+            cache[2][which] = PriorityStep(J1, [J for J, on in zip((J_rot, J_sw), which, strict=True) if on],
+                                           plan.secondary_lambda)
+        prio = cache[2][which]
+        if left > 0.0 and stalls < LOWER_TASK_PATIENCE and its < iters - POSITION_ONLY_ITERS:
+            q = clip(q + prio.step(zero, w, plan.secondary_max_step), box[0], box[1])
+            fast.set_arm_positions(arm.side, q)
+            s = fast.end_point(arm.side)
+            its += 1
+        elif float((target - s) @ (target - s)) <= tol * tol:
             break  # all within tolerance, or the lower tasks gain under a tenth of a tolerance (out of reach, limits)
-        if r <= tol:
-            best = min(best, left)
-        dq1, g = zero, None
-        if r > tol:
-            u, g = provider.direction(character, arm, q, e / r)
-            steps += 1
-            nu = math.sqrt(u @ u)
-            if nu >= 1e-12:
-                dq1 = (min(loop.eta_max, r / max(g if g is not None else gain, g_floor)) / nu) * u
-        dq2 = prio.step(dq1, w, plan.secondary_max_step) if it < iters - POSITION_ONLY_ITERS else zero
-        q_new = np.clip(q + dq1 + dq2, box[0], box[1])
-        fast.set_arm_positions(arm.side, q_new)
-        s_new, R, sw = sensors.sense()  # the end point with the hand frame and swivel, in one reading
-        if r > tol:
-            better = _sensed_rescale(fast, arm.side, box, e, s_new - s, q + dq2, dq1, q_new, target, s_new, sensors.sense)
-            if better is not None:
-                q_new, (s_new, R, sw) = better
-        n1 = math.sqrt(float(dq1 @ dq1))
-        if g is None and n1 > 1e-9:
-            # The online gain from the primary's share of the step: the lower tasks' moves lie in its null space.
-            gain = 0.5 * gain + 0.5 * math.sqrt(float((s_new - s) @ (s_new - s))) / n1
-        q, s = q_new, s_new
+        q, s, gain, k, n = _position_steps(character, provider, arm, q, s, target, gain, tol, g_floor, loop, box,
+                                           moves, iters - its)
+        steps += k
+        its += n
+        _, R, sw = sensors.sense()  # the hand frame and swivel where the position's steps left them
     return q, gain, steps
 
 
@@ -576,7 +657,7 @@ class PathFollower:
         j, wk = at[k], w[k]
         block = inertia[j] if wk == 0.0 else (1.0 - wk) * inertia[j] + wk * inertia[j + 1]
         tau_a[pos] = ff[k][pos] + block @ acc[pos]
-        np.clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
+        clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
         sat = np.abs(tau_a) >= self._tau_max
         if sat.any():
             self._integral[sat] -= e[sat] * ch.dt  # conditional integration, as in step()
