@@ -431,13 +431,12 @@ def _prioritised(character, provider, sensors, q, s, target, R_t, sw_t, gain, to
             best, stalls = left, 0
         elif left > 0.0:
             stalls += 1
-        which = (R_t is not None, sw_t is not None)
-        if which not in cache[2]:
-            cache[2][which] = PriorityStep(J1, [J for J, on in zip((J_rot, J_sw), which, strict=True) if on],
-                                           plan.secondary_lambda)
-        prio = cache[2][which]
         if left > 0.0 and stalls < LOWER_TASK_PATIENCE and its < iters - POSITION_ONLY_ITERS:
-            q = clip(q + prio.step(zero, w, plan.secondary_max_step), box[0], box[1])
+            which = (R_t is not None, sw_t is not None)
+            if which not in cache[2]:
+                cache[2][which] = PriorityStep(J1, [J for J, on in zip((J_rot, J_sw), which, strict=True) if on],
+                                               plan.secondary_lambda)
+            q = clip(q + cache[2][which].step(zero, w, plan.secondary_max_step), box[0], box[1])
             fast.set_arm_positions(arm.side, q)
             s = fast.end_point(arm.side)
             its += 1
