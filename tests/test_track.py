@@ -40,6 +40,19 @@ def test_tracks_a_slow_circle_with_both_arms(paper):
     assert res.body_poses.shape[1:] == (len(paper.body_names), 7)
     np.testing.assert_allclose(np.linalg.norm(res.body_poses[..., 3:], axis=-1), 1.0, atol=1e-9)
     assert abs(np.diff(res.times).mean() - 1 / cfg.run.record_hz) < 1e-9
+    # The bodies are posed after the run (in numpy, from the postures at the body instants): where a body
+    # instant is a recorded one too, every body is where DART puts it at the recorded posture.
+    from scipy.spatial.transform import Rotation
+
+    ch = paper.clone()
+    common = [(i, int(j)) for i, t in enumerate(res.body_times) for j in np.flatnonzero(np.abs(res.times - t) < 1e-9)]
+    assert len(common) >= 3
+    for i, j in common[:4]:
+        ch.set_positions(res.q[j])
+        T = ch.body_transforms()
+        np.testing.assert_allclose(res.body_poses[i, :, :3], T[:, :3, 3], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(Rotation.from_quat(res.body_poses[i, :, 3:]).as_matrix(), T[:, :3, :3], rtol=0,
+                                   atol=1e-9)
     for s, (t, p) in paths.items():
         L = paper.arms[s].length
         m = metrics.arm_metrics(res.times, res.end_points[s], [(t, p)], res.arms[s].targets, L)
