@@ -130,8 +130,9 @@ def _reach_cell(cfg: Config, ch, model, dynamics_model, problems, side: str, pro
     if tc.loop == "sensory":
         ctl = Controller(ch, provider, tc.reach, tc.pid, kin_every=tc.kin_every,
                          max_joint_velocity=tc.max_joint_velocity, dynamics=dyn)
-        outcomes = _reach_once(ch, ctl, problems, side, tc.reach, progress)
+        outcomes, implicit = _reach_once(ch, ctl, problems, side, tc.reach, progress)
     else:
+        implicit = None
         q_home = ch.neutral.copy()
         outcomes = []
         idx = range(len(problems.targets))
@@ -139,7 +140,7 @@ def _reach_cell(cfg: Config, ch, model, dynamics_model, problems, side: str, pro
             q = q_home.copy()
             q[ch.arms[side].dofs] = problems.q0[i]
             outcomes.append(_planned_reach(ch, provider, side, q, problems.targets[i], cfg, dyn))
-    out = _summarise(outcomes, ch.arms[side].length)
+    out = _summarise(outcomes, implicit, ch.arms[side].length)
     out.update(seconds=time.perf_counter() - t0, cpu_seconds=time.process_time() - c0)
     return out
 

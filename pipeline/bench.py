@@ -159,7 +159,8 @@ def _reach_controller(ch, cfg: Config, provider):
 
 
 def _reach_once(ch, ctl, problems, side, track, progress):
-    """Run every problem from its start posture (the other arm at neutral); outcomes in order."""
+    """Run every problem from its start posture (the other arm at neutral); outcomes in order, and the share of the
+    controller's gain designs that left the derivative to DART's implicit damping (``control.IMPLICIT_ABOVE``)."""
     from pipeline.sim.tasks import reach
 
     arm = ch.arms[side]
@@ -171,10 +172,10 @@ def _reach_once(ch, ctl, problems, side, track, progress):
         q[arm.dofs] = problems.q0[i]
         ctl.reset(q)
         outcomes.append(reach(ctl, side, problems.targets[i], track))
-    return outcomes
+    return outcomes, ctl.implicit_updates / max(1, ctl.gain_updates)
 
 
-def _summarise(outcomes, arm_length: float) -> dict[str, Any]:
+def _summarise(outcomes, implicit_share: float | None, arm_length: float) -> dict[str, Any]:
     import numpy as np
 
     from pipeline.sim.tasks import wilson_interval
@@ -195,6 +196,7 @@ def _summarise(outcomes, arm_length: float) -> dict[str, Any]:
         "failure_reasons": reasons,
         "failed_joints_at_limit_median": float(np.median([o.joints_at_limit for o in failures])) if failures else None,
         "failed_error_rel_median": float(np.median([o.error_m for o in failures]) / arm_length) if failures else None,
+        "implicit_damping_share": implicit_share,
     }
 
 
@@ -243,7 +245,7 @@ def bench_reach(
     }
     if controller != "dsmc":
         ctl = _reach_controller(ch, cfg, _provider(cfg, controller))
-        out["results"] = [_summarise(_reach_once(ch, ctl, problems, side, task, progress), arm.length)]
+        out["results"] = [_summarise(*_reach_once(ch, ctl, problems, side, task, progress), arm.length)]
     else:
         from pipeline.learn import load_or_learn
 
@@ -255,7 +257,7 @@ def bench_reach(
             model, info = load_or_learn(ch, lc, models_dir=models, progress=None)
             provider = _provider(dataclasses.replace(cfg, learn=lc), "dsmc", model)
             ctl = _reach_controller(ch, cfg, provider)
-            entry = _summarise(_reach_once(ch, ctl, problems, side, task, progress), arm.length)
+            entry = _summarise(*_reach_once(ch, ctl, problems, side, task, progress), arm.length)
             entry.update(
                 samples=int(p),
                 query_us_median=_query_us(model, ch, lc.side, eps=cfg.track.dsmc.search_eps),
@@ -269,7 +271,7 @@ def bench_reach(
         out["results"] = results
         ctl = _reach_controller(ch, cfg, _provider(cfg, "jacobian"))
         out["baseline"] = {"controller": "jacobian", **_summarise(
-            _reach_once(ch, ctl, problems, side, task, progress), arm.length)}
+            *_reach_once(ch, ctl, problems, side, task, progress), arm.length)}
     out["machine"] = _machine()
     out["seconds"] = time.perf_counter() - t_all
     return out

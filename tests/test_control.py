@@ -139,6 +139,8 @@ def test_reaching_run_succeeds_and_is_deterministic(default):
     assert all(r.error_m < 0.01 * arm.length for r in results)
     assert all(0.05 < r.time_s < 4.0 for r in results)
     assert run(1) == results[1]
+    # The built-in arm's central reaches keep the explicit derivative (dt lambda_max(M^-1 Kd) under 2): as before.
+    assert ctl.gain_updates > 5 * 4 and ctl.implicit_updates == 0
 
 
 def test_divergence_is_detected(default):

@@ -260,3 +260,68 @@ def test_a_second_robot_loads_from_its_preset_with_nothing_changed_for_it():
     # The URDF places the left shoulder 0.01 mm further out than the right (y 0.10022 against -0.10021 m).
     np.testing.assert_allclose(c.shoulder_point("left") * [1, -1, 1], c.shoulder_point("right"), atol=2e-5)
     assert c.mirror_signs.tolist() == [1, -1, -1, 1, -1, 1, -1]
+
+
+def _hold_at_the_gimbal(c: Character, steps: int = 300):
+    """The reach benchmark's controller holding the H1-2's right arm raised sideways (shoulder roll -1.87 rad: the
+    shoulder's pitch and yaw axes nearly in line), from rest. Returns the controller and the shoulder's pitch, roll
+    and yaw velocities ``(steps, 3)`` rad/s."""
+    from pipeline.config import TrackConfig
+    from pipeline.sim.control import Controller, JacobianDirection
+
+    tc = TrackConfig()
+    ctl = Controller(c, JacobianDirection(), tc.reach, tc.pid, kin_every=tc.kin_every,
+                     max_joint_velocity=tc.max_joint_velocity)
+    arm = c.arms["right"]
+    q = c.neutral.copy()
+    q[arm.dofs] = [0.05, -1.87, -0.84, 0.4, 0.62, 0.01, 0.05]
+    ctl.reset(q)
+    qd = []
+    for _ in range(steps):
+        ctl.step()
+        qd.append(c.velocities()[arm.dofs[:3]])
+    return ctl, np.array(qd)
+
+
+def test_the_gimbal_posture_does_not_chatter(robot, monkeypatch):
+    """Near the shoulder's gimbal posture the mass matrix's pitch-yaw block is nearly singular and the per-joint
+    derivative gains ask dt * lambda_max(M^-1 Kd) of about 7 there: explicit, that mode reverses and grows each step
+    and the shoulder chatters at 1 kHz between its 9 rad/s velocity limits; left to DART's implicit joint damping,
+    the arm holds still. The damping is the model's again at a posture where the explicit law is stable."""
+    from pipeline.sim import control
+
+    c = robot.clone()
+    ctl, qd = _hold_at_the_gimbal(c)
+    assert ctl.implicit_updates >= 1
+    assert np.abs(qd).max() < 0.01, np.abs(qd).max()
+    shoulder_yaw = c.skeleton.getDof(int(c.arms["right"].dofs[2]))
+    assert shoulder_yaw.getDampingCoefficient() > 1.0  # the PID's Kd, realised by DART
+    ctl.reset(c.neutral.copy())  # arms hanging: the explicit derivative is stable (dt lambda well under 2)
+    assert ctl._kd_dart is None and shoulder_yaw.getDampingCoefficient() == 0.0  # the URDF's own: none
+    monkeypatch.setattr(control, "IMPLICIT_ABOVE", math.inf)
+    c = robot.clone()
+    ctl, qd = _hold_at_the_gimbal(c)
+    assert ctl.implicit_updates == 0
+    last = qd[-100:]
+    assert np.abs(last[:, 0]).min() > 8.0  # the shoulder pitch at its velocity limit ...
+    assert (np.sign(last[1:, [0, 2]]) != np.sign(last[:-1, [0, 2]])).all()  # ... pitch and yaw reversing every step
+
+
+def test_a_reach_that_chattered_now_arrives(robot):
+    """The baseline's reach benchmark problem 32 of 100 (central, seed 0), which stagnated in the chatter 3-7% of the
+    arm length away, ends within the 1% tolerance."""
+    from pipeline.config import TrackConfig
+    from pipeline.sim.control import Controller, JacobianDirection
+    from pipeline.sim.tasks import reach, reach_problems
+
+    c = robot.clone()
+    tc = TrackConfig()
+    problems = reach_problems(c, "right", 100, "central", 0)  # the draws depend on the count: the benchmark's 100
+    ctl = Controller(c, JacobianDirection(), tc.reach, tc.pid, kin_every=tc.kin_every,
+                     max_joint_velocity=tc.max_joint_velocity)
+    q = c.neutral.copy()
+    q[c.arms["right"].dofs] = problems.q0[32]
+    ctl.reset(q)
+    r = reach(ctl, "right", problems.targets[32], tc.reach)
+    assert r.success, r
+    assert ctl.implicit_updates >= 1

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -66,6 +67,32 @@ class PIDGains:
         m = np.maximum(np.asarray(inertia, dtype=np.float64), floor)
         kp, kd, ki = triple_pole_gains(m, bandwidth_hz)
         return cls(kp=kp, kd=kd, ki=ki, tau_max=np.asarray(tau_max, dtype=np.float64))
+
+
+IMPLICIT_ABOVE = 2.0
+"""``dt * lambda_max(M^-1 Kd)`` above which :class:`Controller` leaves the PID's derivative to DART's implicit joint
+damping. An explicit derivative changes a mode's velocity over one step by ``-dt lambda`` of itself, so past 2 the
+mode grows with alternating sign: the per-joint gains of a near-singular mass-matrix block (the H1-2's shoulder
+gimbal posture, pitch and yaw axes in line: ``dt lambda`` about 10) chatter at the physics rate with the joints
+at their velocity limits. Below it the explicit law runs as it always has (the built-in characters' central
+reaches stay under 1.1); on the H1-2's reach benchmark (100 targets) bounds of 1, 2 and 4 leave the DSMC 12, 8 and
+11 failures (always implicit: 11), the chatter returning at 4."""
+
+
+_MODEL_DAMPING: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Each driven character's own joint damping, ``(n_dofs,)`` N·m·s/rad, as it was before a :class:`Controller` first
+added its derivative to it: a later controller on the same character (the reach benchmark runs the DSMC's, then the
+baseline's) must not take the damping an earlier one left as the model's."""
+
+
+def _model_damping(character: Character) -> np.ndarray:
+    """``(n_dofs,)`` N·m·s/rad, ``character``'s joint damping as its model gave it (see :data:`_MODEL_DAMPING`)."""
+    d = _MODEL_DAMPING.get(character)
+    if d is None:
+        skel = character.skeleton
+        d = np.array([skel.getDof(i).getDampingCoefficient() for i in range(character.n_dofs)])
+        _MODEL_DAMPING[character] = d
+    return d
 
 
 def _find_clip():
@@ -382,6 +409,15 @@ class Controller:
         self._actuated[self.dofs] = 1.0
         self._actuated[character.body_dofs] = 1.0
         self._body_path: np.ndarray | None = None
+        # The model's own joint damping (DART integrates it implicitly): _choose_derivative adds the PID's Kd to it
+        # where the explicit derivative would not be stable, and gives it back where it is.
+        self._dof_handles = [character.skeleton.getDof(i) for i in range(n)]
+        self._damping0 = _model_damping(character)
+        self._kd_dart: np.ndarray | None = None
+        #: gain designs since construction (each reset's and each scheduled one), and how many of them left the
+        #: derivative to DART's implicit joint damping (:data:`IMPLICIT_ABOVE`); 0 where the explicit law held
+        self.gain_updates = 0
+        self.implicit_updates = 0
         # Read-only zeros: an arm that does not move this tick has no reference velocity.
         self._zeros = {s: np.zeros(len(character.arms[s].dofs)) for s in self.sides}
         for z in self._zeros.values():
@@ -408,7 +444,13 @@ class Controller:
             tau_max[ch.arms[s].dofs] = ch.arms[s].torque_limits
         tau_max[ch.body_dofs] = ch.body_torque_limits
         self._body_path = None
-        gains = self._gains_here(tau_max)
+        gains, mass = self._gains_here(tau_max)
+        # From the model's damping: another controller on this character may have left its derivative in DART's.
+        for i, dof in enumerate(self._dof_handles):
+            if dof.getDampingCoefficient() != self._damping0[i]:
+                dof.setDampingCoefficient(float(self._damping0[i]))
+        self._kd_dart = None
+        self._choose_derivative(gains.kd, mass)
         wrap = np.zeros(ch.n_dofs, dtype=bool)
         for s in self.sides:
             arm = ch.arms[s]
@@ -432,17 +474,62 @@ class Controller:
         self._update_gravity()
         self._pack()
 
-    def _gains_here(self, tau_max: np.ndarray) -> PIDGains:
+    def _gains_here(self, tau_max: np.ndarray) -> tuple[PIDGains, np.ndarray | None]:
         """PID gains for the current posture: the triple-pole design on the mass matrix's diagonal,
-        zero outside the arms (``tau_max == 0``)."""
+        zero outside the arms (``tau_max == 0``); with DART's mass matrix ``(n_dofs, n_dofs)`` they came from
+        (None for the learned dynamics)."""
         if self.dynamics is None:
-            inertia = np.diag(self.ch.mass_matrix())
+            mass = self.ch.mass_matrix()
+            inertia = np.diag(mass)
         else:
+            mass = None
             inertia = self.dynamics.inertia_diagonal(self._fast.positions())
         gains = PIDGains.from_inertia(inertia, self.loop.bandwidth_hz, tau_max, self.pid_cfg.inertia_floor)
         off = tau_max == 0.0
         gains.kp[off] = gains.kd[off] = gains.ki[off] = 0.0
-        return gains
+        return gains, mass
+
+    def _derivative_rate(self, kd: np.ndarray, mass: np.ndarray | None) -> float:
+        """``lambda_max(M^-1 Kd)``, 1/s, over the servoed DoFs (``kd > 0``): the fastest decay rate the derivative
+        asks of any mode of the coupled body. ``M^-1``'s block, not the block's inverse: the unservoed DoFs (a
+        hand's passive fingers) move with the servoed ones. With learned dynamics, the learned inertia's block."""
+        if mass is None:
+            bd = self.dynamics.block_dofs
+            at = np.flatnonzero(kd[bd] > 0.0)
+            sel = bd[at]
+            full = self.dynamics.query(self._fast.positions())[2][0]
+            m_inv = np.linalg.inv(full[np.ix_(at, at)])
+        else:
+            sel = np.flatnonzero(kd > 0.0)
+            m_inv = np.linalg.inv(mass)[np.ix_(sel, sel)]
+        if sel.size == 0:
+            return 0.0
+        r = np.sqrt(kd[sel])
+        # Kd^1/2 M^-1 Kd^1/2 is symmetric and has M^-1 Kd's eigenvalues.
+        return float(np.linalg.eigvalsh(r[:, None] * m_inv * r[None, :])[-1])
+
+    def _choose_derivative(self, kd: np.ndarray, mass: np.ndarray | None) -> None:
+        """Where ``dt * lambda_max(M^-1 Kd)`` exceeds :data:`IMPLICIT_ABOVE`, realise the derivative ``-Kd qd`` as DART
+        joint damping, which DART's articulated-body pass integrates implicitly (``(M + dt D) qdd = ... - D qd``: the
+        damping acts on the step's end velocity, stable at any gain); else leave it explicit in the PID as before.
+
+        ``kd``: ``(n_dofs,)`` N·m·s/rad, the new gains. The desired-velocity part ``Kd qd_d`` stays an explicit force
+        either way, and so do the proportional and integral terms, for which ``dt`` is small enough.
+        """
+        self.gain_updates += 1
+        if self.ch.dt * self._derivative_rate(kd, mass) > IMPLICIT_ABOVE:
+            self.implicit_updates += 1
+            kd_dart = np.where(kd > 0.0, kd, 0.0)
+            for i in np.flatnonzero(kd_dart):
+                self._dof_handles[i].setDampingCoefficient(float(self._damping0[i] + kd_dart[i]))
+            if self._kd_dart is not None:
+                for i in np.flatnonzero((self._kd_dart > 0.0) & (kd_dart == 0.0)):
+                    self._dof_handles[i].setDampingCoefficient(float(self._damping0[i]))
+            self._kd_dart = kd_dart
+        elif self._kd_dart is not None:
+            for i in np.flatnonzero(self._kd_dart):
+                self._dof_handles[i].setDampingCoefficient(float(self._damping0[i]))
+            self._kd_dart = None
 
     def _schedule_gains(self) -> None:
         """Re-derive the PID gains from the current inertia (dsmc.md 2.3: "re-schedule it every step").
@@ -452,7 +539,8 @@ class Controller:
         shoulder across the benchmark's reaches) under-damped, and with the learned map's imperfect
         directions that ends in a sustained oscillation around the target.
         """
-        g = self._gains_here(self.pid.gains.tau_max)
+        g, mass = self._gains_here(self.pid.gains.tau_max)
+        self._choose_derivative(g.kd, mass)
         self.pid.set_gains(g.kp, g.kd, g.ki)
 
     def set_target(
@@ -587,7 +675,12 @@ class Controller:
         q_d += self._q_step
         tau = self.pid.torque_ff(q_d, q_all, qd_all)
         self.tau = tau
-        fast.set_forces(tau)
+        if self._kd_dart is None:
+            fast.set_forces(tau)
+        else:
+            # The PID's torque took -Kd qd at the velocity now; DART takes it at the step's end (its damping): the
+            # first is given back, so an unsaturated joint gets Kp e + Ki I + Kd qd_d - Kd qd(t + dt).
+            fast.set_forces(tau + self._kd_dart * qd_all)
         fast.step()
         self.k += 1
 
