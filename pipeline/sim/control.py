@@ -362,7 +362,10 @@ class Controller:
 
     An arm with no target holds its reference (so the other arm's reach does not disturb it). The trunk's
     joints (``character.body_dofs``: waist, neck) are servoed by the same PID and gain law: they hold
-    the posture of :meth:`reset`, or follow :meth:`set_body_path`'s, through the same prefilter.
+    the posture of :meth:`reset`, or follow :meth:`set_body_path`'s, through the same prefilter. Where the PID's
+    explicit derivative would be unstable it sets the servoed DoFs' DART damping coefficients (the model's plus
+    ``Kd``, :meth:`_choose_derivative`; the model's again at each :meth:`reset`): another loop stepping the same
+    character afterwards should get a fresh :meth:`Character.clone`, as tracking and the ablation do.
 
     Args:
         character: the character it drives.
