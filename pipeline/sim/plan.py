@@ -605,8 +605,7 @@ class PathFollower:
         e = self._q_d[k] - q_all[self.dofs]
         ed = self._qd_d[k] - qd_all[self.dofs]
         self._integral += e * ch.dt
-        np.minimum(self._integral, self._i_bound, out=self._integral)
-        np.maximum(self._integral, -self._i_bound, out=self._integral)
+        clip(self._integral, -self._i_bound, self._i_bound, out=self._integral)
         return q_all, qd_all, e, ed
 
     def _apply(self, tau_a: np.ndarray) -> None:
