@@ -12,7 +12,8 @@ from scipy.spatial.transform import Rotation
 from pipeline.canonical import FINGERS
 from pipeline.errors import ConfigError, SimulationDiverged
 from pipeline.sim.anthropometry import DE_LEVA
-from pipeline.sim.character import Character, check_state
+from pipeline.sim.character import Character
+from pipeline.sim.fast import check_state
 from pipeline.sim.spec import available_characters
 
 H = 1.75  # the shipped characters' height

@@ -26,8 +26,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from pipeline.config import DSMCConfig, JacobianConfig, PIDConfig, ReachConfig, TrackingConfig
-from pipeline.sim.character import Arm, Character, check_state
+from pipeline.sim.character import Arm, Character
 from pipeline.sim.dynamics import LearnedDynamics
+from pipeline.sim.fast import check_state
 from pipeline.sim.kinematics import arm_sensors
 
 

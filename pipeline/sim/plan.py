@@ -43,9 +43,10 @@ import numpy as np
 
 from pipeline.config import PlanConfig, TrackingConfig
 from pipeline.signal_filters import zero_phase_lowpass
-from pipeline.sim.character import Character, check_state
+from pipeline.sim.character import Character
 from pipeline.sim.control import clip, triple_pole_gains
 from pipeline.sim.dynamics import LearnedDynamics, path_feedforward
+from pipeline.sim.fast import check_state
 from pipeline.sim.hands import FingerDrive
 from pipeline.sim.kinematics import arm_sensors
 from pipeline.sim.priority import PriorityStep, rotation_error, wrap
@@ -573,10 +574,14 @@ class PathFollower:
         self._q_d, self._qd_d, self._qdd_d = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
         self._tau_max = np.concatenate(tau_max)
         w = 2.0 * math.pi * bandwidth_hz
-        self._kp, self._kd, self._ki = triple_pole_gains(1.0, bandwidth_hz)  # per unit inertia: M(q) scales them
+        m = len(self.dofs)
+        # Per unit inertia (M(q) scales them), as vectors: numpy multiplies two arrays in half the time it takes
+        # to multiply one by a Python float, and these run at every physics step.
+        self._kp, self._kd, self._ki = (np.full(m, g) for g in triple_pole_gains(1.0, bandwidth_hz))
+        self._dt = np.full(m, character.dt)
         # Anti-windup: the integral (rad·s) may ask for at most w^2 rad/s^2 of acceleration.
         self._i_bound = w * w / self._ki
-        self._integral = np.zeros(len(self.dofs))
+        self._integral = np.zeros(m)
         self._ix = np.ix_(self.dofs, self.dofs)
         self._acc = np.zeros(character.n_dofs)
         self.tau = np.zeros(character.n_dofs)
@@ -604,7 +609,7 @@ class PathFollower:
         check_state(q_all, qd_all * ch.speed_watched, self.max_joint_velocity, ch.dof_names)
         e = self._q_d[k] - q_all[self.dofs]
         ed = self._qd_d[k] - qd_all[self.dofs]
-        self._integral += e * ch.dt
+        self._integral += e * self._dt
         clip(self._integral, -self._i_bound, self._i_bound, out=self._integral)
         return q_all, qd_all, e, ed
 
@@ -622,7 +627,7 @@ class PathFollower:
         if self._learned is not None:
             self._step_learned()
             return
-        ch, k, fast = self.ch, self.k, self._fast
+        k, fast = self.k, self._fast
         q_all, qd_all, e, ed = self._errors()
         dofs = self.dofs
         acc = self._qdd_d[k] + self._kd * ed + self._kp * e + self._ki * self._integral
@@ -641,13 +646,13 @@ class PathFollower:
             # integral up while it lags, then swings past its path at the limits and never settles.
             sat = np.abs(tau_a) >= self._tau_max
             if sat.any():
-                self._integral[sat] -= e[sat] * ch.dt
+                self._integral[sat] -= e[sat] * self._dt[sat]
         self._apply(tau_a)
 
     def _step_learned(self) -> None:
         """One physics step of ``track.dynamics = learned | pid``: per-joint PID on the identified inertias plus
         the learned feed-forward (see the class doc); no DART dynamics is called."""
-        ch, k = self.ch, self.k
+        k = self.k
         _, _, e, ed = self._errors()
         ff, m, inertia, pos, at, w = self._learned
         acc = self._kd * ed + self._kp * e + self._ki * self._integral
@@ -658,5 +663,5 @@ class PathFollower:
         clip(tau_a, -self._tau_max, self._tau_max, out=tau_a)
         sat = np.abs(tau_a) >= self._tau_max
         if sat.any():
-            self._integral[sat] -= e[sat] * ch.dt  # conditional integration, as in step()
+            self._integral[sat] -= e[sat] * self._dt[sat]  # conditional integration, as in step()
         self._apply(tau_a)
