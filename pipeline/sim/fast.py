@@ -75,8 +75,9 @@ class FastHandle:
 
         Why not ``mass_matrix() @ acc + coriolis_gravity()``: after a step DART rebuilds the whole mass
         matrix (about 0.25 ms at 60 DoF, three times the step) and the Coriolis terms (27 us), where one
-        recursive pass takes 10 us. It sets the skeleton's accelerations and joint forces (the next
-        ``set_forces`` and ``step`` replace both)."""
+        recursive pass takes 10 us where the kinematics are current and about 20 us right after a step (it
+        brings them up to date, and the next step is the cheaper for it). It sets the skeleton's
+        accelerations and joint forces (the next ``set_forces`` and ``step`` replace both)."""
         self._set_accelerations(acc)
         self._inverse_dynamics(False, False, False)
         return self._forces()
