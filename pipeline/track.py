@@ -17,8 +17,9 @@ task, pipeline/sim/tasks.py: its schedule, switching rule and scoring).
 
 The trunk (a character with a waist and a neck) follows ``body``, the retargeted torso and head
 orientations: converted to the joints' coordinates, smoothed and followed by the same controller as
-the arms (pipeline/sim/trunk.py); a model's other joints (a robot's legs and waist:
-``Character.held_dofs``) are held at their neutral by that controller too; the arms' targets and measurements are in the character's
+the arms (pipeline/sim/trunk.py), a robot's own waist (its file's ``waist:``) as the built-in one; a model's other
+joints (a robot's legs, a waist its file does not name: ``Character.held_dofs``) are held at their neutral by that
+controller too; the arms' targets and measurements are in the character's
 torso-fixed frame (:meth:`Character.torso_fixed`), so a turning torso carries the hands' paths with it.
 
 Arrays: times ``(N,)`` s on the capture's clock (the first target of the capture is simulated time

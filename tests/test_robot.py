@@ -37,17 +37,19 @@ def test_the_h1_2_loads_as_it_comes(robot):
     c = robot
     # The floating base (the pelvis, the URDF's root link) welded where it stands: no root DoFs.
     assert c.skeleton.getRootJoint().getType() == "WeldJoint" and c.root_dofs.size == 0
-    # 6-DoF legs and the torso joint are held; the two 7-DoF arms are the arms.
+    # 6-DoF legs are held, the torso joint is the waist (tests/test_waist.py); the two 7-DoF arms are the arms.
     held = [c.dof_names[i] for i in c.held_dofs]
-    assert len(held) == 13 and "torso_joint" in held and "left_knee_joint" in held
-    assert np.array_equal(c.body_dofs, c.held_dofs) and not c.trunk
+    assert len(held) == 12 and "torso_joint" not in held and "left_knee_joint" in held
+    assert c.trunk["waist"].dof_names == ("torso_joint",)
+    assert np.array_equal(c.body_dofs, np.concatenate([c.trunk["waist"].dofs, c.held_dofs]))
     assert c.arms["left"].n == c.arms["right"].n == 7
     # Limits and efforts from the URDF: left shoulder roll [-0.38, 3.4] rad, 40/40/18/18/19/19/19 N·m; knees 300.
     left = c.arms["left"]
     k = left.dof_names.index("left_shoulder_roll_joint")
     assert (left.lower[k], left.upper[k]) == pytest.approx((-0.38, 3.4))
     assert left.torque_limits.tolist() == [40, 40, 18, 18, 19, 19, 19]
-    assert c.body_torque_limits[held.index("left_knee_joint")] == 300.0
+    body = [c.dof_names[i] for i in c.body_dofs]
+    assert c.body_torque_limits[body.index("left_knee_joint")] == 300.0 and c.body_torque_limits[0] == 200.0
     knee = c.skeleton.getDof(int(c.held_dofs[held.index("left_knee_joint")]))
     assert (knee.getPositionLowerLimit(), knee.getPositionUpperLimit()) == pytest.approx((-0.12, 2.19))
     # The anatomy from the model: the shoulder centres (nearest the pitch, roll and yaw axes) mirror each other
@@ -65,22 +67,23 @@ def test_the_h1_2_loads_as_it_comes(robot):
     # The arms mirror each other with the roll and yaw coordinates negated: one learned map serves both.
     assert c.mirror_signs.tolist() == [1, -1, -1, 1, -1, 1, -1]
     assert Character.load("default").mirror_signs.tolist() == [1.0] * 7
-    # The upper-body channels it has joints for: a 3-DoF wrist (the hand orientation) and an elbow (the swivel);
-    # no fingers, no waist or neck joint (its torso joint is held): those are reported as not applicable.
+    # The upper-body channels it has joints for: a 3-DoF wrist (the hand orientation), an elbow (the swivel) and
+    # its torso joint (the torso); no fingers and no neck: those are reported as not applicable.
     from pipeline.run import _not_applicable, applicable_channels
 
     ap = applicable_channels(c)
     assert ap["left"] == ap["right"] == {"hand_orientation": True, "swivel": True, "fingers": False}
-    assert not ap["torso"] and not ap["head"]
-    found = {"right": {"fingers": {"found": True}, "swivel": {"found": True}}, "torso": {"found": True}}
+    assert ap["torso"] and not ap["head"]
+    found = {"right": {"fingers": {"found": True}, "swivel": {"found": True}}, "torso": {"found": True},
+             "head": {"found": True}}
     assert _not_applicable(c, ap, found) == [
         f"right fingers: captured, not applicable to {c.name} (no joints for it)",
-        f"torso: captured, not applicable to {c.name} (no waist joint)"]
+        f"head: captured, not applicable to {c.name} (no neck joint)"]
 
 
 def test_the_body_the_arms_hang_from_is_held(robot):
-    """The arms swing fast (as a wave does) and the legs and the torso joint stay where they are held, by
-    the same computed torque as the arms, within the model's effort limits."""
+    """The arms swing fast (as a wave does) and the legs and the torso joint (the waist, with no captured torso
+    to follow) stay where they are held, by the same computed torque as the arms, within the model's effort limits."""
     from pipeline.sim.plan import JointPath, PathFollower
 
     c = robot.clone()
@@ -104,7 +107,7 @@ def test_the_body_the_arms_hang_from_is_held(robot):
         limits[c.arms[side].dofs] = c.arms[side].torque_limits
     for _ in range(1000):
         f.step()
-        worst = max(worst, float(np.abs(c.positions()[c.held_dofs] - c.neutral[c.held_dofs]).max()))
+        worst = max(worst, float(np.abs(c.positions()[c.body_dofs] - c.neutral[c.body_dofs]).max()))
         tau_ratio = max(tau_ratio, float((np.abs(f.tau) / limits).max()))
     assert math.degrees(worst) < 1.0, math.degrees(worst)
     assert tau_ratio <= 1.0 + 1e-12
@@ -243,11 +246,12 @@ def test_a_model_turned_away_is_turned_back_to_face_x(robot, tmp_path):
 
 
 def test_a_second_robot_loads_from_its_preset_with_nothing_changed_for_it():
-    """The Unitree G1 (data/robots, BSD-3) from its preset: another robot's URDF, its legs and 3-DoF waist held,
-    its arms' anatomy, limits and mirror from the model, a reachable end point within its measured reach."""
+    """The Unitree G1 (data/robots, BSD-3) from its preset: another robot's URDF, its legs held and its 3-DoF waist
+    mapped, its arms' anatomy, limits and mirror from the model, a reachable end point within its measured reach."""
     c = Character.load(ROOT / "configs" / "characters" / "unitree_g1.yaml")
     held = [c.dof_names[i] for i in c.held_dofs]
-    assert len(held) == 15 and {"waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint"} <= set(held)
+    assert len(held) == 12 and not {"waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint"} & set(held)
+    assert c.trunk["waist"].dof_names == ("waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint")
     assert c.skeleton.getRootJoint().getType() == "WeldJoint"
     # The URDF's 25 N·m shoulders and elbows, 5 N·m wrist pitch and yaw; 37 and 22 rad/s.
     for side in c.sides:

@@ -7,7 +7,8 @@ root: fixed             # the floating base (pelvis) welded to the world where i
 dt: 0.001
 enforce_limits: true    # DART enforces the URDF's joint limits
 self_collision: false
-# hold_deg: {}          # the legs and the 3-DoF waist are held at 0 (the URDF's zero: standing straight)
+# hold_deg: {}          # the legs are held at 0 (the URDF's zero: standing straight)
+waist: [waist_yaw_joint, waist_roll_joint, waist_pitch_joint]  # pelvis side first: follows the captured torso
 arms:
   left:
     shoulder: torso_link

@@ -8,7 +8,8 @@ root: fixed             # the floating base (pelvis) welded to the world where i
 dt: 0.001
 enforce_limits: true    # DART enforces the URDF's joint limits
 self_collision: false
-# hold_deg: {}          # the legs and the torso joint are held at 0 (the URDF's zero: standing straight)
+# hold_deg: {}          # the legs are held at 0 (the URDF's zero: standing straight)
+waist: [torso_joint]    # a yaw: follows the captured torso's twist about the vertical
 arms:
   left:
     shoulder: torso_link

@@ -34,7 +34,7 @@ from pipeline.sim.builder import (
 from pipeline.sim.kinematics import HAND_RADIAL_AXIS, Chain, right_jacobian
 from pipeline.sim.models import DRAWN_KINDS, joint_capsules, load_model, model_arm_tables
 from pipeline.sim.spec import CharacterSpec, load_spec, resolve_character_path
-from pipeline.sim.trunk import TrunkJoint
+from pipeline.sim.trunk import TrunkJoint, builtin_trunk, model_trunk
 
 __all__ = ["GRAVITY", "Arm", "Character", "FastHandle", "Shape", "check_state"]
 
@@ -221,8 +221,8 @@ class Character:
         root_dofs: ``(6,)`` int64 indices of a free root's DoFs (rotation vector, then translation),
             empty for a fixed root.
         trunk: ``waist`` and/or ``neck`` -> :class:`~pipeline.sim.trunk.TrunkJoint` (built-in characters
-            with ``trunk.waist`` / ``trunk.neck``; empty otherwise).
-        held_dofs: ``(h,)`` int64 indices of a model's DoFs outside the arms (a robot's legs, waist, head),
+            with ``trunk.waist`` / ``trunk.neck``, a model file's ``waist:`` / ``neck:``; empty otherwise).
+        held_dofs: ``(h,)`` int64 indices of a model's DoFs outside the arms and its trunk joints (a robot's legs),
             held at their neutral (``hold_deg``, else 0 within the model's limits); empty for the built-in ones.
         body_dofs: ``(k,)`` int64 indices of the trunk's DoFs (waist then neck), then the held DoFs: servoed
             beside the arms by the same controllers.
@@ -308,15 +308,9 @@ class Character:
             neutral[arm.dofs] = arm.neutral
             self.arms[side] = arm
         self.sides = tuple(self.arms)
-        self.trunk: dict[str, TrunkJoint] = {}
-        for jn, axes in (built.trunk or {}).items():
-            j = skel.getJoint(jn)
-            d = np.array([j.getIndexInSkeleton(i) for i in range(3)])
-            self.trunk[jn] = TrunkJoint(
-                name=jn, dofs=d, dof_names=tuple(skel.getDof(int(i)).getName() for i in d),
-                lower=np.array([j.getPositionLowerLimit(i) for i in range(3)]),
-                upper=np.array([j.getPositionUpperLimit(i) for i in range(3)]),
-                neutral=neutral[d], torque_limits=np.array([j.getForceUpperLimit(i) for i in range(3)]), axes=axes)
+        self.trunk: dict[str, TrunkJoint] = builtin_trunk(skel, built.trunk, neutral) if spec.model is None else model_trunk(
+            skel, spec, neutral, {j for a in self.arms.values() for j in a.joint_names},
+            [a.shoulder_body for a in self.arms.values()], where)
         self.held_dofs = readonly(self._held(neutral, where), np.int64)
         trunk_dofs = [int(i) for t in self.trunk.values() for i in t.dofs]
         self.body_dofs = readonly(trunk_dofs + self.held_dofs.tolist(), np.int64)
@@ -351,8 +345,8 @@ class Character:
                 for k in range(j.getNumDofs())}
 
     def _held(self, neutral: np.ndarray, where: str) -> list[int]:
-        """The DoFs outside the arms, the fingers, the trunk joints and a free root (a robot's legs, waist,
-        head): held by the arms' controllers at ``hold_deg`` (0 clipped into the model's limits), which is
+        """The DoFs outside the arms, the fingers, the trunk joints and a free root (a robot's legs, a waist or
+        head its file does not map): held by the arms' controllers at ``hold_deg`` (0 clipped into the model's limits), which is
         written into ``neutral`` ``(n_dofs,)``; their joints keep the model's limits, enforced as the arms'."""
         skel = self.skeleton
         taken = {int(i) for a in self.arms.values() for i in a.dofs}
@@ -364,7 +358,7 @@ class Character:
         hold = self.spec.hold_deg if self.spec.model is not None else {}
         for name in hold:
             if name not in names:
-                raise ConfigError(where, f"hold_deg: {name!r} is not a DoF outside the arms; those are: {', '.join(names) or '(none)'}")
+                raise ConfigError(where, f"hold_deg: {name!r} is not a DoF outside the arms, waist and neck; those are: {', '.join(names) or '(none)'}")
         for i in held:
             dof = skel.getDof(i)
             value = hold.get(self.dof_names[i])

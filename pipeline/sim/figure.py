@@ -12,8 +12,9 @@ made with the same recipes (:mod:`pipeline.anatomy`) from the character's own an
   body's own x axis (the built-in palm's radial axis);
 * the **torso frame**, :func:`pipeline.anatomy.torso_frame` of the shoulder joint centres and the torso
   body's origin (the mid-hip point) at the neutral posture, carried by the torso body; the **pelvis**
-  and **head** frames are their bodies' orientations, equal to the torso frame at the neutral posture
-  (a character without a ``pelvis`` body has its pelvis rigid with the torso). The torso's orientation
+  and **head** frames are their bodies' orientations (the waist's parent and the neck's child, else the
+  ``pelvis`` and ``head`` bodies), equal to the torso frame at the neutral posture (a character without a
+  pelvis has its pelvis rigid with the torso). The torso's orientation
   is its frame relative to the pelvis frame, the head's relative to the torso frame: the identity at
   the neutral posture, and while the torso is welded to the pelvis (or the world) and the neck rigid.
 
@@ -120,8 +121,10 @@ def figure_spec(character) -> FigureSpec:
                 points.append((f"{side}.radial.{cue}.from", *a))
                 points.append((f"{side}.radial.{cue}.to", *b))
         torso_name = character.arms[character.sides[0]].shoulder_body if character.sides else names[0]
-        pelvis_name = "pelvis" if "pelvis" in names else torso_name
-        head_name = "head" if "head" in names else None
+        # A waist's parent is the pelvis and a neck's child the head (a model names its own); else the built-in names.
+        trunk = character.trunk
+        pelvis_name = trunk["waist"].parent if "waist" in trunk else "pelvis" if "pelvis" in names else torso_name
+        head_name = trunk["neck"].child if "neck" in trunk else "head" if "head" in names else None
         torso_T = skel.getBodyNode(torso_name).getWorldTransform().matrix().copy()
         R_tf = _neutral_torso_frame(character, world, torso_T)
         rest = np.empty((3, 3, 3))

@@ -178,11 +178,20 @@ class CharacterSpec:
     """root: free: the springs that hold the root."""
     arms: Mapping[str, ModelArmSpec] = field(default_factory=dict)
     """Model files: per side (left, right), the arm's chain."""
+    waist: tuple[str, ...] = ()
+    """Model files: the robot's own waist, 1-3 of its revolute joints along the chain from the pelvis to the torso
+    the arms hang from, pelvis side first (the Unitree G1's ``[waist_yaw_joint, waist_roll_joint, waist_pitch_joint]``,
+    the H1-2's ``[torso_joint]``). They follow the captured torso's rotation in the pelvis (``track.follow``'s
+    ``torso``) by their own axes, within the model's position and effort limits (pipeline/sim/trunk.py);
+    empty: the waist is held with the legs (``hold_deg``) and the torso channel is not applicable."""
+    neck: tuple[str, ...] = ()
+    """Model files: the robot's neck, 1-3 revolute joints from the torso to the head, torso side first; they follow
+    the captured head's rotation in the torso. Empty: the head is held (or has no joints)."""
 
 
 _NESTED = {"arm": ArmSpec, "hand": HandSpec, "trunk": TrunkSpec, "root_hold": RootHoldSpec}
 _BUILTIN_ONLY = ("height_m", "mass_kg", "sex", "arm", "hand", "trunk")
-_MODEL_ONLY = ("skeleton", "base_position", "base_rpy_deg", "arms", "face_forward", "hold_deg")
+_MODEL_ONLY = ("skeleton", "base_position", "base_rpy_deg", "arms", "face_forward", "hold_deg", "waist", "neck")
 
 
 def _builtin_dir() -> Path:
