@@ -251,3 +251,30 @@ def test_a_bad_waist_is_one_line_and_exit_2_from_the_cli(tmp_path):
     builtin.write_text("waist: [waist]\n")
     with pytest.raises(ConfigError, match="waist: applies to model files only"):
         Character.load(builtin)
+
+
+def test_a_model_neck_follows_the_head_channel(tmp_path):
+    """A model's ``neck:`` (the small URDF of tests/test_robot.py: a base, one arm, a yaw-jointed head) is the head
+    channel's joint: applicable, its twist the head's turn in the torso, its child the figure's head body."""
+    from test_robot import URDF_MESH
+
+    from pipeline.run import applicable_channels
+    from pipeline.sim.figure import figure_spec
+
+    (tmp_path / "meshy.urdf").write_text(URDF_MESH)
+    arm = "arms:\n  right: {shoulder: base, joints: [shoulder, elbow], end_effector: fore, end_offset: [0, 0, -0.25]}\n"
+    (tmp_path / "neck.yaml").write_text("model: meshy.urdf\nroot: fixed\nneck: [neck]\n" + arm)
+    c = Character.load(tmp_path / "neck.yaml")
+    neck = c.trunk["neck"]
+    assert tuple(c.trunk) == ("neck",) and (neck.parent, neck.child) == ("base", "head") and c.held_dofs.size == 0
+    assert applicable_channels(c)["head"] and not applicable_channels(c)["torso"]
+    turn = Rotation.from_euler("zy", [30, 10], degrees=True).as_matrix()[None]
+    assert math.degrees(neck.coordinates(turn)[0, 0]) == pytest.approx(30.0, abs=1e-9)
+    far = Rotation.from_euler("z", 80, degrees=True).as_matrix()[None]
+    assert neck.coordinates(far)[0, 0] == pytest.approx(1.0)  # the URDF's limit
+    spec = figure_spec(c)
+    assert spec.bodies[spec.head] == "head"
+    body = BodyChannels(time=np.array([0.0, 0.1]), torso=np.broadcast_to(np.eye(3), (2, 3, 3)).copy(),
+                        torso_valid=np.zeros(2, bool), head=np.concatenate([turn, turn]), head_valid=np.ones(2, bool))
+    q, _, _ = body_targets(c.trunk, body, np.array([0.05]), 2.0)
+    assert math.degrees(q[0, 0]) == pytest.approx(30.0, abs=1e-6)

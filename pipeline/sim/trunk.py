@@ -247,7 +247,8 @@ def model_trunk(skel: Any, spec: Any, neutral: np.ndarray, taken: set[str], carr
     Each is 1-3 single-DoF revolute joints of the model, pelvis (torso) side first along one chain, not in an arm
     (``taken``: the arms' joint names) nor in the other; the waist must carry ``carried`` (the arms' shoulder bodies).
     The axes are read at the zero posture of the joint's DoFs, the rest of the body at ``neutral`` ``(n_dofs,)``
-    rad; their neutral is 0 clipped into the model's limits, written into ``neutral``; the model's position
+    rad (the arms' neutral; the held DoFs, set after this, at the model's zero: a joint held away from 0 between
+    two of the listed ones would tilt the later axes, and is not supported); their neutral is 0 clipped into the model's limits, written into ``neutral``; the model's position
     limits are enforced (``spec.enforce_limits``). A bad entry is a ConfigError naming ``where`` (the YAML).
     """
     out: dict[str, TrunkJoint] = {}
