@@ -246,12 +246,13 @@ def test_a_model_turned_away_is_turned_back_to_face_x(robot, tmp_path):
 
 
 def test_a_second_robot_loads_from_its_preset_with_nothing_changed_for_it():
-    """The Unitree G1 (data/robots, BSD-3) from its preset: another robot's URDF, its legs held and its 3-DoF waist
-    mapped, its arms' anatomy, limits and mirror from the model, a reachable end point within its measured reach."""
+    """The Unitree G1 (data/robots, BSD-3) from its preset: another robot's URDF, its legs and 3-DoF waist held
+    (tests/test_waist.py maps it), its arms' anatomy, limits and mirror from the model, a reachable end point within
+    its measured reach."""
     c = Character.load(ROOT / "configs" / "characters" / "unitree_g1.yaml")
     held = [c.dof_names[i] for i in c.held_dofs]
-    assert len(held) == 12 and not {"waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint"} & set(held)
-    assert c.trunk["waist"].dof_names == ("waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint")
+    assert len(held) == 15 and {"waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint"} <= set(held)
+    assert not c.trunk
     assert c.skeleton.getRootJoint().getType() == "WeldJoint"
     # The URDF's 25 N·m shoulders and elbows, 5 N·m wrist pitch and yaw; 37 and 22 rad/s.
     for side in c.sides:

@@ -38,8 +38,9 @@ def _yaml(tmp: Path, preset: str, **changes) -> Path:
 
 
 @pytest.fixture(scope="module")
-def g1() -> Character:
-    return Character.load(PRESETS / "unitree_g1.yaml")
+def g1(tmp_path_factory) -> Character:
+    """The G1 with its waist mapped (its preset holds it: see the YAML's comment)."""
+    return Character.load(_yaml(tmp_path_factory.mktemp("g1"), "unitree_g1", waist=list(G1_WAIST)))
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +67,14 @@ def _relative(c: Character, Q: np.ndarray, parent: str, child: str) -> np.ndarra
     return np.array(out)
 
 
-def test_the_presets_map_the_waist_and_hold_the_legs(g1, h1_2):
+def test_the_g1_preset_holds_its_waist():
+    # Its 35 N·m roll and pitch cannot carry a fast trunk (the YAML's comment): a line to uncomment maps it.
+    c = Character.load(PRESETS / "unitree_g1.yaml")
+    assert not c.trunk and set(G1_WAIST) <= {c.dof_names[i] for i in c.held_dofs}
+    assert "# waist: [waist_yaw_joint, waist_roll_joint, waist_pitch_joint]" in (PRESETS / "unitree_g1.yaml").read_text()
+
+
+def test_a_named_waist_is_mapped_and_the_legs_held(g1, h1_2):
     w = g1.trunk["waist"]
     assert w.dof_names == G1_WAIST and (w.parent, w.child) == ("pelvis", "torso_link") and not w.euler
     # The axes from the model at its zero posture: the URDF's yaw (z), roll (x) and pitch (y).

@@ -7,8 +7,11 @@ root: fixed             # the floating base (pelvis) welded to the world where i
 dt: 0.001
 enforce_limits: true    # DART enforces the URDF's joint limits
 self_collision: false
-# hold_deg: {}          # the legs are held at 0 (the URDF's zero: standing straight)
-waist: [waist_yaw_joint, waist_roll_joint, waist_pitch_joint]  # pelvis side first: follows the captured torso
+# hold_deg: {}          # the legs and the waist are held at 0 (the URDF's zero: standing straight)
+# The G1's waist can follow the captured torso (pelvis side first), but its roll and pitch (35 N·m, ±30°) cannot
+# carry a fast trunk: on the bundled tennis serve the waist sits at its effort limits 84% of the time and shakes the
+# arms (the baseline's right hand 0.8% -> 18% of the arm length), and the DSMC's wave diverges. Uncomment to map it:
+# waist: [waist_yaw_joint, waist_roll_joint, waist_pitch_joint]
 arms:
   left:
     shoulder: torso_link
