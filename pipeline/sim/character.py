@@ -30,7 +30,7 @@ from pipeline.sim.builder import (
     iso,
     read_shapes,
 )
-from pipeline.sim.fast import FastHandle, speed_limits
+from pipeline.sim.fast import FastHandle
 from pipeline.sim.kinematics import HAND_RADIAL_AXIS, Chain, right_jacobian
 from pipeline.sim.models import DRAWN_KINDS, joint_capsules, load_model, model_arm_tables
 from pipeline.sim.spec import CharacterSpec, load_spec, resolve_character_path
@@ -502,7 +502,8 @@ class Character:
             length=length,
             torque_limits=torque,
             ball_dofs=np.array(ball, dtype=np.int64).reshape(-1),
-            velocity_limits=speed_limits(skel, dofs),
+            velocity_limits=np.array([min(-skel.getDof(d).getVelocityLowerLimit(), skel.getDof(d).getVelocityUpperLimit())
+                                      for d in dofs]),
         )
 
     def _chain_length(self, joints: list[Any], end: Any, offset: np.ndarray) -> float:

@@ -522,19 +522,14 @@ class Controller:
         either way, and so do the proportional and integral terms, for which ``dt`` is small enough.
         """
         self.gain_updates += 1
-        if self.ch.dt * self._derivative_rate(kd, mass) > IMPLICIT_ABOVE:
-            self.implicit_updates += 1
-            kd_dart = np.where(kd > 0.0, kd, 0.0)
-            for i in np.flatnonzero(kd_dart):
-                self._dof_handles[i].setDampingCoefficient(float(self._damping0[i] + kd_dart[i]))
-            if self._kd_dart is not None:
-                for i in np.flatnonzero((self._kd_dart > 0.0) & (kd_dart == 0.0)):
-                    self._dof_handles[i].setDampingCoefficient(float(self._damping0[i]))
-            self._kd_dart = kd_dart
-        elif self._kd_dart is not None:
-            for i in np.flatnonzero(self._kd_dart):
-                self._dof_handles[i].setDampingCoefficient(float(self._damping0[i]))
-            self._kd_dart = None
+        implicit = self.ch.dt * self._derivative_rate(kd, mass) > IMPLICIT_ABOVE
+        self.implicit_updates += implicit
+        new = np.where(kd > 0.0, kd, 0.0) if implicit else np.zeros_like(kd)
+        old = self._kd_dart if self._kd_dart is not None else np.zeros_like(kd)
+        # The DoFs whose DART damping holds (or held) a derivative take the model's plus the new one.
+        for i in np.flatnonzero((new > 0.0) | (old > 0.0)):
+            self._dof_handles[i].setDampingCoefficient(float(self._damping0[i] + new[i]))
+        self._kd_dart = new if implicit else None
 
     def _schedule_gains(self) -> None:
         """Re-derive the PID gains from the current inertia (dsmc.md 2.3: "re-schedule it every step").

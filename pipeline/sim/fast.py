@@ -1,5 +1,5 @@
 """The loops at the physics rate: DART's own calls bound once (:class:`FastHandle`, ``Character.fast``), the
-state check they make at every step (:func:`check_state`) and the model's velocity limits (:func:`speed_limits`).
+state check they make at every step (:func:`check_state`).
 
 Arrays are in DART's DoF order, world frame: ``(n_dofs,)`` rad (m for a free root's translation), rad/s, N·m.
 """
@@ -14,7 +14,7 @@ import numpy as np
 
 from pipeline.errors import SimulationDiverged
 
-__all__ = ["FastHandle", "check_state", "speed_limits"]
+__all__ = ["FastHandle", "check_state"]
 
 
 class FastHandle:
@@ -96,12 +96,6 @@ class FastHandle:
             p = self._torso_R @ p
         p += self._torso_t
         return p
-
-
-def speed_limits(skeleton: Any, dofs: Sequence[int]) -> np.ndarray:
-    """``(len(dofs),)`` float64 rad/s (m/s): each DoF's velocity limit in the model, its smaller bound (inf: none)."""
-    get = skeleton.getDof
-    return np.array([min(-get(int(d)).getVelocityLowerLimit(), get(int(d)).getVelocityUpperLimit()) for d in dofs])
 
 
 def check_state(q: np.ndarray, qd: np.ndarray, max_velocity: float, dof_names: Sequence[str] = ()) -> None:

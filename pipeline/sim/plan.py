@@ -581,6 +581,7 @@ class PathFollower:
         self._dt = np.full(m, character.dt)
         # Anti-windup: the integral (rad·s) may ask for at most w^2 rad/s^2 of acceleration.
         self._i_bound = w * w / self._ki
+        self._i_lower = -self._i_bound
         self._integral = np.zeros(m)
         self._ix = np.ix_(self.dofs, self.dofs)
         self._acc = np.zeros(character.n_dofs)
@@ -610,7 +611,7 @@ class PathFollower:
         e = self._q_d[k] - q_all[self.dofs]
         ed = self._qd_d[k] - qd_all[self.dofs]
         self._integral += e * self._dt
-        clip(self._integral, -self._i_bound, self._i_bound, out=self._integral)
+        clip(self._integral, self._i_lower, self._i_bound, out=self._integral)
         return q_all, qd_all, e, ed
 
     def _apply(self, tau_a: np.ndarray) -> None:
