@@ -44,6 +44,7 @@ BASE_ALLOWED = {
 #: Third-party packages that only one part of the package may import.
 OWNERS = {
     "dartpy": "sim",
+    "numba": "sim",
     "cv2": "viz",
     "av": "viz",
     "matplotlib": "viz",
@@ -116,6 +117,16 @@ def test_every_module_is_in_a_layer():
 def test_one_part_of_the_package_imports_each_heavy_dependency(dep, owner):
     users = {name for name, imps in IMPORTS.items() if any(m == dep or m.startswith(dep + ".") for m in imps)}
     assert {u.split(".")[0] for u in users} <= {owner}, sorted(users)
+
+
+#: Heavy dependencies that one module (not only one part) may import.
+MODULE_OWNERS = {"numba": "sim.kernels"}
+
+
+@pytest.mark.parametrize("dep, owner", sorted(MODULE_OWNERS.items()))
+def test_one_module_imports_each_compiler(dep, owner):
+    users = {name for name, imps in IMPORTS.items() if any(m == dep or m.startswith(dep + ".") for m in imps)}
+    assert users == {owner}, sorted(users)
 
 
 @pytest.mark.parametrize("name", sorted(n for n in MODULES if n.split(".")[0] in BASE))

@@ -48,6 +48,7 @@ from pipeline.sim.control import clip, triple_pole_gains
 from pipeline.sim.dynamics import LearnedDynamics, path_feedforward
 from pipeline.sim.fast import check_state
 from pipeline.sim.hands import FingerDrive
+from pipeline.sim.kernels import driven_torques, follower_accelerations
 from pipeline.sim.kinematics import arm_sensors
 from pipeline.sim.priority import PriorityStep, rotation_error, wrap
 
@@ -571,8 +572,11 @@ class PathFollower:
             tau_max.append(fingers.tau_max)
             # DART's finger springs and dampers pull towards neutral: the servo gives back what they take.
             self._springs = (at, fingers.dofs, fingers.stiffness, fingers.damping, fingers.rest)
-        self._q_d, self._qd_d, self._qdd_d = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
-        self._tau_max = np.concatenate(tau_max)
+        # C-contiguous float64 (int64 for the DoFs), as the compiled kernels take them.
+        self._q_d, self._qd_d, self._qdd_d = (np.ascontiguousarray(np.concatenate([p[j] for p in parts], axis=1),
+                                                                   dtype=np.float64) for j in range(3))
+        self.dofs = np.ascontiguousarray(self.dofs, dtype=np.int64)
+        self._tau_max = np.ascontiguousarray(np.concatenate(tau_max), dtype=np.float64)
         w = 2.0 * math.pi * bandwidth_hz
         m = len(self.dofs)
         # Per unit inertia (M(q) scales them), as vectors: numpy multiplies two arrays in half the time it takes
@@ -583,6 +587,9 @@ class PathFollower:
         self._i_bound = w * w / self._ki
         self._i_lower = -self._i_bound
         self._integral = np.zeros(m)
+        self._e = np.zeros(m)
+        self._watched = np.ascontiguousarray(character.speed_watched, dtype=np.float64)
+        self._max_speed2 = self.max_joint_velocity**2
         self._ix = np.ix_(self.dofs, self.dofs)
         self._acc = np.zeros(character.n_dofs)
         self.tau = np.zeros(character.n_dofs)
@@ -628,27 +635,43 @@ class PathFollower:
         if self._learned is not None:
             self._step_learned()
             return
-        k, fast = self.k, self._fast
-        q_all, qd_all, e, ed = self._errors()
-        dofs = self.dofs
-        acc = self._qdd_d[k] + self._kd * ed + self._kp * e + self._ki * self._integral
+        fast, dofs = self._fast, self.dofs
+        q_all = fast.positions()
+        qd_all = fast.velocities()
+        # The state's check, the errors, the integral and the law's accelerations in one compiled call
+        # (pipeline/sim/kernels.py: numpy's per-call cost in the caches DART leaves was a quarter of a step).
+        if not follower_accelerations(self.k, q_all, qd_all, self._watched, self._max_speed2, self._q_d, self._qd_d,
+                                      self._qdd_d, dofs, self._integral, self._i_lower, self._i_bound, self._kp,
+                                      self._kd, self._ki, self._dt, self._acc, self._e):
+            ch = self.ch
+            check_state(q_all, qd_all * ch.speed_watched, self.max_joint_velocity, ch.dof_names)  # names the culprit
+            # Not raised: the compiled sum's rounding at the bound; numpy's check passed, so the law goes on.
+            follower_accelerations(self.k, q_all, qd_all, self._watched, math.inf, self._q_d, self._qd_d, self._qdd_d,
+                                   dofs, self._integral, self._i_lower, self._i_bound, self._kp, self._kd, self._ki,
+                                   self._dt, self._acc, self._e)
         # One recursive Newton-Euler pass gives M acc + h for the driven joints (the others' accelerations
         # zero: the fingers are passive springs); the mass matrix is built only where a joint saturates.
-        self._acc[dofs] = acc
-        tau_a = fast.inverse_dynamics(self._acc)[dofs]
-        if self._springs is not None:
-            at, fd, k_s, d_s, rest = self._springs
-            tau_a[at] += k_s * (q_all[fd] - rest) + d_s * qd_all[fd]
-        if (np.abs(tau_a) > self._tau_max).any():
-            m = fast.mass_matrix()[self._ix]
-            tau_a = saturated_torques(m, acc, tau_a - m @ acc, self._tau_max)
-            # Conditional integration (anti-windup): a joint held at its torque limit does not integrate its
-            # error. Without it a weak arm (a robot's 40 N·m shoulder at a capture's start) winds the
-            # integral up while it lags, then swings past its path at the limits and never settles.
-            sat = np.abs(tau_a) >= self._tau_max
-            if sat.any():
-                self._integral[sat] -= e[sat] * self._dt[sat]
-        self._apply(tau_a)
+        tau, saturated = driven_torques(fast.inverse_dynamics(self._acc), dofs, self._tau_max)
+        if self._springs is not None or saturated:
+            tau_a = tau[dofs]
+            if self._springs is not None:
+                at, fd, k_s, d_s, rest = self._springs
+                tau_a[at] += k_s * (q_all[fd] - rest) + d_s * qd_all[fd]
+            if (np.abs(tau_a) > self._tau_max).any():
+                acc = self._acc[dofs]
+                m = fast.mass_matrix()[self._ix]
+                tau_a = saturated_torques(m, acc, tau_a - m @ acc, self._tau_max)
+                # Conditional integration (anti-windup): a joint held at its torque limit does not integrate its
+                # error. Without it a weak arm (a robot's 40 N·m shoulder at a capture's start) winds the
+                # integral up while it lags, then swings past its path at the limits and never settles.
+                sat = np.abs(tau_a) >= self._tau_max
+                if sat.any():
+                    self._integral[sat] -= self._e[sat] * self._dt[sat]
+            tau[dofs] = tau_a
+        self.tau = tau
+        fast.set_forces(tau)
+        fast.step()
+        self.k += 1
 
     def _step_learned(self) -> None:
         """One physics step of ``track.dynamics = learned | pid``: per-joint PID on the identified inertias plus
