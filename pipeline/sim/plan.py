@@ -640,15 +640,11 @@ class PathFollower:
         qd_all = fast.velocities()
         # The state's check, the errors, the integral and the law's accelerations in one compiled call
         # (pipeline/sim/kernels.py: numpy's per-call cost in the caches DART leaves was a quarter of a step).
-        if not follower_accelerations(self.k, q_all, qd_all, self._watched, self._max_speed2, self._q_d, self._qd_d,
-                                      self._qdd_d, dofs, self._integral, self._i_lower, self._i_bound, self._kp,
-                                      self._kd, self._ki, self._dt, self._acc, self._e):
+        if not self._accelerations(q_all, qd_all, self._max_speed2):
             ch = self.ch
             check_state(q_all, qd_all * ch.speed_watched, self.max_joint_velocity, ch.dof_names)  # names the culprit
             # Not raised: the compiled sum's rounding at the bound; numpy's check passed, so the law goes on.
-            follower_accelerations(self.k, q_all, qd_all, self._watched, math.inf, self._q_d, self._qd_d, self._qdd_d,
-                                   dofs, self._integral, self._i_lower, self._i_bound, self._kp, self._kd, self._ki,
-                                   self._dt, self._acc, self._e)
+            self._accelerations(q_all, qd_all, math.inf)
         # One recursive Newton-Euler pass gives M acc + h for the driven joints (the others' accelerations
         # zero: the fingers are passive springs); the mass matrix is built only where a joint saturates.
         tau, saturated = driven_torques(fast.inverse_dynamics(self._acc), dofs, self._tau_max)
@@ -672,6 +668,14 @@ class PathFollower:
         fast.set_forces(tau)
         fast.step()
         self.k += 1
+
+    def _accelerations(self, q_all: np.ndarray, qd_all: np.ndarray, max_speed2: float) -> bool:
+        """:func:`~pipeline.sim.kernels.follower_accelerations` at this step: the law's accelerations into
+        ``self._acc``, the errors into ``self._e``, the integral advanced; False (nothing written) where the
+        state ``q_all``, ``qd_all`` ``(n_dofs,)`` rad, rad/s is not finite or faster than ``sqrt(max_speed2)``."""
+        return follower_accelerations(self.k, q_all, qd_all, self._watched, max_speed2, self._q_d, self._qd_d,
+                                      self._qdd_d, self.dofs, self._integral, self._i_lower, self._i_bound, self._kp,
+                                      self._kd, self._ki, self._dt, self._acc, self._e)
 
     def _step_learned(self) -> None:
         """One physics step of ``track.dynamics = learned | pid``: per-joint PID on the identified inertias plus
