@@ -373,6 +373,7 @@ def run_batch(
         _folder_names,
         _Stages,
         check_out_dir,
+        clean_temporaries,
         write_manifest,
         write_summary,
     )
@@ -391,6 +392,8 @@ def run_batch(
     files = expand_subjects(expand_inputs(inputs), cfg, durations)
     names = _folder_names([(f, r) for f, r, _ in files], [s for _, _, s in files])
     out = check_out_dir(Path(out_dir).resolve())
+    # What a killed run left half-written here (its summary, manifest or report's hidden temporaries).
+    clean_temporaries(out)
     t_all = time.perf_counter()
     log = _Log(log_json)
 

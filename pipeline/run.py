@@ -523,8 +523,8 @@ def run_capture(path: Path, name: str, out_dir: Path, st: _Stages, debug: bool =
 
 
 def clean_temporaries(folder: Path) -> None:
-    """Remove what an interrupted run left half-written in a capture folder (atomic writes leave only
-    hidden ``.<name>.*.tmp*`` files behind, never a damaged result)."""
+    """Remove what an interrupted run left half-written in a capture folder or the run's own folder (atomic
+    writes leave only hidden ``.<name>.*.tmp*`` files behind, never a damaged result)."""
     if folder.is_dir():
         for p in list(folder.glob(".*.tmp*")) + list(folder.glob("plots/.*.tmp*")):
             p.unlink(missing_ok=True)

@@ -104,6 +104,10 @@ def test_a_killed_run_resumes_to_the_same_results(inputs, models, sequential, tm
     finally:
         proc.wait()
     assert len(results(out)) < 3
+    # A kill while the summary or the manifest is being rewritten leaves their hidden temporaries (the kill
+    # above lands there only sometimes): the resumed run removes them.
+    for name in ("summary.csv", "run.json"):
+        (out / f".{name}.killed.tmp").write_text("half")
     log = tmp_path / "resume.jsonl"
     again = dsmc("run", str(inputs), "--out", str(out), "--models", models, "--jobs", "1", "--log-json", str(log),
                  *COMMON)
