@@ -44,7 +44,6 @@ BASE_ALLOWED = {
 #: Third-party packages that only one part of the package may import.
 OWNERS = {
     "dartpy": "sim",
-    "numba": "sim",
     "cv2": "viz",
     "av": "viz",
     "matplotlib": "viz",
@@ -119,7 +118,7 @@ def test_one_part_of_the_package_imports_each_heavy_dependency(dep, owner):
     assert {u.split(".")[0] for u in users} <= {owner}, sorted(users)
 
 
-#: Heavy dependencies that one module (not only one part) may import.
+#: Heavy dependencies that one module (not only one part of the package) may import.
 MODULE_OWNERS = {"numba": "sim.kernels"}
 
 
