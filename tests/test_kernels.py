@@ -71,6 +71,9 @@ def test_the_follower_steps_as_its_numpy_law_bit_for_bit(name, request):
     assert np.abs(ch.positions()[f.dofs] - f._q_d[f.k]).max() < 0.4 / 3
     assert np.ptp(f._q_d[: f.k], axis=0).max() > 0.5
     assert saturated > 0
+    # The follower passes the argument types kernels.py warms at import: one compiled version of each, so no
+    # track compiles or loads another.
+    assert len(follower_accelerations.signatures) == 1 and len(driven_torques.signatures) == 1
 
 
 def test_the_accelerations_kernel_refuses_a_state_the_check_refuses(default):

@@ -588,7 +588,9 @@ class PathFollower:
         self._i_lower = -self._i_bound
         self._integral = np.zeros(m)
         self._e = np.zeros(m)
-        self._watched = np.ascontiguousarray(character.speed_watched, dtype=np.float64)
+        # A writable copy: numba types a read-only array apart, and would compile (or load) a second version of
+        # the kernel inside the first track instead of the one kernels.py warms.
+        self._watched = np.array(character.speed_watched, dtype=np.float64)
         self._max_speed2 = self.max_joint_velocity**2
         self._ix = np.ix_(self.dofs, self.dofs)
         self._acc = np.zeros(character.n_dofs)
